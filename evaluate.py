@@ -1,0 +1,291 @@
+"""CALVIN-style long-horizon evaluation of the DTP, its GR-1 baseline and the scripted expert
+(paper Section IV-A; CALVIN's protocol, Mees et al. 2022).
+
+    python evaluate.py --chains 20                      # the DTP: runs/dtm.pt + runs/policy.pt
+    python evaluate.py --chains 20 --policy baseline    # GR-1 without trajectories: runs/policy_baseline.pt
+    python evaluate.py --chains 20 --policy expert      # the scripted expert, the upper bound
+
+The protocol, as CALVIN's `evaluate_policy`: each chain of 5 subtasks starts with one reset into
+its sampled initial state; there is no reset between subtasks (the robot carries on from where the
+last subtask left it); each subtask gets a budget of control steps, the task oracle is checked
+after every step, and the chain stops at the first failure.  SR@i is the fraction of chains with at
+least i subtasks done, Avg. Len. the mean number done (`count_success`).
+
+Writes runs/eval_<policy>.json (the numbers), runs/eval_success.png (SR@1..5 of every policy
+evaluated so far), runs/eval_<policy>_trajectories.png (the DTM's trajectories drawn on the frames
+where they were generated) and, with --gif, a rollout of the first chain.
+"""
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+import sim
+
+RUNS = "runs"
+
+
+# 1. the metric --------------------------------------------------------------------------------
+def count_success(results):
+    """CALVIN's metric. results: number of subtasks done in a row per chain (0..5).
+    Returns [SR@1, ..., SR@5]: SR@i = fraction of chains with at least i subtasks done."""
+    results = np.asarray(results)
+    if results.size == 0:
+        raise ValueError("count_success needs at least one chain result")
+    return [float(np.mean(results >= i)) for i in range(1, 6)]
+
+
+# 2. the agents -----------------------------------------------------------------------------------
+class PolicyAgent:
+    """The learned policy in the protocol's agent interface (`reset(task, instruction)`, `act(obs)`).
+    It sees only the instruction, never the task name.  With a DTM, the trajectory p_{t:T} is generated
+    at the start of each subtask and, when replan > 0, again every `replan` steps (Sec. III-C, Eq. 2)."""
+
+    def __init__(self, runner, dtm=None, dtm_vocab=None, *, replan=0, sampler="ddim", sampler_steps=10):
+        self.runner, self.dtm, self.dtm_vocab = runner, dtm, dtm_vocab
+        self.replan, self.sampler, self.sampler_steps = replan, sampler, sampler_steps
+        self.generated = []  # (rgb, instruction, trajectory in pixels) for the overlay picture
+
+    def reset(self, task, instruction):
+        self.runner.reset(instruction)
+        self.instruction, self.t, self.ntraj = instruction, 0, None
+
+    def act(self, obs):
+        if self.dtm is not None and (self.t == 0 or (self.replan > 0 and self.t % self.replan == 0)):
+            self.ntraj = generate_trajectory(self.dtm, self.dtm_vocab, obs["rgb"], self.instruction,
+                                             method=self.sampler, steps=self.sampler_steps)  # (N, 2) in [-1, 1]
+            if len(self.generated) < 16:
+                self.generated.append((obs["rgb"], self.instruction, self.ntraj))
+        self.t += 1
+        return self.runner.act(obs["rgb"], obs["state"], traj=self.ntraj)
+
+
+def generate_trajectory(dtm, vocab, rgb, instruction, *, method="ddim", steps=10):
+    """One DTM sample p_{t:T} for one frame: (H, W, 3) uint8 -> (N, 2) normalised pixels."""
+    import torch
+    device = next(dtm.parameters()).device
+    x = torch.from_numpy(rgb).to(device).permute(2, 0, 1)[None].float() / 255.0  # (1, 3, H, W)
+    tokens = vocab.encode(instruction)[None].to(device)  # (1, L)
+    with torch.no_grad():
+        ntraj = dtm.sample(x, tokens, method=method, steps=steps)  # (1, N, 2)
+    return ntraj[0].cpu().numpy()
+
+
+# 3. the protocol -------------------------------------------------------------------------------
+def run_chain(env, chain, agent, *, chain_seed, step_budget, frames=None):
+    """Run one chain of subtasks with CALVIN's protocol. Returns {"n_done", "tasks", "success"}.
+    frames: a list to append every observed rgb frame to (for a GIF), or None."""
+    obs, _ = env.reset(seed=chain_seed, options={"initial_state": chain.initial_state})
+    rng = np.random.default_rng(chain_seed)  # the instruction phrasings of this chain
+    success = []
+    for task in chain.tasks:
+        instruction = sim.instruction_for(task, rng)
+        agent.reset(task, instruction)  # a new subtask: the policy's history is cleared, the scene is not
+        start_state = env.scene_state()
+        done = False
+        for _ in range(step_budget):
+            obs, *_ = env.step(agent.act(obs))
+            if frames is not None:
+                frames.append(obs["rgb"])
+            if sim.task_success(task, start_state, env.scene_state()):
+                done = True
+                break
+        success.append(done)
+        if not done:
+            break  # CALVIN: the chain stops at the first failure
+    return {"n_done": int(sum(success)), "tasks": list(chain.tasks), "success": success}
+
+
+def evaluate_chains(env, agent, *, n_chains, step_budget=None, seed_offset=sim.EVAL_SEED_OFFSET,
+                    gif_path=None, progress=True):
+    """Evaluate `agent` in `env` on chains seed_offset + 0 .. n_chains-1 (disjoint from the demonstration
+    seeds). Returns the results dict written to runs/eval_<policy>.json."""
+    if n_chains < 1:
+        raise ValueError(f"--chains must be >= 1, got {n_chains}")
+    step_budget = step_budget or sim.STEP_BUDGET
+    chains, t0 = [], time.time()
+    frames = [] if gif_path else None
+    for i in range(n_chains):
+        seed = seed_offset + i
+        result = run_chain(env, sim.sample_chain(seed), agent, chain_seed=seed, step_budget=step_budget,
+                           frames=frames if i == 0 else None)
+        chains.append(result)
+        if progress:
+            avg = np.mean([c["n_done"] for c in chains])
+            eta = (time.time() - t0) / (i + 1) * (n_chains - i - 1)
+            print(f"chain {i + 1}/{n_chains}: {result['n_done']}/5 done  "
+                  f"(running Avg. Len. {avg:.2f}, ETA {eta:.0f} s)", flush=True)
+    if gif_path:
+        save_gif(frames, gif_path)
+    return summarise(chains, seconds=time.time() - t0, scene=env.scene, step_budget=step_budget)
+
+
+def summarise(chains, **extra):
+    n_done = [c["n_done"] for c in chains]
+    per_task = {}
+    for c in chains:
+        for task, ok in zip(c["tasks"], c["success"]):  # only the subtasks that were attempted
+            entry = per_task.setdefault(task, {"attempts": 0, "successes": 0})
+            entry["attempts"] += 1
+            entry["successes"] += int(ok)
+    for entry in per_task.values():
+        entry["rate"] = entry["successes"] / entry["attempts"]
+    return {"success_rates": count_success(n_done), "avg_len": float(np.mean(n_done)),
+            "per_task": dict(sorted(per_task.items())), "n_chains": len(chains), **extra, "chains": chains}
+
+
+# 4. reporting ------------------------------------------------------------------------------------
+def format_table(rows):
+    """rows: {name: results}. The paper's table: tasks completed in a row 1..5 and Avg. Len."""
+    lines = [f"{'':<12} | {'1':>5} {'2':>5} {'3':>5} {'4':>5} {'5':>5} | Avg. Len.",
+             "-" * 12 + "-+-" + "-" * 29 + "-+-" + "-" * 9]
+    for name, r in rows.items():
+        rates = " ".join(f"{sr:5.3f}" for sr in r["success_rates"])
+        lines.append(f"{name:<12} | {rates} | {r['avg_len']:.2f}")
+    return "\n".join(lines)
+
+
+def print_results(results, name="policy"):
+    print(f"\n{results['n_chains']} chains, scene {results['scene']}, {results['seconds']:.0f} s")
+    print(format_table({name: results}))
+    print("\nper-task success (attempted subtasks only):")
+    for task, e in results["per_task"].items():
+        print(f"  {task:<28} {e['successes']:>4}/{e['attempts']:<4} {e['rate']:6.1%}")
+
+
+def write_json(results, path):
+    """Atomically write the numbers (everything but the agent object)."""
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "w") as f:
+        json.dump(results, f, indent=1)
+    os.replace(tmp, path)
+
+
+def plot_success(runs_dir=RUNS, path=None):
+    """SR@1..5 of every runs/eval_*.json present, in one plot (the DTP, the baseline, the expert)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    path = path or os.path.join(runs_dir, "eval_success.png")
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    for name in ("expert", "dtp", "baseline"):
+        file = os.path.join(runs_dir, f"eval_{name}.json")
+        if os.path.exists(file):
+            with open(file) as f:
+                r = json.load(f)
+            ax.plot(range(1, 6), r["success_rates"], marker="o",
+                    label=f"{name} (Avg. Len. {r['avg_len']:.2f}, {r['n_chains']} chains)")
+    ax.set(xlabel="tasks completed in a row", ylabel="success rate", ylim=(0, 1.02), xticks=range(1, 6))
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    save_figure(fig, path)
+    return path
+
+
+def plot_generated(generated, path):
+    """The DTM's trajectories drawn on the frames where they were generated (start: green, end: red)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from dtm import denormalise_pixels
+    n = len(generated)
+    cols = min(n, 4)
+    rows = (n + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(2.6 * cols, 2.9 * rows), squeeze=False)
+    for ax in axes.flat:
+        ax.axis("off")
+    for ax, (rgb, instruction, ntraj) in zip(axes.flat, generated):
+        uv = denormalise_pixels(ntraj, rgb.shape[0])  # (N, 2) pixels
+        ax.imshow(rgb, extent=(0, rgb.shape[1], rgb.shape[0], 0))  # pixel (u, v) sits at u+0.5, v+0.5
+        ax.plot(uv[:, 0], uv[:, 1], "-", color="yellow", lw=1.5)
+        ax.scatter(uv[:, 0], uv[:, 1], c=np.linspace(0, 1, len(uv)), cmap="RdYlGn_r", s=9, zorder=3)
+        ax.set_title(instruction, fontsize=7)
+    fig.tight_layout()
+    save_figure(fig, path)
+
+
+def save_figure(fig, path):
+    import matplotlib.pyplot as plt
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    tmp = f"{path}.tmp{os.getpid()}.png"
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def save_gif(frames, path, scale=4):
+    """A rollout GIF at 20 fps, frames upscaled `scale` times (nearest neighbour) for viewing."""
+    from PIL import Image
+    if not frames:
+        return
+    images = [Image.fromarray(f).resize((f.shape[1] * scale, f.shape[0] * scale), Image.NEAREST) for f in frames]
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    tmp = f"{path}.tmp{os.getpid()}.gif"
+    images[0].save(tmp, save_all=True, append_images=images[1:], duration=50, loop=0)
+    os.replace(tmp, path)
+
+
+# 5. command line ---------------------------------------------------------------------------------
+def make_agent(policy, *, scene, runs_dir, device, replan):
+    """Build the environment and the agent to evaluate. Returns (env, agent)."""
+    if policy == "expert":
+        env = sim.TabletopEnv(scene=scene)
+        return env, sim.Expert(env)
+    from policy import PolicyRunner, load_policy
+    ckpt = os.path.join(runs_dir, "policy.pt" if policy == "dtp" else "policy_baseline.pt")
+    model, vocab, config = load_policy(ckpt, device)
+    dtm = dtm_vocab = None
+    if config.use_traj:
+        from dtm import load_dtm
+        dtm, dtm_vocab, dtm_config = load_dtm(os.path.join(runs_dir, "dtm.pt"), device)
+        if dtm_config.image_size != config.image_size:
+            raise SystemExit(f"error: runs/dtm.pt was trained at {dtm_config.image_size} px but the policy at "
+                             f"{config.image_size} px; retrain one of them with the same image size")
+    elif policy == "dtp":
+        raise SystemExit(f"error: {ckpt} is a baseline checkpoint (use_traj=False); use --policy baseline")
+    env = sim.TabletopEnv(scene=scene, image_size=config.image_size)
+    return env, PolicyAgent(PolicyRunner(model, vocab, device=device), dtm, dtm_vocab, replan=replan)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--chains", type=int, default=20, help="number of evaluation chains (default 20)")
+    parser.add_argument("--policy", choices=["dtp", "baseline", "expert"], default="dtp")
+    parser.add_argument("--scene", choices=sim.SCENES, default="A", help="evaluation scene (default A)")
+    parser.add_argument("--replan", type=int, default=0,
+                        help="DTP: also ask the DTM for a new trajectory every K steps (0: only at each subtask start)")
+    parser.add_argument("--runs", default=RUNS, help="folder with the checkpoints; results are written there too")
+    parser.add_argument("--json", default=None, help="where to write the numbers (default runs/eval_<policy>.json)")
+    parser.add_argument("--gif", default=None, help="save a rollout GIF of the first chain here")
+    parser.add_argument("--device", default="cpu", help="torch device for the networks (default cpu)")
+    args = parser.parse_args(argv)
+    if args.chains < 1:
+        parser.error("--chains must be >= 1")
+    if args.replan < 0:
+        parser.error("--replan must be >= 0")
+
+    import torch
+    env, agent = make_agent(args.policy, scene=args.scene, runs_dir=args.runs, device=torch.device(args.device),
+                            replan=args.replan)
+    results = evaluate_chains(env, agent, n_chains=args.chains, gif_path=args.gif)
+    results.update(policy=args.policy, replan=args.replan)
+    print_results(results, name=args.policy)
+    json_path = args.json or os.path.join(args.runs, f"eval_{args.policy}.json")
+    write_json(results, json_path)
+    written = [json_path, plot_success(args.runs)]
+    if isinstance(agent, PolicyAgent) and agent.generated:
+        written.append(os.path.join(args.runs, f"eval_{args.policy}_trajectories.png"))
+        plot_generated(agent.generated, written[-1])
+    if args.gif:
+        written.append(args.gif)
+    print("wrote " + ", ".join(written))
+    return results
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
