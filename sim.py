@@ -1,0 +1,754 @@
+"""sim.py: a small PyBullet Franka tabletop in the spirit of CALVIN (paper Section IV-A), with
+instruction chains, a scripted expert and demonstration collection for both training stages.
+
+    python sim.py --chains 20                        # the scripted expert on 20 evaluation chains (scene A)
+    python sim.py --collect data/demos.npz --chains 20 --scenes A,B,C
+    python sim.py --scenes-png runs/scenes.png       # a picture of the four scenes
+
+World frame: the robot base is at the origin on the table top (z = 0), x points away from the robot,
+y to the robot's left. The static camera faces the robot from across the table, so "left" and "right"
+in the task names are as seen in the camera image: left is -y (CALVIN also names them from its view).
+
+Tasks, grouped into CALVIN's categories (one task per category in a chain):
+    drawer     open_drawer, close_drawer                 slider    move_slider_left, move_slider_right
+    led        turn_on_led, turn_off_led (the button)    lightbulb turn_on_lightbulb, turn_off_lightbulb (the switch)
+    push       push_<colour>_block_left / _right         lift      lift_<colour>_block_table
+"""
+import argparse
+import dataclasses
+import math
+import os
+import sys
+import tempfile
+import time
+import zipfile
+
+import numpy as np
+import pybullet as p
+import pybullet_data
+
+# ---------------------------------------------------------------------------------------------
+# 1. constants
+# ---------------------------------------------------------------------------------------------
+PHYSICS_HZ = 240                    # PyBullet's default time step
+CONTROL_HZ = 20                     # CALVIN's control rate
+SUBSTEPS = PHYSICS_HZ // CONTROL_HZ  # 12 physics steps per action
+POS_STEP_M = 0.02                   # action xyz unit in metres (CALVIN's relative-action scaling)
+ROT_STEP_RAD = 0.05                 # action Euler unit in radians (CALVIN)
+ARM_FORCE_N = 240.0                 # stronger than the URDF's efforts: the wrist sags under gravity otherwise
+ARM_POSITION_GAIN = 0.3
+FINGER_OPEN_M = 0.04                # per finger: 0.08 m between the fingers when open (Panda)
+FINGER_FORCE_N = 20.0
+WORKSPACE_LOW = np.array([0.15, -0.45, 0.005])   # grasp-point targets are clamped into this box (m)
+WORKSPACE_HIGH = np.array([0.80, 0.45, 0.40])
+SCENES = ("A", "B", "C", "D")
+EVAL_SEED_OFFSET = 1_000_000        # evaluation chain i uses seed EVAL_SEED_OFFSET + i
+FORMAT_VERSION = 1                  # of the demonstration file; bump when its keys change
+STEP_BUDGET = 160                   # control steps per subtask in evaluation: ~2x the expert's longest
+
+# Geometry (m). Fixtures sit at fixed places per scene; every one keeps its orientation.
+BLOCK_HALF = 0.0225                 # 4.5 cm cubes: fit the 8 cm gripper opening at any yaw
+BLOCK_ROWS_X = (0.37, 0.47, 0.57)   # blocks stand in three rows so a push along y never hits another block
+BLOCK_Y_RANGE = 0.08                # |y| of a block's sampled position
+BLOCK_YAW_RAD = math.radians(15)    # small yaw range: the gripper grasps without turning
+DRAWER_TRAVEL = 0.12                # the drawer opens towards the robot (-x)
+SLIDER_TRAVEL = 0.20                # the sliding door moves to the left (-y)
+SWITCH_TRAVEL = 0.06                # the light switch slides away from the robot (+x)
+BUTTON_TRAVEL = 0.015               # the button is pressed down (-z)
+BUTTON_TRIGGER = 0.009              # the LED toggles when the button goes deeper than this
+# Oracle thresholds, CALVIN-like (CALVIN: 0.12 m on its drawer, 0.15 m on its slider, a lift of 0.05 m).
+DRAWER_SUCCESS = 0.08
+SLIDER_SUCCESS = 0.15
+PUSH_SUCCESS = 0.06
+LIFT_SUCCESS = 0.05
+
+# Scene variants differ as CALVIN's do: table colour and where the fixtures stand (xy of each base).
+SCENE_LAYOUTS = {
+    "A": dict(table=(0.78, 0.64, 0.47, 1), drawer=(0.54, -0.35), slider=(0.80, 0.00), button=(0.37, 0.32), switch=(0.60, 0.33)),
+    "B": dict(table=(0.55, 0.42, 0.30, 1), drawer=(0.54, 0.35), slider=(0.80, 0.00), button=(0.37, -0.32), switch=(0.60, -0.33)),
+    "C": dict(table=(0.70, 0.70, 0.72, 1), drawer=(0.50, -0.35), slider=(0.80, 0.06), button=(0.60, 0.33), switch=(0.37, 0.32)),
+    "D": dict(table=(0.42, 0.45, 0.52, 1), drawer=(0.50, 0.35), slider=(0.80, -0.06), button=(0.60, -0.33), switch=(0.37, -0.32)),
+}
+BLOCK_COLOURS = {"red": (0.85, 0.15, 0.15, 1), "blue": (0.15, 0.3, 0.85, 1), "pink": (0.95, 0.5, 0.75, 1)}
+
+# ---------------------------------------------------------------------------------------------
+# 2. tasks and chains (CALVIN's symbolic conditions and effects)
+# ---------------------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class Task:
+    name: str
+    category: str
+    instructions: tuple  # >= 3 phrasings, lower-case words and spaces only
+    condition: dict      # symbolic state required to ask for the task (CALVIN's "condition")
+    effect: dict         # symbolic state after the task (CALVIN's "effect")
+
+    def precondition(self, sym):
+        return all(sym[k] == v for k, v in self.condition.items())
+
+
+def _make_tasks():
+    tasks = [
+        Task("open_drawer", "drawer", ("open the drawer", "pull the drawer open", "pull the handle of the drawer"),
+             {"drawer": "closed"}, {"drawer": "open"}),
+        Task("close_drawer", "drawer", ("close the drawer", "push the drawer shut", "push the handle of the drawer in"),
+             {"drawer": "open"}, {"drawer": "closed"}),
+        Task("move_slider_left", "slider", ("move the sliding door to the left", "slide the door left", "push the slider to the left"),
+             {"slider": "right"}, {"slider": "left"}),
+        Task("move_slider_right", "slider", ("move the sliding door to the right", "slide the door right", "push the slider to the right"),
+             {"slider": "left"}, {"slider": "right"}),
+        Task("turn_on_led", "led", ("turn on the led", "press the button to turn the led on", "switch on the green light"),
+             {"led": 0}, {"led": 1}),
+        Task("turn_off_led", "led", ("turn off the led", "press the button to turn the led off", "switch off the green light"),
+             {"led": 1}, {"led": 0}),
+        Task("turn_on_lightbulb", "lightbulb", ("turn on the light bulb", "push the switch to light the bulb", "switch the yellow lamp on"),
+             {"lightbulb": 0}, {"lightbulb": 1}),
+        Task("turn_off_lightbulb", "lightbulb", ("turn off the light bulb", "pull the switch to turn the bulb off", "switch the yellow lamp off"),
+             {"lightbulb": 1}, {"lightbulb": 0}),
+    ]
+    for c in BLOCK_COLOURS:
+        for side in ("left", "right"):
+            tasks.append(Task(f"push_{c}_block_{side}", "push",
+                              (f"push the {c} block to the {side}", f"slide the {c} block {side}", f"nudge the {c} block towards the {side}"),
+                              {f"{c}_block": "table"}, {}))
+        tasks.append(Task(f"lift_{c}_block_table", "lift",
+                          (f"lift the {c} block", f"pick up the {c} block", f"grasp the {c} block and lift it"),
+                          {f"{c}_block": "table"}, {f"{c}_block": "lifted"}))
+    return {t.name: t for t in tasks}
+
+
+TASKS = _make_tasks()
+TASK_NAMES = sorted(TASKS)
+CATEGORIES = sorted({t.category for t in TASKS.values()})
+
+
+def as_task(task):
+    return TASKS[task] if isinstance(task, str) else task
+
+
+def apply_effect(sym, task):
+    """The symbolic state after `task`. The expert puts a lifted block back down at the start of the next
+    subtask, so every task first returns lifted blocks to the table (CALVIN instead asks for a place task)."""
+    new = {k: ("table" if v == "lifted" else v) for k, v in sym.items()}
+    new.update(as_task(task).effect)
+    return new
+
+
+@dataclasses.dataclass
+class Chain:
+    initial_state: dict
+    tasks: list
+
+
+def sample_chain(seed):
+    """A random symbolic initial state, then 5 tasks from distinct categories whose preconditions hold in
+    sequence (CALVIN's get_sequences). The category is drawn first so that each is equally frequent
+    (CALVIN draws among all valid sequences, which favours the many block tasks)."""
+    rng = np.random.default_rng(seed)
+    sym = {"drawer": str(rng.choice(["open", "closed"])), "slider": str(rng.choice(["left", "right"])),
+           "led": int(rng.integers(2)), "lightbulb": int(rng.integers(2)),
+           **{f"{c}_block": "table" for c in BLOCK_COLOURS},
+           "block_rows": tuple(str(c) for c in rng.permutation(list(BLOCK_COLOURS)))}  # front row to back
+    initial, names, unused = dict(sym), [], list(CATEGORIES)
+    for _ in range(5):
+        category = unused.pop(int(rng.integers(len(unused))))
+        valid = [n for n in TASK_NAMES if TASKS[n].category == category and TASKS[n].precondition(sym)]
+        names.append(valid[int(rng.integers(len(valid)))])
+        sym = apply_effect(sym, names[-1])
+    return Chain(initial, names)
+
+
+def instruction_for(task, rng):
+    """A random phrasing of `task`; rng is a numpy Generator."""
+    phrasings = as_task(task).instructions
+    return phrasings[int(rng.integers(len(phrasings)))]
+
+
+def task_success(task, start, now):
+    """The oracle: did `task` happen between the scene states `start` and `now` (from env.scene_state())?"""
+    name = as_task(task).name
+    if name.endswith("_drawer"):
+        d = now["drawer"] - start["drawer"]
+        return d > DRAWER_SUCCESS if name == "open_drawer" else d < -DRAWER_SUCCESS
+    if name.startswith("move_slider"):
+        d = now["slider"] - start["slider"]
+        return d > SLIDER_SUCCESS if name.endswith("left") else d < -SLIDER_SUCCESS
+    if name.endswith("_led") or name.endswith("_lightbulb"):
+        key = "led" if name.endswith("_led") else "lightbulb"
+        want = 1 if name.startswith("turn_on") else 0
+        return start[key] != want and now[key] == want
+    colour = name.split("_")[1]
+    b0, b1 = start["blocks"][colour], now["blocks"][colour]
+    dx, dy, dz = np.subtract(b1["pos"], b0["pos"])
+    if name.startswith("lift"):
+        return dz > LIFT_SUCCESS and b1["grasped"]
+    on_table = abs(dz) < 0.01 and not b1["grasped"]
+    return on_table and (dy < -PUSH_SUCCESS if name.endswith("left") else dy > PUSH_SUCCESS)
+
+
+# ---------------------------------------------------------------------------------------------
+# 3. the scene
+# ---------------------------------------------------------------------------------------------
+def low_poly_panda_urdf():
+    """The Panda URDF with its visual meshes pointed at the collision meshes: ~100k triangles less to render
+    (18 ms -> 3 ms per 64 px frame with TinyRenderer). Written once into the temp folder."""
+    root = os.path.join(pybullet_data.getDataPath(), "franka_panda")
+    path = os.path.join(tempfile.gettempdir(), f"dtp_panda_low_poly_{os.getuid()}.urdf")
+    if not os.path.exists(path):
+        text = open(os.path.join(root, "panda.urdf")).read()
+        text = text.replace("package://meshes/visual/", f"{root}/meshes/collision/")
+        text = text.replace("package://meshes/collision/", f"{root}/meshes/collision/")
+        tmp = f"{path}.tmp{os.getpid()}"
+        with open(tmp, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    return path
+
+
+def _boxes(client, parts, collide=True):
+    """One compound shape from (half_extents, centre, rgba) boxes; returns (collision id, visual id)."""
+    half = [h for h, _, _ in parts]
+    centre = [c for _, c, _ in parts]
+    col = p.createCollisionShapeArray([p.GEOM_BOX] * len(parts), halfExtents=half, collisionFramePositions=centre,
+                                      physicsClientId=client) if collide else -1
+    vis = p.createVisualShapeArray([p.GEOM_BOX] * len(parts), halfExtents=half, visualFramePositions=centre,
+                                   rgbaColors=[c for _, _, c in parts], physicsClientId=client)
+    return col, vis
+
+
+def _fixture(client, base_xy, base_parts, link_parts, link_offset, axis, mass=0.3):
+    """A static base and one prismatic link (CALVIN's drawer, slider, button, switch are such joints)."""
+    bcol, bvis = _boxes(client, base_parts)
+    lcol, lvis = _boxes(client, link_parts)
+    return p.createMultiBody(0, bcol, bvis, basePosition=[base_xy[0], base_xy[1], 0.0],
+                             linkMasses=[mass], linkCollisionShapeIndices=[lcol], linkVisualShapeIndices=[lvis],
+                             linkPositions=[link_offset], linkOrientations=[[0, 0, 0, 1]],
+                             linkInertialFramePositions=[[0, 0, 0]], linkInertialFrameOrientations=[[0, 0, 0, 1]],
+                             linkParentIndices=[0], linkJointTypes=[p.JOINT_PRISMATIC], linkJointAxis=[axis],
+                             physicsClientId=client)
+
+
+WOOD, GREY, DARK = (0.55, 0.38, 0.22, 1), (0.6, 0.6, 0.62, 1), (0.2, 0.2, 0.22, 1)
+# Handle geometry the expert relies on (m, relative to the link's joint origin).
+DRAWER_BAR_X = -0.08 - 0.01 - 0.055 - 0.0075   # drawer front 1 cm proud of the cabinet, posts 5.5 cm, bar 1.5 cm
+DRAWER_BAR_Z = 0.065
+SLIDER_DOOR_X = -0.03 - 0.002 - 0.01           # the 2 cm door runs 2 mm in front of the cabinet
+SLIDER_POST_X = SLIDER_DOOR_X - 0.01 - 0.03     # its handle post sticks 6 cm out, towards the robot
+SLIDER_POST_Z = 0.06
+
+
+def build_fixtures(client, layout):
+    """Drawer, sliding door, button + LED, switch + bulb. Returns {name: body id}."""
+    ids = {}
+    ids["drawer"] = _fixture(client, layout["drawer"],
+        [((0.08, 0.09, 0.05), (0, 0, 0.05), GREY)],
+        [((0.08, 0.08, 0.035), (-0.01, 0, 0.045), WOOD),                      # the drawer box
+         ((0.0275, 0.006, 0.006), (-0.09 - 0.0275, -0.045, DRAWER_BAR_Z), DARK),  # two posts
+         ((0.0275, 0.006, 0.006), (-0.09 - 0.0275, 0.045, DRAWER_BAR_Z), DARK),
+         ((0.0075, 0.06, 0.0075), (DRAWER_BAR_X, 0, DRAWER_BAR_Z), DARK)],     # the bar the fingers hook
+        [0, 0, 0], [-1, 0, 0])
+    ids["slider"] = _fixture(client, layout["slider"],
+        [((0.03, 0.22, 0.055), (0, 0, 0.055), GREY)],
+        [((0.01, 0.10, 0.045), (SLIDER_DOOR_X, 0, 0.055), WOOD),
+         ((0.03, 0.01, 0.015), (SLIDER_POST_X, 0, SLIDER_POST_Z), DARK)],
+        [0, 0.10, 0], [0, -1, 0])                                             # q = 0: door on the right
+    ids["button"] = _fixture(client, layout["button"],
+        [((0.04, 0.04, 0.015), (0, 0, 0.015), GREY)],
+        [((0.02, 0.02, 0.01), (0, 0, 0.04), (0.1, 0.6, 0.1, 1))],
+        [0, 0, 0], [0, 0, -1], mass=0.05)
+    ids["switch"] = _fixture(client, layout["switch"],
+        [((0.05, 0.025, 0.01), (0, 0, 0.01), GREY)],
+        [((0.012, 0.015, 0.025), (-0.03, 0, 0.045), (0.9, 0.8, 0.2, 1))],
+        [0, 0, 0], [1, 0, 0], mass=0.05)
+    for name, travel in (("drawer", DRAWER_TRAVEL), ("slider", SLIDER_TRAVEL), ("button", BUTTON_TRAVEL),
+                         ("switch", SWITCH_TRAVEL)):
+        p.changeDynamics(ids[name], 0, jointLowerLimit=0.0, jointUpperLimit=travel, physicsClientId=client)
+    # The LED and the bulb are visual-only bodies (nothing can bump into them) beside their controls.
+    bx, by = layout["button"]
+    sx, sy = layout["switch"]
+    for name, xyz, radius in (("led", (bx + 0.07, by, 0.02), 0.018), ("bulb", (sx + 0.02, sy + np.sign(sy) * 0.07, 0.12), 0.03)):
+        vis = p.createVisualShape(p.GEOM_SPHERE, radius=radius, physicsClientId=client)
+        ids[name] = p.createMultiBody(0, -1, vis, basePosition=xyz, physicsClientId=client)
+    post = p.createVisualShape(p.GEOM_CYLINDER, radius=0.006, length=0.09, rgbaColor=GREY, physicsClientId=client)
+    p.createMultiBody(0, -1, post, basePosition=(sx + 0.02, sy + np.sign(sy) * 0.07, 0.045), physicsClientId=client)
+    return ids
+
+
+@dataclasses.dataclass
+class Camera:
+    """The static camera. intrinsics K (3x3) and extrinsics (4x4 world -> camera, OpenCV axes: x right,
+    y down, z forward) give pixel (u, v) = (column, row) with the point drawn in rgb[int(v), int(u)]."""
+    image_size: int
+    eye: tuple = (1.10, 0.0, 1.15)
+    target: tuple = (0.45, 0.0, 0.0)
+    up: tuple = (-1.0, 0.0, 0.0)
+    fov_deg: float = 42.0  # vertical field of view
+
+    def __post_init__(self):
+        self.view = p.computeViewMatrix(self.eye, self.target, self.up)
+        self.proj = p.computeProjectionMatrixFOV(self.fov_deg, 1.0, 0.05, 5.0)
+        gl_view = np.array(self.view).reshape(4, 4).T                     # PyBullet's matrices are column-major
+        self.extrinsics = np.diag([1.0, -1.0, -1.0, 1.0]) @ gl_view       # OpenGL camera (y up, -z ahead) -> OpenCV
+        f = self.image_size / (2 * math.tan(math.radians(self.fov_deg) / 2))
+        c = self.image_size / 2
+        self.intrinsics = np.array([[f, 0, c], [0, f, c], [0, 0, 1.0]])
+
+    def render(self, client, segmentation=False):
+        """(H, W, 3) uint8 rgb, and the (H, W) body-id mask when `segmentation`."""
+        flags = 0 if segmentation else p.ER_NO_SEGMENTATION_MASK
+        _, _, rgb, _, seg = p.getCameraImage(self.image_size, self.image_size, self.view, self.proj,
+                                             renderer=p.ER_TINY_RENDERER, flags=flags, physicsClientId=client)
+        rgb = np.asarray(rgb, np.uint8).reshape(self.image_size, self.image_size, 4)[:, :, :3]
+        return (rgb, np.asarray(seg).reshape(self.image_size, self.image_size)) if segmentation else rgb
+
+
+# ---------------------------------------------------------------------------------------------
+# 4. the environment
+# ---------------------------------------------------------------------------------------------
+ARM_JOINTS = list(range(7))
+FINGER_JOINTS = [9, 10]
+GRASP_LINK = 11                                     # panda_grasptarget: between the finger pads
+Q_DOWN = p.getQuaternionFromEuler([math.pi, 0, 0])  # gripper pointing down, fingers closing along y
+HOME_XYZ = (0.40, 0.0, 0.16)
+HOME_Q = [0.0, -0.2, 0.0, -2.3, 0.0, 2.1, math.pi / 4]
+
+
+def _quat_mul(a, b):
+    return p.multiplyTransforms([0, 0, 0], a, [0, 0, 0], b)[1]
+
+
+class TabletopEnv:
+    """Gymnasium-style env (without depending on Gymnasium).
+
+    obs["rgb"]   (H, W, 3) uint8, the static camera
+    obs["state"] (7,) float32: grasp-point xyz (m), its Euler xyz (rad) relative to pointing straight down
+                 (so the resting gripper reads 0, away from the +-pi wrap), gripper opening (m, 0..0.08)
+    action (7,): [0:3] relative xyz (x 0.02 m), [3:6] relative Euler (x 0.05 rad), both clipped to [-1, 1];
+                 [6] gripper, > 0 opens, <= 0 closes (CALVIN's sign: +1 open, -1 close).
+    reward is always 0 and terminated/truncated False: success is the task oracle's business.
+    """
+
+    def __init__(self, scene="A", image_size=64):
+        if scene not in SCENES:
+            raise ValueError(f"unknown scene {scene!r}; expected one of {SCENES}")
+        self.scene, self.image_size = scene, image_size
+        self.layout = SCENE_LAYOUTS[scene]
+        self.client = p.connect(p.DIRECT)
+        self.camera = Camera(image_size)
+        self.urdf = low_poly_panda_urdf()
+        self.sym = None
+
+    def close(self):
+        p.disconnect(self.client)
+
+    # -- building --
+    def reset(self, seed=None, options=None):
+        """Rebuild the scene (resetSimulation: in-place resets carry contact history, breaking determinism)
+        in the symbolic state options["initial_state"] (default: sample_chain(seed)'s), blocks jittered by seed."""
+        rng = np.random.default_rng(seed)
+        sym = dict((options or {}).get("initial_state") or sample_chain(int(rng.integers(2**31))).initial_state)
+        c = self.client
+        p.resetSimulation(physicsClientId=c)
+        p.setGravity(0, 0, -9.81, physicsClientId=c)
+        p.setTimeStep(1.0 / PHYSICS_HZ, physicsClientId=c)
+        col, vis = _boxes(c, [((0.6, 0.75, 0.02), (0.35, 0, -0.02), self.layout["table"])])
+        self.table = p.createMultiBody(0, col, vis, physicsClientId=c)
+        self.robot = p.loadURDF(self.urdf, useFixedBase=True, physicsClientId=c)
+        for j, q in zip(ARM_JOINTS + FINGER_JOINTS, HOME_Q + [FINGER_OPEN_M] * 2):
+            p.resetJointState(self.robot, j, q, physicsClientId=c)
+        self._colour_robot()
+        # A gear constraint couples the fingers (PyBullet's panda grasp example): symmetric, firm grasps.
+        gear = p.createConstraint(self.robot, 9, self.robot, 10, p.JOINT_GEAR, [1, 0, 0], [0, 0, 0], [0, 0, 0],
+                                  physicsClientId=c)
+        p.changeConstraint(gear, gearRatio=-1, erp=0.1, maxForce=50, physicsClientId=c)
+        for j in FINGER_JOINTS:  # friction multiplies across a contact: 1.5 x 1.0 holds a cube
+            p.changeDynamics(self.robot, j, lateralFriction=1.5, frictionAnchor=True, physicsClientId=c)
+        self.fixtures = build_fixtures(c, self.layout)
+        self._set_fixture_state(sym)
+        self.blocks = self._place_blocks(sym["block_rows"], rng)
+        self.gripper_cmd = 1.0
+        self._hold_arm(self._ik(np.array(HOME_XYZ), Q_DOWN))
+        for _ in range(SUBSTEPS):
+            p.stepSimulation(physicsClientId=c)
+        return self._obs(), {"initial_state": sym}
+
+    def _colour_robot(self):
+        for link in range(-1, 12):
+            rgba = DARK if link in (8, 9, 10) else (0.92, 0.92, 0.92, 1)
+            p.changeVisualShape(self.robot, link, rgbaColor=rgba, physicsClientId=self.client)
+
+    def _set_fixture_state(self, sym):
+        c, f = self.client, self.fixtures
+        p.resetJointState(f["drawer"], 0, DRAWER_TRAVEL if sym["drawer"] == "open" else 0.0, physicsClientId=c)
+        p.resetJointState(f["slider"], 0, SLIDER_TRAVEL if sym["slider"] == "left" else 0.0, physicsClientId=c)
+        p.resetJointState(f["switch"], 0, SWITCH_TRAVEL if sym["lightbulb"] else 0.0, physicsClientId=c)
+        self.led, self.button_down = int(sym["led"]), False
+        self._update_lights()
+
+    def _place_blocks(self, rows, rng):
+        blocks = {}
+        for colour, row_x in zip(rows, BLOCK_ROWS_X):
+            xyz = [row_x + rng.uniform(-0.01, 0.01), rng.uniform(-BLOCK_Y_RANGE, BLOCK_Y_RANGE), BLOCK_HALF]
+            quat = p.getQuaternionFromEuler([0, 0, rng.uniform(-BLOCK_YAW_RAD, BLOCK_YAW_RAD)])
+            col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[BLOCK_HALF] * 3, physicsClientId=self.client)
+            vis = p.createVisualShape(p.GEOM_BOX, halfExtents=[BLOCK_HALF] * 3, rgbaColor=BLOCK_COLOURS[colour],
+                                      physicsClientId=self.client)
+            blocks[colour] = p.createMultiBody(0.1, col, vis, xyz, quat, physicsClientId=self.client)
+            p.changeDynamics(blocks[colour], -1, lateralFriction=1.0, physicsClientId=self.client)
+        return blocks
+
+    # -- acting --
+    def _ik(self, xyz, quat):
+        q = p.calculateInverseKinematics(self.robot, GRASP_LINK, xyz.tolist(), quat, jointDamping=[0.01] * 9,
+                                         physicsClientId=self.client)
+        return q[:7]
+
+    def _hold_arm(self, q):
+        p.setJointMotorControlArray(self.robot, ARM_JOINTS, p.POSITION_CONTROL, targetPositions=q,
+                                    forces=[ARM_FORCE_N] * 7, positionGains=[ARM_POSITION_GAIN] * 7,
+                                    physicsClientId=self.client)
+        finger = FINGER_OPEN_M if self.gripper_cmd > 0 else 0.0
+        p.setJointMotorControlArray(self.robot, FINGER_JOINTS, p.POSITION_CONTROL, targetPositions=[finger] * 2,
+                                    forces=[FINGER_FORCE_N] * 2, physicsClientId=self.client)
+        # Joint friction for the drawer, slider and switch; a weak spring pushes the button back up.
+        for name, force in (("drawer", 3.0), ("slider", 3.0), ("switch", 1.0)):
+            p.setJointMotorControl2(self.fixtures[name], 0, p.VELOCITY_CONTROL, targetVelocity=0, force=force,
+                                    physicsClientId=self.client)
+        p.setJointMotorControl2(self.fixtures["button"], 0, p.POSITION_CONTROL, targetPosition=0, force=3.0,
+                                physicsClientId=self.client)
+
+    def step(self, action):
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (7,):
+            raise ValueError(f"action must have shape (7,), got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be finite, got {a}")
+        a = np.clip(a, -1.0, 1.0)
+        # Relative actions are added to the measured pose, as in CALVIN.
+        xyz, euler = self._grasp_pose()
+        target = np.clip(xyz + a[:3] * POS_STEP_M, WORKSPACE_LOW, WORKSPACE_HIGH)
+        quat = _quat_mul(Q_DOWN, p.getQuaternionFromEuler(euler + a[3:6] * ROT_STEP_RAD))
+        self.gripper_cmd = a[6]
+        self._hold_arm(self._ik(target, quat))
+        for _ in range(SUBSTEPS):
+            p.stepSimulation(physicsClientId=self.client)
+        self._update_lights()
+        return self._obs(), 0.0, False, False, {}
+
+    def _update_lights(self):
+        """The button toggles the LED once per press (it must come back up before the next toggle);
+        the bulb is lit while the switch is past half its travel."""
+        depth = p.getJointState(self.fixtures["button"], 0, physicsClientId=self.client)[0]
+        if depth > BUTTON_TRIGGER and not self.button_down:
+            self.led = 1 - self.led
+        self.button_down = depth > BUTTON_TRIGGER / 2 if self.button_down else depth > BUTTON_TRIGGER
+        self.bulb = int(p.getJointState(self.fixtures["switch"], 0, physicsClientId=self.client)[0] > SWITCH_TRAVEL / 2)
+        for name, on, rgba in (("led", self.led, (0.1, 1.0, 0.1, 1)), ("bulb", self.bulb, (1.0, 0.95, 0.3, 1))):
+            p.changeVisualShape(self.fixtures[name], -1, rgbaColor=rgba if on else DARK, physicsClientId=self.client)
+
+    # -- observing --
+    def _grasp_pose(self):
+        s = p.getLinkState(self.robot, GRASP_LINK, physicsClientId=self.client)
+        rel = _quat_mul(p.invertTransform([0, 0, 0], Q_DOWN)[1], s[5])
+        return np.array(s[4]), np.array(p.getEulerFromQuaternion(rel))
+
+    def ee_position(self):
+        """(3,) world xyz of the grasp point (between the finger pads)."""
+        return self._grasp_pose()[0]
+
+    def gripper_opening(self):
+        return sum(p.getJointState(self.robot, j, physicsClientId=self.client)[0] for j in FINGER_JOINTS)
+
+    def _obs(self):
+        xyz, euler = self._grasp_pose()
+        state = np.concatenate([xyz, euler, [self.gripper_opening()]]).astype(np.float32)
+        return {"rgb": self.render(), "state": state}
+
+    def render(self):
+        return self.camera.render(self.client)
+
+    def held_block(self):
+        """The colour of the block touching both fingers, or None."""
+        for colour, body in self.blocks.items():
+            if all(p.getContactPoints(self.robot, body, j, -1, physicsClientId=self.client) for j in FINGER_JOINTS):
+                return colour
+        return None
+
+    def scene_state(self):
+        """A snapshot for the oracle: fixture joint positions (m), led / lightbulb (0/1), block poses."""
+        joint = lambda name: p.getJointState(self.fixtures[name], 0, physicsClientId=self.client)[0]
+        held = self.held_block()
+        blocks = {}
+        for colour, body in self.blocks.items():
+            pos, quat = p.getBasePositionAndOrientation(body, physicsClientId=self.client)
+            blocks[colour] = {"pos": list(pos), "quat": list(quat), "grasped": held == colour}
+        return {"drawer": joint("drawer"), "slider": joint("slider"), "switch": joint("switch"),
+                "button": joint("button"), "led": self.led, "lightbulb": self.bulb, "blocks": blocks}
+
+    def fixture_link_origin(self, name):
+        """World xyz of a fixture's moving link frame (its joint origin moved by the joint position)."""
+        return np.array(p.getLinkState(self.fixtures[name], 0, physicsClientId=self.client)[4])
+
+
+# ---------------------------------------------------------------------------------------------
+# 5. the scripted expert
+# ---------------------------------------------------------------------------------------------
+TRAVEL_Z = 0.14          # the grasp point travels at this height between fixtures (m)
+EXPERT_SPEED = 0.7       # action units per step: 1.4 cm per step, 28 cm/s, in straight lines
+REACHED_M = 0.004        # a waypoint counts as reached within this distance
+FINGER_HALF_Y = 0.025    # closed fingers' half width along y (AABB 0.030, which overstates by ~4 mm)
+FINGER_HALF_X = 0.0135   # the fingers' half thickness along x
+FINGER_TIP_BELOW = 0.009 # fingertips sit this far below the grasp point (measured on the button)
+BLOCK_REACH = BLOCK_HALF * (math.cos(BLOCK_YAW_RAD) + math.sin(BLOCK_YAW_RAD))  # a yawed cube's half extent
+PUSH_DISTANCE = 0.09     # how far the expert pushes a block (success at PUSH_SUCCESS)
+OPEN, CLOSE = 1.0, -1.0
+
+
+class Expert:
+    """IK + position control through env.step, the same actions a policy gives. At each subtask it plans
+    waypoints from the scene state: (put down a lifted block,) rise, travel at TRAVEL_Z, descend, act.
+    It moves in straight lines at a constant speed and keeps the gripper pointing down."""
+
+    def __init__(self, env):
+        self.env = env
+
+    def reset(self, task, instruction=None):
+        self.task = as_task(task)
+        self.plan = self._plan()  # [(xyz, gripper, hold steps after reaching)]
+        self.i, self.waited = 0, 0
+
+    def act(self, obs):
+        xyz, euler = self.env._grasp_pose()
+        target, grip, hold = self.plan[self.i]
+        if np.linalg.norm(target - xyz) < REACHED_M and self.i < len(self.plan) - 1:
+            self.waited += 1
+            if self.waited > hold:
+                self.i, self.waited = self.i + 1, 0
+                target, grip, _ = self.plan[self.i]
+        move = (target - xyz) / POS_STEP_M
+        move *= min(1.0, EXPERT_SPEED / max(np.linalg.norm(move), 1e-9))
+        turn = np.clip(-euler / ROT_STEP_RAD, -1, 1)  # undo any drift back to pointing down
+        return np.concatenate([move, turn, [grip]]).astype(np.float32)
+
+    def _plan(self):
+        env, name = self.env, self.task.name
+        s = env.scene_state()
+        e = env.ee_position()
+        grip = OPEN if name.startswith("lift") else CLOSE
+        plan = []
+        held = env.held_block()
+        if held is not None:  # put the block lifted in the previous subtask back on the table
+            down = np.array([e[0], e[1], BLOCK_HALF + 0.004])
+            plan += [(down, CLOSE, 0), (down, OPEN, 8)]
+            e = down
+        approach, act = self._approach_and_act(name, s)
+        # Rise with the fingers open after a put-down, so they do not grab the block again.
+        plan.append((np.array([e[0], e[1], TRAVEL_Z]), OPEN if held else grip, 0))
+        plan.append((np.array([approach[0], approach[1], TRAVEL_Z]), grip, 0))
+        plan.append((np.array(approach), grip, 0))
+        return plan + act
+
+    def _approach_and_act(self, name, s):
+        """Where to descend to, and the waypoints that do the task from there."""
+        L = self.env.layout
+        if name.endswith("_drawer"):
+            bar = lambda q: L["drawer"][0] - q + DRAWER_BAR_X   # the handle bar's x at drawer position q
+            y, z = L["drawer"][1], DRAWER_BAR_Z - 0.005
+            if name == "open_drawer":  # hook the bar from behind, pull towards the robot
+                start = bar(s["drawer"]) + 0.0075 + 0.0275
+                end = bar(DRAWER_TRAVEL - 0.005) + 0.0075 + FINGER_HALF_X
+            else:                       # push the bar from the robot's side
+                start = bar(s["drawer"]) - 0.0075 - FINGER_HALF_X - 0.015
+                end = bar(0.005) - 0.0075 - FINGER_HALF_X
+            return (start, y, z), [(np.array([end, y, z]), CLOSE, 0)]
+        if name.startswith("move_slider"):
+            post = lambda q: L["slider"][1] + 0.10 - q   # the handle post's y at door position q
+            x, z = L["slider"][0] + SLIDER_POST_X - 0.01, SLIDER_POST_Z + 0.005
+            side = 0.01 + FINGER_HALF_Y
+            if name.endswith("left"):
+                start, end = post(s["slider"]) + side + 0.015, post(SLIDER_TRAVEL - 0.005) + side
+            else:
+                start, end = post(s["slider"]) - side - 0.015, post(0.005) - side
+            return (x, start, z), [(np.array([x, end, z]), CLOSE, 0)]
+        if name.endswith("_led"):       # press the button (top at z = 0.05) by 13 mm, hold, let it go
+            bx, by = L["button"]
+            top = 0.05 + FINGER_TIP_BELOW
+            return (bx, by, top + 0.01), [(np.array([bx, by, top - 0.013]), CLOSE, 2),
+                                          (np.array([bx, by, top + 0.03]), CLOSE, 0)]
+        if name.endswith("_lightbulb"):
+            knob = lambda q: L["switch"][0] + q - 0.03   # the knob's centre x at switch position q
+            y, z, side = L["switch"][1], 0.05, 0.012 + FINGER_HALF_X
+            if name.startswith("turn_on"):
+                start, end = knob(s["switch"]) - side - 0.015, knob(SWITCH_TRAVEL - 0.005) - side
+            else:
+                start, end = knob(s["switch"]) + side + 0.015, knob(0.005) + side
+            return (start, y, z), [(np.array([end, y, z]), CLOSE, 0)]
+        colour = name.split("_")[1]
+        bx, by, _ = s["blocks"][colour]["pos"]
+        if name.startswith("lift"):
+            grasp = np.array([bx, by, BLOCK_HALF + 0.003])
+            return grasp, [(grasp, CLOSE, 8), (np.array([bx, by, 0.13]), CLOSE, 0)]
+        side = BLOCK_REACH + FINGER_HALF_Y
+        sign = 1.0 if name.endswith("left") else -1.0   # left is -y: start on the +y side
+        z = 0.025
+        start = by + sign * (side + 0.012)
+        end = by - sign * (PUSH_DISTANCE - side)
+        return (bx, start, z), [(np.array([bx, end, z]), CLOSE, 0)]
+
+
+# ---------------------------------------------------------------------------------------------
+# 6. demonstrations
+# ---------------------------------------------------------------------------------------------
+DEMO_KEYS = ("format_version", "image_size", "task_names", "rgb", "state", "action", "ee_xyz", "seg_start",
+             "seg_end", "seg_task", "seg_instruction", "seg_scene", "seg_chain", "intrinsics", "extrinsics")
+
+
+def run_subtask(env, agent, task, instruction, obs, record=None, step_budget=STEP_BUDGET):
+    """Play one subtask until the oracle says success or the budget runs out. Returns (success, obs).
+    With `record` (a dict of lists), appends each frame's rgb, state, ee xyz and the action taken from it."""
+    start = env.scene_state()
+    agent.reset(task, instruction)
+    for _ in range(step_budget):
+        action = agent.act(obs)
+        if record is not None:
+            for key, value in (("rgb", obs["rgb"]), ("state", obs["state"]), ("action", action),
+                               ("ee_xyz", env.ee_position())):
+                record[key].append(value)
+        obs, *_ = env.step(action)
+        if task_success(task, start, env.scene_state()):
+            return True, obs
+    return False, obs
+
+
+def collect_demonstrations(path, *, n_chains, scenes=("A",), image_size=64, seed=0, progress=True):
+    """The expert plays n_chains random chains (seeds seed..seed+n_chains-1, all < EVAL_SEED_OFFSET), cycling
+    through `scenes`, with no reset between subtasks (CALVIN's play data). Only successful subtasks are kept:
+    if the expert fails, the rest of that chain is dropped. Writes one .npz atomically; returns path."""
+    if seed + n_chains > EVAL_SEED_OFFSET:
+        raise ValueError("demonstration seeds must stay below EVAL_SEED_OFFSET (those are the evaluation chains)")
+    frames = {k: [] for k in ("rgb", "state", "action", "ee_xyz")}
+    segs = {k: [] for k in ("start", "end", "task", "instruction", "scene", "chain")}
+    envs = {s: TabletopEnv(s, image_size) for s in scenes}
+    t0 = time.perf_counter()
+    for i in range(n_chains):
+        scene = scenes[i % len(scenes)]
+        env, expert, rng = envs[scene], Expert(envs[scene]), np.random.default_rng(seed + i)
+        chain = sample_chain(seed + i)
+        obs, _ = env.reset(seed=seed + i, options={"initial_state": chain.initial_state})
+        for task in chain.tasks:
+            instruction, start = instruction_for(task, rng), len(frames["rgb"])
+            ok, obs = run_subtask(env, expert, task, instruction, obs, record=frames)
+            if not ok:  # drop the failed segment's frames and the rest of the chain
+                for values in frames.values():
+                    del values[start:]
+                break
+            for key, value in (("start", start), ("end", len(frames["rgb"])), ("task", TASK_NAMES.index(task)),
+                               ("instruction", instruction), ("scene", scene), ("chain", seed + i)):
+                segs[key].append(value)
+        if progress and ((i + 1) % 10 == 0 or i + 1 == n_chains):
+            dt = time.perf_counter() - t0
+            print(f"collect: chain {i + 1}/{n_chains}, {len(segs['start'])} segments, {len(frames['rgb'])} frames, "
+                  f"{len(frames['rgb']) / dt:.0f} frames/s, ETA {dt / (i + 1) * (n_chains - i - 1):.0f} s", flush=True)
+    camera = envs[scenes[0]].camera
+    for env in envs.values():
+        env.close()
+    data = dict(format_version=np.array(FORMAT_VERSION), image_size=np.array(image_size),
+                task_names=np.array(TASK_NAMES),
+                rgb=np.array(frames["rgb"], np.uint8).reshape(-1, image_size, image_size, 3),
+                state=np.array(frames["state"], np.float32).reshape(-1, 7),
+                action=np.array(frames["action"], np.float32).reshape(-1, 7),
+                ee_xyz=np.array(frames["ee_xyz"], np.float32).reshape(-1, 3),
+                seg_start=np.array(segs["start"], np.int64), seg_end=np.array(segs["end"], np.int64),
+                seg_task=np.array(segs["task"], np.int64), seg_instruction=np.array(segs["instruction"], dtype=str),
+                seg_scene=np.array(segs["scene"], dtype=str), seg_chain=np.array(segs["chain"], np.int64),
+                intrinsics=camera.intrinsics, extrinsics=camera.extrinsics)
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "wb") as f:  # a file object: np.savez would append ".npz" to a name
+        np.savez_compressed(f, **data)
+    os.replace(tmp, path)
+    return path
+
+
+def load_demonstrations(path):
+    """The arrays of a file written by collect_demonstrations, checked; a clear error if missing, stale, truncated."""
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"{path} does not exist: collect it with sim.collect_demonstrations "
+                                f"(python sim.py --collect {path} --chains N)")
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            data = {k: f[k] for k in f.files}
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError) as e:
+        raise ValueError(f"{path} is truncated or corrupt ({e}); delete it and collect again") from e
+    missing = [k for k in DEMO_KEYS if k not in data]
+    if "format_version" not in data or int(data["format_version"]) != FORMAT_VERSION:
+        found = int(data["format_version"]) if "format_version" in data else "none"
+        raise ValueError(f"{path} has format version {found}, this sim.py writes {FORMAT_VERSION}: "
+                         f"it is stale, delete it and collect again")
+    if missing:
+        raise ValueError(f"{path} lacks keys {missing}; delete it and collect again")
+    T = len(data["rgb"])
+    if not (len(data["state"]) == len(data["action"]) == len(data["ee_xyz"]) == T) or \
+            (len(data["seg_end"]) and data["seg_end"][-1] != T):
+        raise ValueError(f"{path} is inconsistent (frames and segments disagree); delete it and collect again")
+    return data
+
+
+# ---------------------------------------------------------------------------------------------
+# 7. pictures and command line
+# ---------------------------------------------------------------------------------------------
+def save_scenes_png(path, image_size=200, seed=0):
+    """The four scenes side by side, from the static camera, in one initial state."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, len(SCENES), figsize=(3 * len(SCENES), 3.2))
+    for ax, scene in zip(axes, SCENES):
+        env = TabletopEnv(scene, image_size)
+        env.reset(seed=seed)
+        ax.imshow(env.render())
+        ax.set_title(f"scene {scene}")
+        ax.axis("off")
+        env.close()
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    tmp = f"{path}.tmp{os.getpid()}.png"
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--chains", type=int, default=20, help="number of chains to evaluate or collect")
+    parser.add_argument("--scene", choices=SCENES, default="A", help="evaluation scene")
+    parser.add_argument("--image-size", type=int, default=64)
+    parser.add_argument("--json", help="write the evaluation numbers here")
+    parser.add_argument("--gif", help="write a rollout of the first evaluation chain here")
+    parser.add_argument("--collect", metavar="PATH", help="collect demonstrations into this .npz instead")
+    parser.add_argument("--scenes", default="A", help="comma-separated scenes to collect in (default A)")
+    parser.add_argument("--seed", type=int, default=0, help="first demonstration chain seed")
+    parser.add_argument("--scenes-png", metavar="PATH", help="write a picture of the four scenes instead")
+    args = parser.parse_args(argv)
+    if args.scenes_png:
+        print(save_scenes_png(args.scenes_png))
+        return
+    if args.collect:
+        scenes = tuple(args.scenes.split(","))
+        bad = [s for s in scenes if s not in SCENES]
+        if bad:
+            parser.error(f"unknown scenes {bad}; choose from {SCENES}")
+        collect_demonstrations(args.collect, n_chains=args.chains, scenes=scenes, image_size=args.image_size,
+                               seed=args.seed)
+        print(f"wrote {args.collect}")
+        return
+    import evaluate  # here, not at the top: evaluate.py imports sim
+    env = TabletopEnv(args.scene, args.image_size)
+    results = evaluate.evaluate_chains(env, Expert(env), n_chains=args.chains, gif_path=args.gif)
+    evaluate.print_results(results, name="expert")
+    if args.json:
+        evaluate.write_json(results, args.json)
+
+
+if __name__ == "__main__":
+    main()
