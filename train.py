@@ -63,6 +63,249 @@ def apply_overrides(config, overrides):
 
 
 # ---- stage 1: dtm ----
+@dataclasses.dataclass
+class DTMConfig:
+    """Stage 1 (Sec. III-C), the Diffusion Trajectory Model. Tiny CPU defaults; DTM_PRESETS holds bigger ones."""
+    n_chains: int = 40  # demonstration chains collected into data/demos_<preset>.npz when it is missing
+    scenes: tuple = ("A",)  # scenes the demonstrations are played in
+    image_size: int = 64  # H = W, side of the static-camera frames (px); must match the demonstrations
+    n_points: int = 16  # N, points of each trajectory p_{t:T}
+    dim: int = 64  # D, token width of the encoders and the denoiser
+    layers: int = 2  # decoder blocks of the denoiser
+    heads: int = 4  # attention heads (dim must be divisible by it)
+    K: int = 100  # DDPM diffusion steps (Diffusion Policy: 100)
+    dropout: float = 0.0  # dropout in the denoiser's MLPs
+    steps: int = 1500  # optimiser steps
+    batch_size: int = 64  # frames per optimiser step
+    lr: float = 1e-3  # peak AdamW learning rate (linear warm-up, then cosine decay to 0)
+    warmup: int = 100  # linear warm-up steps
+    weight_decay: float = 1e-4  # AdamW weight decay
+    ema: float = 0.995  # decay of the weights' moving average that is saved and evaluated (Diffusion Policy; 0: off)
+    val_fraction: float = 0.15  # fraction of chains (the last ones by seg_chain) held out for validation
+    log_every: int = 100  # steps between log lines
+    val_every: int = 500  # steps between validation passes (ADE of DDIM samples)
+    val_frames: int = 128  # held-out frames per validation pass
+    eval_frames: int = 512  # held-out frames in the final ADE/FDE table
+    ddim_steps: int = 10  # steps of the DDIM sampler in validation and in the table
+    data: str = ""  # demonstrations file; "" = data/demos_<preset>.npz
+    seed: int = 0  # seed of initialisation, batches, the validation frames and sampling
+
+    def __post_init__(self):
+        for name in ("n_chains", "image_size", "n_points", "dim", "layers", "heads", "K", "steps", "batch_size",
+                     "log_every", "val_every", "val_frames", "eval_frames", "ddim_steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"DTMConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.n_points < 2:
+            raise ValueError(f"DTMConfig.n_points must be >= 2 (a start and an end), got {self.n_points}")
+        if self.dim % self.heads or self.dim % 2:
+            raise ValueError(f"DTMConfig.dim ({self.dim}) must be even and divisible by heads ({self.heads})")
+        if self.image_size % 8:
+            raise ValueError(f"DTMConfig.image_size must be a multiple of 8 (the image encoder), got {self.image_size}")
+        if self.ddim_steps > self.K:
+            raise ValueError(f"DTMConfig.ddim_steps ({self.ddim_steps}) must be <= K ({self.K})")
+        if not 0 < self.val_fraction < 1 or not 0 <= self.ema < 1 or self.lr <= 0 or min(self.warmup, self.dropout) < 0:
+            raise ValueError("DTMConfig: need 0 < val_fraction < 1, 0 <= ema < 1, lr > 0, warmup >= 0, dropout >= 0")
+        self.scenes = tuple(self.scenes)
+
+
+# The bigger preset overrides a few fields (README: its measured time).
+DTM_PRESETS = {
+    "tiny": {},
+    "preset": dict(n_chains=200, dim=128, layers=4, steps=8000, batch_size=128, val_every=1000, log_every=200),
+}
+
+
+def load_or_collect_demos(path, *, n_chains, scenes, image_size):
+    """The demonstrations at `path`, collected with sim.py's expert first when the file does not exist."""
+    import sim
+    if not os.path.exists(path):
+        print(f"{path} not found: collecting {n_chains} chains in scene(s) {','.join(scenes)} at {image_size} px")
+        sim.collect_demonstrations(path, n_chains=n_chains, scenes=scenes, image_size=image_size, progress=True)
+    demos = sim.load_demonstrations(path)  # a stale or truncated file raises a clear error here
+    if int(demos["image_size"]) != image_size:
+        raise SystemExit(f"error: {path} holds {int(demos['image_size'])} px frames but image_size={image_size}; "
+                         f"delete it or pass --image_size={int(demos['image_size'])}")
+    return demos
+
+
+def dtm_errors(model, rgb, tokens, ntraj, *, method, steps, seed, chunk=256):
+    """ADE and FDE in pixels of the DTM's samples against the labels: rgb (F, 3, H, W) uint8, tokens (F, L),
+    ntraj (F, N, 2). ADE = mean distance over the N points, FDE = distance of the last point; both averaged."""
+    import dtm
+    generator = torch.Generator(device=rgb.device).manual_seed(seed)
+    samples = torch.cat([model.sample(rgb[i:i + chunk].float() / 255.0, tokens[i:i + chunk], method=method,
+                                      steps=steps, generator=generator) for i in range(0, len(rgb), chunk)])  # (F, N, 2)
+    return pixel_errors(dtm.denormalise_pixels(samples, model.image_size),
+                        dtm.denormalise_pixels(ntraj, model.image_size)), samples
+
+
+def pixel_errors(uv, uv_true):
+    """(ADE, FDE) in pixels of trajectories uv (F, N, 2) against uv_true (F, N, 2)."""
+    dist = (uv - uv_true).norm(dim=-1)  # (F, N)
+    return dist.mean().item(), dist[:, -1].mean().item()
+
+
+def save_dtm_samples(path, rgb, instructions, ntraj, samples):
+    """Fig. 6 of the paper in miniature: generated (several DDIM samples, coloured) against true (white) p_{t:T}
+    on held-out frames. rgb (F, H, W, 3) uint8; ntraj (F, N, 2), samples (F, S, N, 2) normalised."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import dtm
+    size = rgb.shape[1]
+    cols = 4
+    rows = (len(rgb) + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(2.6 * cols, 2.9 * rows), squeeze=False)
+    for ax in axes.flat:
+        ax.axis("off")
+    for ax, image, text, true, gen in zip(axes.flat, rgb, instructions, ntraj, samples):
+        ax.imshow(image, extent=(0, size, size, 0))  # pixel (u, v) covers [u, u + 1) x [v, v + 1)
+        for g, colour in zip(gen, ("yellow", "cyan", "magenta", "orange")):
+            uv = dtm.denormalise_pixels(g, size)  # (N, 2)
+            ax.plot(uv[:, 0], uv[:, 1], "-", color=colour, lw=1.2)
+        uv = dtm.denormalise_pixels(true, size)  # (N, 2)
+        ax.plot(uv[:, 0], uv[:, 1], "--", color="white", lw=1.5)
+        ax.plot(uv[0, 0], uv[0, 1], "o", color="white", ms=3)
+        ax.set_title(text, fontsize=7)
+    fig.suptitle("DTM: generated p_{t:T} (DDIM, colours; one per noise seed) vs. true (white dashed), held-out frames",
+                 fontsize=8)
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    tmp = f"{path}.tmp{os.getpid()}.png"
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def train_dtm(preset, overrides, device):
+    """Stage 1: label the demonstrations, train the DTM with Eq. (6), evaluate it against baselines, save it."""
+    import copy
+    import math
+    import time
+    import numpy as np
+    import dtm
+    import sim
+    if preset not in DTM_PRESETS:
+        raise SystemExit(f"error: unknown preset {preset!r}; choose one of {', '.join(DTM_PRESETS)}")
+    config = apply_overrides(DTMConfig(**DTM_PRESETS[preset]), overrides)
+    print(f"stage 1 (DTM), preset {preset!r}, device {device}: {config}")
+    torch.manual_seed(config.seed)
+
+    # 1. data: demonstrations -> labels p_{t:T} per frame, split by chain
+    path = config.data or os.path.join("data", f"demos_{preset}.npz")
+    demos = load_or_collect_demos(path, n_chains=config.n_chains, scenes=config.scenes, image_size=config.image_size)
+    seg_start, seg_end = demos["seg_start"], demos["seg_end"]
+    ntraj_all = dtm.make_labels(demos["ee_xyz"], seg_start, seg_end, demos["intrinsics"], demos["extrinsics"],
+                                config.image_size, config.n_points)  # (T, N, 2)
+    frame_seg = np.zeros(len(ntraj_all), np.int64)  # (T,) segment of each frame
+    for s, (start, end) in enumerate(zip(seg_start, seg_end)):
+        frame_seg[start:end] = s
+    chains = np.unique(demos["seg_chain"])
+    if len(chains) < 2:
+        raise SystemExit(f"error: {path} holds {len(chains)} chain(s); need >= 2 to hold some out (raise --n_chains)")
+    val_chains = chains[-max(1, round(config.val_fraction * len(chains))):]  # the last chains: never trained on
+    is_val = np.isin(demos["seg_chain"][frame_seg], val_chains)  # (T,)
+    train_idx, val_idx = np.flatnonzero(~is_val), np.flatnonzero(is_val)
+    # The vocabulary covers every phrasing sim.py can ask, not only those drawn in the demonstrations.
+    vocab = dtm.Vocabulary.build([str(s) for s in demos["seg_instruction"]] +
+                                 [text for task in sim.TASKS.values() for text in task.instructions])
+    rgb_all = torch.from_numpy(demos["rgb"]).permute(0, 3, 1, 2).to(device)  # (T, 3, H, W) uint8
+    tokens_seg = torch.stack([vocab.encode(str(s)) for s in demos["seg_instruction"]]).to(device)  # (S, L)
+    ntraj_t = torch.from_numpy(ntraj_all).to(device)  # (T, N, 2)
+    frame_seg_t = torch.from_numpy(frame_seg).to(device)  # (T,)
+    print(f"data: {path}: {len(ntraj_all)} frames, {len(seg_start)} segments, {len(chains)} chains; "
+          f"train {len(train_idx)} frames, held out {len(val_idx)} frames of {len(val_chains)} chains; "
+          f"vocabulary {len(vocab)} words")
+
+    def batch(idx):
+        idx = torch.as_tensor(idx, device=device)
+        return rgb_all[idx], tokens_seg[frame_seg_t[idx]], ntraj_t[idx]  # (B, 3, H, W) uint8, (B, L), (B, N, 2)
+
+    rng = np.random.default_rng(config.seed)
+    val_pick = np.sort(rng.choice(val_idx, min(config.val_frames, len(val_idx)), replace=False))
+    eval_pick = np.sort(rng.choice(val_idx, min(config.eval_frames, len(val_idx)), replace=False))
+
+    # 2. model
+    model_kwargs = dict(image_size=config.image_size, vocab_size=len(vocab), max_len=vocab.max_len,
+                        n_points=config.n_points, dim=config.dim, layers=config.layers, heads=config.heads,
+                        K=config.K, dropout=config.dropout)
+    model = dtm.DiffusionTrajectoryModel(**model_kwargs).to(device)
+    print(f"DTM: {sum(p.numel() for p in model.parameters()) / 1e6:.3f} M parameters")
+    ema_model = copy.deepcopy(model).eval().requires_grad_(False)
+    optimiser = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    schedule = torch.optim.lr_scheduler.LambdaLR(optimiser, lambda step: min(1.0, (step + 1) / (config.warmup + 1)) *
+                                                 0.5 * (1.0 + math.cos(math.pi * step / config.steps)))
+    net = ema_model if config.ema > 0 else model  # the weights that are validated and saved
+
+    # 3. train: Eq. (6) on random training frames
+    generator = torch.Generator().manual_seed(config.seed)
+    t0, losses = time.time(), []
+    for step in range(1, config.steps + 1):
+        rgb, tokens, ntraj = batch(train_idx[torch.randint(len(train_idx), (config.batch_size,), generator=generator)])
+        loss = model.loss(rgb.float() / 255.0, tokens, ntraj)
+        optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        optimiser.step()
+        schedule.step()
+        losses.append(loss.item())
+        if config.ema > 0:
+            # Warm-up of the decay (Diffusion Policy's EMAModel does the same): early averages forget the init.
+            decay = min(config.ema, (1 + step) / (10 + step))
+            with torch.no_grad():
+                for p_ema, p in zip(ema_model.parameters(), model.parameters()):
+                    p_ema.lerp_(p, 1.0 - decay)
+        if step % config.log_every == 0 or step == config.steps:
+            ms = (time.time() - t0) / step * 1000
+            print(f"step {step:5d}/{config.steps}  loss {np.mean(losses[-config.log_every:]):.4f}  "
+                  f"{ms:.0f} ms/step  ETA {ms * (config.steps - step) / 1000:.0f} s", flush=True)
+        if step % config.val_every == 0 or step == config.steps:
+            (ade, fde), _ = dtm_errors(net, *batch(val_pick), method="ddim", steps=config.ddim_steps, seed=config.seed)
+            print(f"  validation ({len(val_pick)} held-out frames, DDIM-{config.ddim_steps}): "
+                  f"ADE {ade:.2f} px  FDE {fde:.2f} px", flush=True)
+
+    # 4. evaluate on held-out frames: DDPM-K and DDIM against two baselines that know the task
+    rgb, tokens, ntraj = batch(eval_pick)
+    uv_true = dtm.denormalise_pixels(ntraj, config.image_size)  # (F, N, 2) pixels
+    frame_task = demos["seg_task"][frame_seg]  # (T,)
+    mean_traj = {task: ntraj_all[train_idx[frame_task[train_idx] == task]].mean(0) for task in np.unique(frame_task[train_idx])}
+    unseen = set(frame_task[eval_pick]) - set(mean_traj)
+    if unseen:
+        raise SystemExit(f"error: held-out tasks {sorted(unseen)} never occur in training: collect more chains")
+    baseline_mean = torch.from_numpy(np.stack([mean_traj[t] for t in frame_task[eval_pick]])).to(device)  # (F, N, 2)
+    line = torch.linspace(0.0, 1.0, config.n_points, device=device)[None, :, None]  # (1, N, 1)
+    start, end = ntraj[:, :1], baseline_mean[:, -1:]  # (F, 1, 2) current pixel; the task's mean end point
+    baseline_line = start + line * (end - start)  # (F, N, 2)
+    rows = []
+    for method, steps in (("ddpm", None), ("ddim", config.ddim_steps)):
+        t1 = time.time()
+        (ade, fde), _ = dtm_errors(net, rgb, tokens, ntraj, method=method, steps=steps, seed=config.seed)
+        name = f"DTM, DDPM-{config.K}" if method == "ddpm" else f"DTM, DDIM-{steps}"
+        rows.append((name, ade, fde, (time.time() - t1) / len(eval_pick) * 1000))
+    for name, guess in (("mean training trajectory of the task", baseline_mean),
+                        ("straight line to the task's mean end", baseline_line)):
+        rows.append((name, *pixel_errors(dtm.denormalise_pixels(guess, config.image_size), uv_true), float("nan")))
+    print(f"\nheld-out frames: {len(eval_pick)} from {len(val_chains)} chains never trained on "
+          f"(errors in pixels of the {config.image_size} x {config.image_size} image)")
+    print(f"{'method':40s} {'ADE px':>7s} {'FDE px':>7s} {'ms/frame':>9s}")
+    for name, ade, fde, ms in rows:
+        print(f"{name:40s} {ade:7.2f} {fde:7.2f} {ms:9.1f}" if ms == ms else f"{name:40s} {ade:7.2f} {fde:7.2f} {'':>9s}")
+    metrics = {name: {"ade_px": ade, "fde_px": fde} for name, ade, fde, _ in rows}
+
+    # 5. save the checkpoint (everything load_dtm needs) and the picture
+    atomic_save({"format": dtm.CHECKPOINT_FORMAT, "config": dataclasses.asdict(config), "model_kwargs": model_kwargs,
+                 "model": net.state_dict(), "vocab": vocab.to_dict(), "image_size": config.image_size,
+                 "n_points": config.n_points, "task_names": [str(t) for t in demos["task_names"]], "metrics": metrics},
+                os.path.join("runs", "dtm.pt"))
+    show = [int(seg_start[s]) for s in np.flatnonzero(np.isin(demos["seg_chain"], val_chains))[:8]]  # subtask starts
+    rgb, tokens, ntraj = batch(show)
+    samples = torch.stack([net.sample(rgb.float() / 255.0, tokens, method="ddim", steps=config.ddim_steps,
+                                      generator=torch.Generator(device=device).manual_seed(seed))
+                           for seed in range(3)], 1)  # (8, 3, N, 2)
+    save_dtm_samples(os.path.join("runs", "dtm_samples.png"), demos["rgb"][show],
+                     [str(demos["seg_instruction"][frame_seg[t]]) for t in show], ntraj.cpu(), samples.cpu())
+    print(f"saved runs/dtm.pt and runs/dtm_samples.png ({time.time() - t0:.0f} s since training started)")
+    return metrics
 
 
 # ---- stage 2: policy ----
