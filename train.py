@@ -177,6 +177,31 @@ def save_dtm_samples(path, rgb, instructions, ntraj, samples):
     os.replace(tmp, path)
 
 
+def dtm_table(model, rgb, tokens, ntraj, task_mean, *, ddim_steps, seed):
+    """Print and return ADE / FDE (pixels) of DDPM-K and DDIM samples and of two baselines on held-out frames.
+    rgb (F, 3, H, W) uint8, tokens (F, L), ntraj (F, N, 2) labels, task_mean (F, N, 2) the mean training
+    trajectory of each frame's task. Baseline 2: a straight line from the current pixel (the label's first
+    point, which a policy knows from the robot state) to the task's mean end point."""
+    import time
+    import dtm
+    size, N = model.image_size, ntraj.shape[1]
+    line = torch.linspace(0.0, 1.0, N, device=ntraj.device)[None, :, None]  # (1, N, 1)
+    start, end = ntraj[:, :1], task_mean[:, -1:]  # (F, 1, 2) each
+    rows = []
+    for method, steps in (("ddpm", None), ("ddim", ddim_steps)):
+        t0 = time.time()
+        (ade, fde), _ = dtm_errors(model, rgb, tokens, ntraj, method=method, steps=steps, seed=seed)
+        name = f"DTM, DDPM-{model.scheduler.K}" if method == "ddpm" else f"DTM, DDIM-{steps}"
+        rows.append((name, ade, fde, (time.time() - t0) / len(rgb) * 1000))
+    for name, guess in (("mean training trajectory of the task", task_mean),
+                        ("straight line to the task's mean end", start + line * (end - start))):
+        rows.append((name, *pixel_errors(dtm.denormalise_pixels(guess, size), dtm.denormalise_pixels(ntraj, size)), None))
+    print(f"{'method':40s} {'ADE px':>7s} {'FDE px':>7s} {'ms/frame':>9s}")
+    for name, ade, fde, ms in rows:
+        print(f"{name:40s} {ade:7.2f} {fde:7.2f} " + (f"{ms:9.1f}" if ms is not None else ""))
+    return {name: {"ade_px": ade, "fde_px": fde} for name, ade, fde, _ in rows}
+
+
 def train_dtm(preset, overrides, device):
     """Stage 1: label the demonstrations, train the DTM with Eq. (6), evaluate it against baselines, save it."""
     import copy
@@ -223,7 +248,11 @@ def train_dtm(preset, overrides, device):
 
     rng = np.random.default_rng(config.seed)
     val_pick = np.sort(rng.choice(val_idx, min(config.val_frames, len(val_idx)), replace=False))
-    eval_pick = np.sort(rng.choice(val_idx, min(config.eval_frames, len(val_idx)), replace=False))
+    # The baselines need the task's training trajectories: the table uses held-out frames of tasks seen in training.
+    frame_task = demos["seg_task"][frame_seg]  # (T,)
+    mean_traj = {task: ntraj_all[train_idx[frame_task[train_idx] == task]].mean(0) for task in np.unique(frame_task[train_idx])}
+    table_idx = val_idx[np.isin(frame_task[val_idx], list(mean_traj))]
+    eval_pick = np.sort(rng.choice(table_idx, min(config.eval_frames, len(table_idx)), replace=False))
 
     # 2. model
     model_kwargs = dict(image_size=config.image_size, vocab_size=len(vocab), max_len=vocab.max_len,
@@ -265,32 +294,14 @@ def train_dtm(preset, overrides, device):
                   f"ADE {ade:.2f} px  FDE {fde:.2f} px", flush=True)
 
     # 4. evaluate on held-out frames: DDPM-K and DDIM against two baselines that know the task
-    rgb, tokens, ntraj = batch(eval_pick)
-    uv_true = dtm.denormalise_pixels(ntraj, config.image_size)  # (F, N, 2) pixels
-    frame_task = demos["seg_task"][frame_seg]  # (T,)
-    mean_traj = {task: ntraj_all[train_idx[frame_task[train_idx] == task]].mean(0) for task in np.unique(frame_task[train_idx])}
-    unseen = set(frame_task[eval_pick]) - set(mean_traj)
-    if unseen:
-        raise SystemExit(f"error: held-out tasks {sorted(unseen)} never occur in training: collect more chains")
-    baseline_mean = torch.from_numpy(np.stack([mean_traj[t] for t in frame_task[eval_pick]])).to(device)  # (F, N, 2)
-    line = torch.linspace(0.0, 1.0, config.n_points, device=device)[None, :, None]  # (1, N, 1)
-    start, end = ntraj[:, :1], baseline_mean[:, -1:]  # (F, 1, 2) current pixel; the task's mean end point
-    baseline_line = start + line * (end - start)  # (F, N, 2)
-    rows = []
-    for method, steps in (("ddpm", None), ("ddim", config.ddim_steps)):
-        t1 = time.time()
-        (ade, fde), _ = dtm_errors(net, rgb, tokens, ntraj, method=method, steps=steps, seed=config.seed)
-        name = f"DTM, DDPM-{config.K}" if method == "ddpm" else f"DTM, DDIM-{steps}"
-        rows.append((name, ade, fde, (time.time() - t1) / len(eval_pick) * 1000))
-    for name, guess in (("mean training trajectory of the task", baseline_mean),
-                        ("straight line to the task's mean end", baseline_line)):
-        rows.append((name, *pixel_errors(dtm.denormalise_pixels(guess, config.image_size), uv_true), float("nan")))
-    print(f"\nheld-out frames: {len(eval_pick)} from {len(val_chains)} chains never trained on "
-          f"(errors in pixels of the {config.image_size} x {config.image_size} image)")
-    print(f"{'method':40s} {'ADE px':>7s} {'FDE px':>7s} {'ms/frame':>9s}")
-    for name, ade, fde, ms in rows:
-        print(f"{name:40s} {ade:7.2f} {fde:7.2f} {ms:9.1f}" if ms == ms else f"{name:40s} {ade:7.2f} {fde:7.2f} {'':>9s}")
-    metrics = {name: {"ade_px": ade, "fde_px": fde} for name, ade, fde, _ in rows}
+    left_out = len(val_idx) - len(table_idx)
+    print(f"\nheld-out frames: {len(eval_pick)} from {len(val_chains)} chains never trained on, errors in pixels of "
+          f"the {config.image_size} x {config.image_size} image" +
+          (f" ({left_out} frames of tasks absent from training left out)" if left_out else ""))
+    metrics = {}
+    if len(eval_pick):
+        task_mean = torch.from_numpy(np.stack([mean_traj[t] for t in frame_task[eval_pick]])).to(device)  # (F, N, 2)
+        metrics = dtm_table(net, *batch(eval_pick), task_mean, ddim_steps=config.ddim_steps, seed=config.seed)
 
     # 5. save the checkpoint (everything load_dtm needs) and the picture
     atomic_save({"format": dtm.CHECKPOINT_FORMAT, "config": dataclasses.asdict(config), "model_kwargs": model_kwargs,
@@ -301,7 +312,7 @@ def train_dtm(preset, overrides, device):
     rgb, tokens, ntraj = batch(show)
     samples = torch.stack([net.sample(rgb.float() / 255.0, tokens, method="ddim", steps=config.ddim_steps,
                                       generator=torch.Generator(device=device).manual_seed(seed))
-                           for seed in range(3)], 1)  # (8, 3, N, 2)
+                           for seed in range(3)], 1)  # (F, 3, N, 2): three noise seeds per frame
     save_dtm_samples(os.path.join("runs", "dtm_samples.png"), demos["rgb"][show],
                      [str(demos["seg_instruction"][frame_seg[t]]) for t in show], ntraj.cpu(), samples.cpu())
     print(f"saved runs/dtm.pt and runs/dtm_samples.png ({time.time() - t0:.0f} s since training started)")
