@@ -192,6 +192,219 @@ def test_train_dtm_end_to_end_and_reload(tmp_path, monkeypatch):
 
 
 # ==== policy ====
+def _tiny_policy(use_traj=True, **overrides):
+    """A very small DTPPolicy (16 px frames) and its vocabulary, in eval mode (no dropout anyway)."""
+    from dtm import Vocabulary
+    from policy import DTPPolicy, PolicyConfig
+    vocab = Vocabulary.build(["open the drawer", "lift the red block"])
+    fields = dict(use_traj=use_traj, image_size=16, image_dim=16, vocab_size=len(vocab), max_len=vocab.max_len,
+                  history=3, n_points=8, dim=32, n_layers=2, n_heads=2, n_img_latents=2, n_traj_latents=2,
+                  n_obs_queries=4, video_size=8)
+    torch.manual_seed(0)
+    return DTPPolicy(PolicyConfig(**{**fields, **overrides})).eval(), vocab
+
+
+def _policy_inputs(policy, vocab, B=2, seed=1):
+    """Random inputs of DTPPolicy.forward: patches (B, H, P, image_dim), state (B, H, 7), tokens (B, L), ntraj (B, H, N, 2)."""
+    c = policy.config
+    g = torch.Generator().manual_seed(seed)
+    rgb = torch.rand(B, c.history, 3, c.image_size, c.image_size, generator=g)  # (B, H, 3, I, I)
+    tokens = torch.stack([vocab.encode("open the drawer"), vocab.encode("lift the red block")][:B])  # (B, L)
+    return (policy.encode_images(rgb), torch.randn(B, c.history, 7, generator=g), tokens,
+            torch.rand(B, c.history, c.n_points, 2, generator=g) * 2 - 1)
+
+
+def test_policy_shapes_match_the_docstrings():
+    from policy import policy_loss
+    for use_traj in (True, False):
+        policy, vocab = _tiny_policy(use_traj)
+        c = policy.config
+        patches, state, tokens, ntraj = _policy_inputs(policy, vocab)
+        assert patches.shape == (2, c.history, (c.image_size // 8) ** 2, c.image_dim)
+        out = policy(patches, state, tokens, ntraj)
+        assert out["arm"].shape == (2, c.history, 6) and out["arm"].abs().max() <= 1
+        assert out["gripper_logit"].shape == (2, c.history)
+        assert out["video"].shape == (2, c.history, 3, c.video_size, c.video_size)
+        assert 0 <= out["video"].min() and out["video"].max() <= 1
+        assert ("ntraj" in out) == use_traj and (not use_traj or out["ntraj"].shape == (2, c.history, c.n_points, 2))
+        action = torch.cat([torch.zeros(2, c.history, 6), torch.ones(2, c.history, 1)], -1)  # (B, H, 7)
+        video = torch.rand(2, c.history, 3, c.video_size, c.video_size)
+        terms = policy_loss(out, action, video, ntraj, torch.ones(2, c.history, dtype=torch.bool), c)
+        assert set(terms) == {"loss", "action", "arm", "gripper", "video"} | ({"traj"} if use_traj else set())
+        assert all(v.dim() == 0 and torch.isfinite(v) for v in terms.values())
+
+
+def test_policy_causal_mask_keeps_the_past_independent_of_the_future():
+    policy, vocab = _tiny_policy()
+    patches, state, tokens, ntraj = _policy_inputs(policy, vocab)
+    out = policy(patches, state, tokens, ntraj)
+    # Change every input of the last timestep: its own outputs must change, the earlier ones must not.
+    patches2, state2, ntraj2 = patches.clone(), state.clone(), ntraj.clone()
+    patches2[:, -1] += 1.0
+    state2[:, -1] += 1.0
+    ntraj2[:, -1] = -ntraj2[:, -1]
+    out2 = policy(patches2, state2, tokens, ntraj2)
+    for key in out:
+        assert torch.allclose(out[key][:, :-1], out2[key][:, :-1], atol=1e-5), key
+        assert not torch.allclose(out[key][:, -1], out2[key][:, -1], atol=1e-4), key
+
+
+def test_policy_no_token_attends_to_the_query_tokens():
+    policy, vocab = _tiny_policy()
+    patches, state, tokens, ntraj = _policy_inputs(policy, vocab)
+    steps = policy.embed_steps(patches, state, policy.text_encoder(tokens), ntraj)  # (B, H, S, D)
+    hidden = policy.transformer(steps)  # (B, H, S, D)
+    H, S = steps.shape[1:3]
+    n_queries = policy.S - policy.n_inputs  # [TRAJ] x R, [ACT], [OBS] x Q
+    assert n_queries == policy.config.n_traj_latents + 1 + policy.config.n_obs_queries
+    for slot in range(policy.n_inputs, S):  # perturb one query token of the middle timestep
+        perturbed = steps.clone()
+        perturbed[:, 1, slot] += 3.0 * torch.randn(perturbed.shape[-1])
+        hidden2 = policy.transformer(perturbed)
+        changed = (hidden2 - hidden).abs().amax(dim=(0, 3))  # (H, S)
+        assert changed[1, slot] > 1e-3  # the query's own output changes ...
+        changed[1, slot] = 0
+        assert changed.max() < 1e-5, f"slot {slot}: another token attended to it"  # ... and no other output
+
+
+def test_policy_padding_at_the_segment_start_equals_a_short_history():
+    # Training pads windows at the segment start (valid False); PolicyRunner runs the short history instead.
+    policy, vocab = _tiny_policy()
+    patches, state, tokens, ntraj = _policy_inputs(policy, vocab)
+    steps = policy.embed_steps(patches, state, policy.text_encoder(tokens), ntraj)  # (B, H, S, D)
+    valid = torch.tensor([[False, True, True], [False, True, True]])
+    padded = policy.transformer(steps, valid)[:, 1:]
+    padded_garbage = steps.clone()
+    padded_garbage[:, 0] = 100.0  # whatever stands in the padding must not matter
+    short = policy.transformer(steps[:, 1:])
+    assert torch.allclose(padded, short, atol=1e-5)
+    assert torch.allclose(policy.transformer(padded_garbage, valid)[:, 1:], short, atol=1e-5)
+
+
+def test_baseline_ignores_the_trajectory_and_the_dtp_uses_it():
+    for use_traj in (False, True):
+        policy, vocab = _tiny_policy(use_traj)
+        patches, state, tokens, ntraj = _policy_inputs(policy, vocab)
+        out_a = policy(patches, state, tokens, ntraj)
+        out_b = policy(patches, state, tokens, -ntraj)
+        same = torch.allclose(out_a["arm"], out_b["arm"], atol=1e-6)
+        assert same == (not use_traj)
+    baseline, _ = _tiny_policy(False)
+    assert torch.allclose(baseline(patches, state, tokens, None)["arm"], baseline(patches, state, tokens, ntraj)["arm"])
+    assert not hasattr(baseline, "traj_resampler") and baseline.S == policy.S - 2 * policy.config.n_traj_latents
+    with pytest.raises(ValueError, match="trajectory"):
+        policy(patches, state, tokens, None)
+
+
+def test_policy_overfits_one_batch():
+    from policy import policy_loss
+    policy, vocab = _tiny_policy(n_layers=1)
+    policy.train()
+    c = policy.config
+    patches, state, tokens, ntraj = _policy_inputs(policy, vocab)
+    g = torch.Generator().manual_seed(2)
+    arm = torch.rand(2, c.history, 6, generator=g) * 1.6 - 0.8  # (B, H, 6) in [-0.8, 0.8]
+    gripper = torch.tensor([[1.0, -1.0, 1.0], [-1.0, -1.0, 1.0]])[..., None]  # (B, H, 1)
+    action = torch.cat([arm, gripper], -1)  # (B, H, 7)
+    video = torch.rand(2, c.history, 3, c.video_size, c.video_size, generator=g)
+    valid = torch.ones(2, c.history, dtype=torch.bool)
+    optimiser = torch.optim.Adam([p for p in policy.parameters() if p.requires_grad], lr=3e-3)
+    for step in range(100):
+        terms = policy_loss(policy(patches, state, tokens, ntraj), action, video, ntraj, valid, c)
+        if step == 0:
+            first = {k: v.item() for k, v in terms.items()}
+        optimiser.zero_grad()
+        terms["loss"].backward()
+        optimiser.step()
+    out = policy.eval()(patches, state, tokens, ntraj)
+    assert terms["arm"].item() < 0.02 * first["arm"] and terms["traj"].item() < 0.05 * first["traj"]
+    assert (out["arm"] - arm).abs().max() < 0.05
+    assert torch.equal(out["gripper_logit"] > 0, gripper[..., 0] > 0)
+
+
+def test_policy_runner_and_checkpoint_round_trip(tmp_path):
+    from policy import PolicyRunner, load_policy, make_checkpoint
+    policy, vocab = _tiny_policy()
+    policy.state_encoder.set_stats(np.random.default_rng(0).normal(0.3, 2.0, (50, 7)))
+    path = str(tmp_path / "policy.pt")
+    torch.save(make_checkpoint(policy, vocab), path)
+    loaded, vocab2, config = load_policy(path)
+    assert config == policy.config and vocab2.words == vocab.words
+    rng = np.random.default_rng(0)
+    runners = [PolicyRunner(policy, vocab), PolicyRunner(loaded, vocab2)]
+    for runner in runners:
+        runner.reset("open the drawer")
+    c = policy.config
+    traj = rng.uniform(-1, 1, (c.n_points, 2)).astype(np.float32)
+    for t in range(c.history + 2):  # more steps than the history holds
+        rgb = rng.integers(0, 256, (c.image_size, c.image_size, 3), dtype=np.uint8)
+        state = rng.normal(size=7).astype(np.float32)
+        a, b = (r.act(rgb, state, traj if t == 0 else None) for r in runners)
+        assert a.shape == (7,) and a.dtype == np.float32 and a[6] in (-1.0, 1.0)
+        np.testing.assert_allclose(a, b, atol=1e-5)  # the checkpoint alone rebuilds the same policy
+    assert len(runners[0].steps) == c.history
+    runners[0].reset("lift the red block")
+    assert len(runners[0].steps) == 0 and runners[0].ntraj is None  # GR-1: history cleared per subtask
+
+
+def test_policy_errors_are_clear(tmp_path):
+    from policy import PolicyRunner, load_policy, make_checkpoint, policy_loss
+    policy, vocab = _tiny_policy()
+    c = policy.config
+    runner = PolicyRunner(policy, vocab)
+    runner.reset("open the drawer")
+    rgb, state = np.zeros((c.image_size, c.image_size, 3), np.uint8), np.zeros(7, np.float32)
+    with pytest.raises(ValueError, match="needs a trajectory"):
+        runner.act(rgb, state)  # the DTP without a trajectory at the first step of a subtask
+    with pytest.raises(ValueError, match="rgb must be"):
+        runner.act(np.zeros((c.image_size + 8, c.image_size, 3), np.uint8), state, np.zeros((c.n_points, 2)))
+    with pytest.raises(ValueError, match="state must be"):
+        runner.act(rgb, np.zeros(6), np.zeros((c.n_points, 2)))
+    with pytest.raises(ValueError, match="traj must be"):
+        runner.act(rgb, state, np.zeros((c.n_points + 1, 2)))
+    patches, state_b, tokens, ntraj = _policy_inputs(policy, vocab)
+    out = policy(patches, state_b, tokens, ntraj)
+    video = torch.zeros(2, c.history, 3, c.video_size, c.video_size)
+    with pytest.raises(ValueError, match="action must be"):
+        policy_loss(out, torch.zeros(2, c.history, 6), video, ntraj, torch.ones(2, c.history, dtype=torch.bool), c)
+    with pytest.raises(FileNotFoundError, match="train.py --stage policy"):
+        load_policy(str(tmp_path / "missing.pt"))
+    ckpt = make_checkpoint(policy, vocab)
+    ckpt["config"]["dim"] = 48  # weights of a 32-wide model under a 48-wide config
+    torch.save(ckpt, tmp_path / "mismatch.pt")
+    with pytest.raises(ValueError, match="do not match"):
+        load_policy(str(tmp_path / "mismatch.pt"))
+    torch.save({"model": {}}, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="not a policy checkpoint"):
+        load_policy(str(tmp_path / "other.pt"))
+
+
+def test_policy_windows_stay_inside_one_segment():
+    from policy import PolicyConfig
+    from train import sample_windows
+    # Two hand-made segments of 5 and 3 frames; frame t holds the value t everywhere.
+    start = torch.tensor([0] * 5 + [5] * 3)
+    end = torch.tensor([5] * 5 + [8] * 3)
+    frame = torch.arange(8.0)
+    data = {"patches": frame[:, None, None].expand(8, 4, 2).half(), "state": frame[:, None].expand(8, 7),
+            "action": frame[:, None].expand(8, 7), "ntraj": frame[:, None, None].expand(8, 4, 2),
+            "video": frame[:, None, None, None].expand(8, 3, 2, 2).to(torch.uint8), "tokens": torch.zeros(8, 3, dtype=torch.long),
+            "start": start, "end": end}
+    config = PolicyConfig(history=4, n_points=4, n_traj_latents=2, batch_size=64, traj_stale=2, video_ahead=3)
+    b = sample_windows(data, torch.arange(8), config, torch.Generator().manual_seed(0), noise=False)
+    t = b["state"][:, -1, 0].long()  # (B,) the window's last frame
+    steps = b["state"][..., 0]  # (B, H) frame of each step
+    for i in range(len(t)):
+        s, e = start[t[i]].item(), end[t[i]].item()
+        n_valid = min(4, t[i].item() - s + 1)
+        assert b["valid"][i].tolist() == [False] * (4 - n_valid) + [True] * n_valid  # padding at the start
+        assert steps[i, -n_valid:].tolist() == list(range(t[i].item() - n_valid + 1, t[i].item() + 1))
+        # the trajectory input: the label of one frame t0 of the segment, at most traj_stale = 2 steps old
+        src = b["ntraj_in"][i, :, 0, 0]  # (H,) the frame whose label each step gets
+        t0 = src[-1].item()
+        assert s <= t0 <= t[i] and t[i] - t0 <= 2 and torch.equal(src, torch.clamp(steps[i], max=t0))
+        assert torch.equal(b["ntraj"][i, :, 0, 0], steps[i])  # the L_traj target is the current p_{t:T}
+        assert torch.equal((b["video"][i, :, 0, 0, 0] * 255).round(), torch.clamp(steps[i] + 3, max=e - 1))
 
 
 # ==== evaluate ====

@@ -320,6 +320,162 @@ def train_dtm(preset, overrides, device):
 
 
 # ---- stage 2: policy ----
+# Shape letters as in policy.py: B batch, H history steps, N trajectory points, I image side, V video side,
+# L instruction tokens; T frames of the demonstrations.
+def prepare_policy_data(demos, policy, vocab, device):
+    """The demonstrations as torch tensors, once.
+
+    Returns a dict: patches (T, P, image_dim) float16, the frozen image encoder's tokens of every frame;
+    state, action (T, 7); ntraj (T, N, 2) the labels p_{t:T} of dtm.make_labels; video (T, 3, V, V) uint8
+    (the frame downsampled by area averaging); per frame the start and end of its segment, its chain, and
+    its instruction's tokens (T, L)."""
+    import numpy as np
+    from dtm import make_labels
+    config = policy.config
+    ntraj = make_labels(demos["ee_xyz"], demos["seg_start"], demos["seg_end"], demos["intrinsics"],
+                        demos["extrinsics"], int(demos["image_size"]), n_points=config.n_points)  # (T, N, 2)
+    rgb = torch.from_numpy(demos["rgb"]).permute(0, 3, 1, 2)  # (T, 3, I, I) uint8
+    patches = torch.cat([policy.encode_images(chunk.to(device).float() / 255).half().cpu()
+                         for chunk in rgb.split(256)])  # (T, P, image_dim) float16: half the memory
+    video = torch.cat([torch.nn.functional.avg_pool2d(chunk.float(), config.image_size // config.video_size).round().to(torch.uint8)
+                       for chunk in rgb.split(1024)])  # (T, 3, V, V) uint8
+    lengths = demos["seg_end"] - demos["seg_start"]  # (S,)
+    tokens = torch.stack([vocab.encode(text) for text in demos["seg_instruction"]])  # (S, L)
+    segment = torch.from_numpy(np.repeat(np.arange(len(lengths)), lengths))  # (T,) segment of each frame
+    return {"patches": patches, "state": torch.from_numpy(demos["state"]), "action": torch.from_numpy(demos["action"]),
+            "ntraj": torch.from_numpy(ntraj), "video": video, "tokens": tokens[segment],
+            "start": torch.from_numpy(demos["seg_start"])[segment], "end": torch.from_numpy(demos["seg_end"])[segment],
+            "chain": torch.from_numpy(demos["seg_chain"])[segment]}
+
+
+def sample_windows(data, frames, config, generator, noise=True):
+    """B windows of H frames that end at random frames of `frames` (LongTensor of allowed window ends).
+
+    The history never crosses a subtask segment: steps before the segment start are padding (valid False,
+    filled with the first frame) at the start of the window, as GR-1 pads. The trajectory input of every
+    step comes from one frame t0 <= t of the window, up to traj_stale steps old, because at test time
+    the DTM is asked only at the start of a subtask (and every --replan steps); the paper feeds the current
+    label p_{t:T}, which is traj_stale = 0. Returns a dict of batch tensors (see train_policy)."""
+    c = config
+    B, H = c.batch_size, c.history
+    t = frames[torch.randint(len(frames), (B,), generator=generator)]  # (B,) last frame of each window
+    start, end = data["start"][t, None], data["end"][t, None]  # (B, 1)
+    idx = t[:, None] - H + 1 + torch.arange(H)  # (B, H) frame of each step
+    valid = idx >= start  # (B, H)
+    idx = torch.maximum(idx, start)  # (B, H)
+    age = torch.randint(c.traj_stale + 1, (B, 1), generator=generator)  # (B, 1)
+    t0 = torch.maximum(t[:, None] - age, start)  # (B, 1) when "the DTM was asked"
+    ntraj_in = data["ntraj"][torch.minimum(idx, t0)]  # (B, H, N, 2)
+    ntraj = data["ntraj"][idx]  # (B, H, N, 2) the L_traj target: the current p_{t:T}
+    future = torch.minimum(idx + c.video_ahead, end - 1)  # (B, H) the frame L_video predicts
+    if noise:  # the policy learns to tolerate the DTM's errors
+        ntraj_in = ntraj_in + c.traj_noise * torch.randn(ntraj_in.shape, generator=generator)  # (B, H, N, 2)
+    return {"patches": data["patches"][idx].float(), "state": data["state"][idx], "tokens": data["tokens"][t], "ntraj_in": ntraj_in,
+            "valid": valid, "action": data["action"][idx], "ntraj": ntraj,
+            "video": data["video"][future].float() / 255}  # video (B, H, 3, V, V)
+
+
+@torch.no_grad()
+def validate_policy(policy, data, frames, config, device, n_batches=8):
+    """Action error on held-out chains at the last step of each window (the action that is executed):
+    mean |arm error| in action units and the gripper accuracy, on the same windows at every call."""
+    policy.eval()
+    generator = torch.Generator().manual_seed(1234)
+    arm_err, gripper_ok = [], []
+    for _ in range(n_batches):
+        b = {k: v.to(device) for k, v in sample_windows(data, frames, config, generator, noise=False).items()}
+        out = policy(b["patches"], b["state"], b["tokens"], b["ntraj_in"], b["valid"])
+        arm_err.append((out["arm"][:, -1] - b["action"][:, -1, :6]).abs().mean(-1))
+        gripper_ok.append(((out["gripper_logit"][:, -1] > 0) == (b["action"][:, -1, 6] > 0)).float())
+    policy.train()
+    return torch.cat(arm_err).mean().item(), torch.cat(gripper_ok).mean().item()
+
+
+def train_policy(preset, overrides, device, use_traj):
+    """Stage 2: train the DTP (use_traj) or the GR-1 baseline on data/demos_<preset>.npz (Eq. 7)."""
+    import math
+    import time
+    from dtm import Vocabulary, load_dtm
+    from policy import PRESETS, DTPPolicy, PolicyConfig, make_checkpoint, policy_loss
+    import sim
+
+    # 1. data: the demonstrations of stage 1 (collected with stage 1's settings when missing), the frozen
+    # image encoder of the trained DTM, the labels p_{t:T}, a split by chain
+    if preset not in PRESETS or preset not in DTM_PRESETS:
+        raise SystemExit(f"error: unknown policy preset {preset!r}; choose from {', '.join(PRESETS)}")
+    config = apply_overrides(PolicyConfig(**PRESETS[preset]), overrides)
+    data_config = DTMConfig(**DTM_PRESETS[preset])
+    demos = load_or_collect_demos(os.path.join("data", f"demos_{preset}.npz"), n_chains=data_config.n_chains,
+                                  scenes=data_config.scenes, image_size=data_config.image_size)
+    dtm_path = os.path.join("runs", "dtm.pt")
+    if not os.path.exists(dtm_path):
+        raise SystemExit(f"error: {dtm_path} not found; the policy's frozen image encoder is the DTM's: "
+                         f"run python train.py --stage dtm --preset {preset} first")
+    dtm_model, _, dtm_config = load_dtm(dtm_path)
+    # Every phrasing of every task, so any instruction the evaluation draws is in the vocabulary.
+    vocab = Vocabulary.build([text for task in sim.TASKS.values() for text in task.instructions]
+                             + [str(text) for text in demos["seg_instruction"]])
+    config = dataclasses.replace(config, use_traj=use_traj, image_size=int(demos["image_size"]),
+                                 image_dim=dtm_config.dim, vocab_size=len(vocab), max_len=vocab.max_len)
+    torch.manual_seed(config.seed)  # the same initial weights and batches for the DTP and the baseline
+    policy = DTPPolicy(config)
+    policy.image_encoder.load_state_dict(dtm_model.image_encoder.state_dict())
+    policy.to(device)
+    t0 = time.time()
+    data = prepare_policy_data(demos, policy, vocab, device)
+    chains = data["chain"].unique()  # sorted
+    n_val = max(1, round(config.val_fraction * len(chains)))
+    if len(chains) <= n_val:
+        raise SystemExit(f"error: {len(chains)} chains in the data: too few to hold {n_val} out for validation")
+    is_val = torch.isin(data["chain"], chains[-n_val:])  # (T,) the last chains are held out
+    train_frames, val_frames = torch.nonzero(~is_val)[:, 0], torch.nonzero(is_val)[:, 0]
+    print(f"policy data: {len(train_frames)} training frames, {len(val_frames)} validation frames "
+          f"({len(chains) - n_val} + {n_val} chains), prepared in {time.time() - t0:.1f} s")
+
+    # 2. model: state normalisation from the training frames; only the unfrozen weights are optimised
+    policy.state_encoder.set_stats(data["state"][train_frames].to(device))
+    policy.train()
+    trainable = [p for p in policy.parameters() if p.requires_grad]
+    n_frozen = sum(p.numel() for p in policy.image_encoder.parameters())
+    print(f"{'DTP' if use_traj else 'GR-1 baseline (no trajectory)'}: {sum(p.numel() for p in trainable) / 1e6:.2f} M "
+          f"trained parameters (+ {n_frozen / 1e6:.2f} M frozen in the image encoder), device {device}")
+    generator = torch.Generator().manual_seed(config.seed)  # batches: their own stream, identical for both
+    optimizer = torch.optim.AdamW(trainable, lr=config.lr, weight_decay=config.weight_decay)
+    # linear warm-up, then cosine decay to 10 % of the peak (nanoGPT)
+    schedule = lambda step: min(1.0, (step + 1) / max(1, config.warmup)) * (
+        0.1 + 0.45 * (1 + math.cos(math.pi * min(1.0, step / config.steps))))
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, schedule)
+
+    # 3. train: L_DTP = w_traj L_traj + w_action L_action + w_video L_video (Eq. 7)
+    t0, sums = time.time(), {}
+    for step in range(1, config.steps + 1):
+        batch = {k: v.to(device) for k, v in sample_windows(data, train_frames, config, generator).items()}
+        out = policy(batch["patches"], batch["state"], batch["tokens"], batch["ntraj_in"], batch["valid"])
+        terms = policy_loss(out, batch["action"], batch["video"], batch["ntraj"], batch["valid"], config)
+        optimizer.zero_grad(set_to_none=True)
+        terms["loss"].backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+        optimizer.step()
+        scheduler.step()
+        for k, v in terms.items():
+            sums[k] = sums.get(k, 0.0) + v.item()
+        if step % config.log_every == 0 or step == config.steps:
+            ms = 1000 * (time.time() - t0) / step
+            n = config.log_every if step % config.log_every == 0 else step % config.log_every
+            losses = "  ".join(f"{k} {v / n:.4f}" for k, v in sums.items())
+            print(f"step {step:5d}/{config.steps}  {losses}  {ms:.0f} ms/step  ETA {ms * (config.steps - step) / 1000:.0f} s",
+                  flush=True)
+            sums = {}
+        if step % config.val_every == 0 or step == config.steps:
+            arm_err, gripper_acc = validate_policy(policy, data, val_frames, config, device)
+            print(f"  validation (held-out chains): arm |error| {arm_err:.4f} (action units), gripper accuracy {gripper_acc:.3f}",
+                  flush=True)
+
+    # 4. save: weights with the state normalisation, config and vocabulary (load_policy rebuilds from it)
+    path = os.path.join("runs", "policy.pt" if use_traj else "policy_baseline.pt")
+    atomic_save(make_checkpoint(policy.cpu(), vocab), path)
+    print(f"wrote {path} ({time.time() - t0:.0f} s of training)")
+    return path
 
 
 # ---- command line ----

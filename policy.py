@@ -1,0 +1,450 @@
+r"""Stage 2 (paper Section III-D): the Diffusion Trajectory-guided Policy, a GR-1-style causal transformer.
+
+    pi(l, o_{t-h:t}, s_{t-h:t}, p_{t:T}) -> a_t                                        (Eq. 1)
+
+In: an instruction l, the last h static-camera frames o and robot states s of the current subtask, and
+the 2D end-effector trajectory p_{t:T} (N pixel points, normalised to [-1, 1]; labels from dtm.make_labels
+while training, the DTM's samples at test time). Out: the action a_t (6 relative arm dims in [-1, 1] and
+the gripper, +1 open / -1 close), plus the auxiliary predictions L_traj and L_video are computed on.
+With `use_traj=False` the same network without trajectory tokens is the GR-1 baseline (no pre-training).
+
+    python train.py --stage policy            # train the DTP -> runs/policy.pt  (--no-traj: the baseline)
+    python policy.py --benchmark              # time one control step of PolicyRunner.act on this CPU
+
+Token layout of one timestep (GR-1's, ../shared/DESIGN.md), S tokens; h timesteps are flattened in order:
+
+    inputs                                       | queries (nothing attends to them)
+    [lang] [state] [img x M] [traj x R]          | [TRAJ x R] [ACT] [OBS x Q]
+                           ^^^^^^^^^^ ^^^^^^^^^^ only when use_traj (the DTP); the baseline has neither
+
+Attention mask over the flattened sequence (row = query position, column = key position; '#' may attend):
+
+                  step t-1           step t
+                  inputs  queries    inputs  queries
+    t-1 inputs    ####    ....       ....    ....       causal across timesteps; inside a timestep the
+    t-1 queries   ####    \...       ....    ....       input tokens see each other (GR-1), and every
+    t   inputs    ####    ....       ####    ....       query token sees the inputs of its own and all
+    t   queries   ####    ....       ####    \...       earlier timesteps, plus itself ('\'), nothing else.
+
+How we read "[TRAJ] before [ACT]" (Sec. III-D: "trajectory tokens are generated prior to action tokens")
+together with GR-1's rule that no token attends to the query tokens: the [ACT] query cannot read the
+[TRAJ] queries' outputs, so the trajectory reaches the action through the trajectory latents, which [ACT]
+attends to; L_traj on the [TRAJ] outputs supervises the diffusion trajectory resampler that makes those
+latents. [TRAJ] is still placed before [ACT] in the layout, as the paper orders them.
+
+Shape letters: B batch, H history steps (the paper's h), S tokens per step, P image patch tokens,
+M image latents, N trajectory points, R trajectory latents, Q [OBS] queries, L instruction tokens,
+D width, I image side (pixels), V side of the predicted video frame.
+"""
+import argparse
+import dataclasses
+import math
+import os
+import time
+from collections import deque
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from dtm import ImageEncoder, TextEncoder, Vocabulary
+
+CHECKPOINT_FORMAT = 1  # bump when the checkpoint layout changes; load_policy refuses other versions
+STATE_FEATURES = 10  # xyz, sin and cos of the 3 Euler angles, gripper opening (see state_features)
+
+
+@dataclasses.dataclass
+class PolicyConfig:
+    use_traj: bool = True  # True: the DTP (trajectory tokens + [TRAJ] queries); False: the GR-1 baseline
+    image_size: int = 64  # I, side of the static-camera frames (set from the data when training)
+    image_dim: int = 64  # width of the frozen image encoder's patch tokens (set from the DTM checkpoint)
+    vocab_size: int = 64  # words in the instruction vocabulary incl. padding (set from the Vocabulary)
+    max_len: int = 12  # L, instruction tokens (set from the Vocabulary)
+    history: int = 4  # H, timesteps the transformer sees (GR-1 uses 10; fewer is faster on a CPU)
+    n_points: int = 16  # N, trajectory points of p_{t:T} (must match the labels of dtm.make_labels)
+    dim: int = 64  # D, width of every token
+    n_layers: int = 2  # transformer blocks
+    n_heads: int = 4  # attention heads (dim must be divisible by it)
+    n_img_latents: int = 4  # M, perceiver-resampler latents per frame
+    n_traj_latents: int = 4  # R, diffusion-trajectory-resampler latents and [TRAJ] queries per step
+    n_obs_queries: int = 4  # Q, [OBS] queries; each predicts one square patch of the future frame
+    video_size: int = 16  # V, side of the predicted future frame (GR-1 predicts a full frame; low-res here)
+    video_ahead: int = 3  # the [OBS] queries predict the static frame this many steps ahead
+    dropout: float = 0.0  # dropout in attention and MLPs (0: the data is plentiful for this model size)
+    w_traj: float = 1.0  # weight of L_traj in Eq. (7)
+    w_action: float = 1.0  # weight of L_action in Eq. (7)
+    w_video: float = 1.0  # weight of L_video in Eq. (7)
+    traj_noise: float = 0.02  # std of Gaussian noise on the labelled trajectory input (normalised units)
+    traj_stale: int = 0  # the trajectory input of step t is the label of a random step in [t - traj_stale, t]
+    batch_size: int = 32  # windows per optimiser step
+    steps: int = 2000  # optimiser steps
+    lr: float = 1e-3  # peak AdamW learning rate (cosine decay after a linear warm-up)
+    warmup: int = 100  # linear warm-up steps
+    weight_decay: float = 0.01  # AdamW weight decay
+    val_fraction: float = 0.1  # fraction of chains held out for the validation action error
+    log_every: int = 100  # steps between log lines
+    val_every: int = 500  # steps between validation passes
+    seed: int = 0  # seed of initialisation and batch sampling (the same for DTP and baseline)
+
+    def __post_init__(self):
+        for name in ("image_size", "image_dim", "vocab_size", "max_len", "history", "n_points", "dim", "n_layers", "n_heads",
+                     "n_img_latents", "n_traj_latents", "n_obs_queries", "video_size", "batch_size", "steps",
+                     "log_every", "val_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"PolicyConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.dim % self.n_heads:
+            raise ValueError(f"PolicyConfig.dim ({self.dim}) must be divisible by n_heads ({self.n_heads})")
+        if self.n_points % self.n_traj_latents:
+            raise ValueError(f"PolicyConfig.n_points ({self.n_points}) must be divisible by n_traj_latents "
+                             f"({self.n_traj_latents}): each [TRAJ] query predicts N / R points")
+        side = math.isqrt(self.n_obs_queries)
+        if side * side != self.n_obs_queries or self.video_size % side:
+            raise ValueError(f"PolicyConfig.n_obs_queries ({self.n_obs_queries}) must be a square whose side "
+                             f"divides video_size ({self.video_size}): each [OBS] query predicts one patch")
+        if self.image_size % self.video_size:
+            raise ValueError(f"PolicyConfig.video_size ({self.video_size}) must divide image_size ({self.image_size})")
+        if not 0 < self.val_fraction < 1:
+            raise ValueError(f"PolicyConfig.val_fraction must be in (0, 1), got {self.val_fraction}")
+        if min(self.video_ahead, self.traj_stale, self.warmup) < 0 or min(self.traj_noise, self.dropout) < 0:
+            raise ValueError("PolicyConfig: video_ahead, traj_stale, warmup, traj_noise, dropout must be >= 0")
+
+
+# The bigger named preset overrides a few fields of the tiny defaults (README: its measured time).
+PRESETS = {
+    "tiny": {},
+    "preset": dict(history=6, dim=128, n_layers=4, n_heads=4, n_img_latents=6, steps=6000, batch_size=32),
+}
+
+
+def state_features(state):
+    """Robot state (..., 7) = xyz, Euler xyz, gripper -> (..., 10) features: the Euler angles as sin and cos,
+    because a gripper pointing down has roll near +-pi, which would jump between the ends of a normalisation."""
+    euler = state[..., 3:6]
+    return torch.cat([state[..., :3], torch.sin(euler), torch.cos(euler), state[..., 6:]], -1)  # (..., 10)
+
+
+# ---- building blocks ----
+class Attention(nn.Module):
+    """Multi-head attention of x (B, X, D) over context (B, C, D) (self-attention when context is None)."""
+
+    def __init__(self, dim, n_heads, dropout):
+        super().__init__()
+        self.n_heads, self.dropout = n_heads, dropout
+        self.q = nn.Linear(dim, dim)
+        self.kv = nn.Linear(dim, 2 * dim)
+        self.out = nn.Linear(dim, dim)
+
+    def forward(self, x, context=None, mask=None):
+        """mask: float, broadcastable to (B, heads, X, C), added to the scores (-inf = may not attend)."""
+        context = x if context is None else context
+        B, X, D = x.shape
+        q = self.q(x).view(B, X, self.n_heads, -1).transpose(1, 2)  # (B, heads, X, D/heads)
+        k, v = self.kv(context).view(B, context.shape[1], 2, self.n_heads, -1).permute(2, 0, 3, 1, 4)  # (B, heads, C, D/heads) each
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0)
+        return self.out(y.transpose(1, 2).reshape(B, X, D))  # (B, X, D)
+
+
+def mlp(dim, dropout):
+    return nn.Sequential(nn.Linear(dim, 4 * dim), nn.GELU(), nn.Linear(4 * dim, dim), nn.Dropout(dropout))
+
+
+class Block(nn.Module):
+    """Pre-LN transformer block (GPT-2 / nanoGPT)."""
+
+    def __init__(self, dim, n_heads, dropout):
+        super().__init__()
+        self.ln1, self.attn = nn.LayerNorm(dim), Attention(dim, n_heads, dropout)
+        self.ln2, self.mlp = nn.LayerNorm(dim), mlp(dim, dropout)
+
+    def forward(self, x, mask):
+        x = x + self.attn(self.ln1(x), mask=mask)
+        return x + self.mlp(self.ln2(x))
+
+
+class PerceiverResampler(nn.Module):
+    """n_latents learned latents cross-attend to a variable set of tokens (B, X, D) -> (B, n_latents, D).
+    As in Flamingo, the keys are the tokens and the latents themselves."""
+
+    def __init__(self, *, dim, n_latents, n_heads, dropout):
+        super().__init__()
+        self.latents = nn.Parameter(0.02 * torch.randn(n_latents, dim))
+        self.ln_x, self.ln_latents = nn.LayerNorm(dim), nn.LayerNorm(dim)
+        self.attn = Attention(dim, n_heads, dropout)
+        self.ln2, self.mlp = nn.LayerNorm(dim), mlp(dim, dropout)
+
+    def forward(self, x):
+        latents = self.latents.expand(x.shape[0], -1, -1)  # (B, n_latents, D)
+        nl = self.ln_latents(latents)
+        latents = latents + self.attn(nl, context=torch.cat([self.ln_x(x), nl], 1))
+        return latents + self.mlp(self.ln2(latents))  # (B, n_latents, D)
+
+
+class TrajectoryResampler(nn.Module):
+    """The diffusion trajectory resampler (Sec. III-D): N point tokens of p_{t:T} -> R latents."""
+
+    def __init__(self, *, dim, n_points, n_latents, n_heads, dropout):
+        super().__init__()
+        self.point = nn.Linear(2, dim)
+        self.pos = nn.Parameter(0.02 * torch.randn(n_points, dim))  # which of the N points (time along the path)
+        self.resampler = PerceiverResampler(dim=dim, n_latents=n_latents, n_heads=n_heads, dropout=dropout)
+
+    def forward(self, ntraj):
+        """ntraj (B, N, 2) normalised pixels -> (B, R, D)."""
+        return self.resampler(self.point(ntraj) + self.pos)  # (B, R, D)
+
+
+class StateEncoder(nn.Module):
+    """Robot state s_t (7: xyz, Euler, gripper) -> one token, after the dataset's normalisation."""
+
+    def __init__(self, dim):
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(STATE_FEATURES))  # set by set_stats from the training frames
+        self.register_buffer("std", torch.ones(STATE_FEATURES))
+        self.net = nn.Sequential(nn.Linear(STATE_FEATURES, dim), nn.GELU(), nn.Linear(dim, dim))
+
+    def set_stats(self, states):
+        """states (T, 7): the training frames; stored in the checkpoint with the weights."""
+        features = state_features(torch.as_tensor(states, dtype=torch.float32))  # (T, 10)
+        self.mean.copy_(features.mean(0))
+        self.std.copy_(features.std(0).clamp(min=1e-3))  # a constant feature (e.g. a fixed angle) stays finite
+
+    def forward(self, state):
+        nstate = (state_features(state) - self.mean) / self.std  # (..., 10)
+        return self.net(nstate)  # (..., D)
+
+
+# ---- the policy ----
+class DTPPolicy(nn.Module):
+    """The Diffusion Trajectory-guided Policy (use_traj=True) or the GR-1 baseline (use_traj=False)."""
+
+    def __init__(self, config):
+        super().__init__()
+        self.config = c = config
+        D = c.dim
+        # The paper's frozen MAE and CLIP cannot be downloaded here. The vision encoder stays frozen as in
+        # the paper, with the weights of the DTM's image encoder (stage 1, the same demonstrations; train.py
+        # copies them in): frozen features can be computed once per frame, which makes training ~3x faster
+        # on a CPU. The text encoder is dtm's, trained from scratch with the policy.
+        self.image_encoder = ImageEncoder(image_size=c.image_size, dim=c.image_dim).requires_grad_(False)
+        self.image_proj = nn.Linear(c.image_dim, D)
+        self.image_resampler = PerceiverResampler(dim=D, n_latents=c.n_img_latents, n_heads=c.n_heads, dropout=c.dropout)
+        self.text_encoder = TextEncoder(vocab_size=c.vocab_size, dim=D, max_len=c.max_len)
+        self.state_encoder = StateEncoder(D)
+        self.act_query = nn.Parameter(0.02 * torch.randn(1, D))
+        self.obs_queries = nn.Parameter(0.02 * torch.randn(c.n_obs_queries, D))
+        R = c.n_traj_latents if c.use_traj else 0
+        if c.use_traj:
+            self.traj_resampler = TrajectoryResampler(dim=D, n_points=c.n_points, n_latents=R, n_heads=c.n_heads, dropout=c.dropout)
+            self.traj_queries = nn.Parameter(0.02 * torch.randn(R, D))
+            self.traj_head = nn.Linear(D, 2 * c.n_points // R)  # each [TRAJ] query -> N / R points
+        # Slots of one timestep: [lang] [state] [img x M] [traj x R] | [TRAJ x R] [ACT] [OBS x Q].
+        self.n_inputs = 2 + c.n_img_latents + R
+        self.traj_slots = slice(self.n_inputs, self.n_inputs + R)
+        self.act_slot = self.n_inputs + R
+        self.obs_slots = slice(self.act_slot + 1, self.act_slot + 1 + c.n_obs_queries)
+        self.S = self.act_slot + 1 + c.n_obs_queries
+        self.step_pos = nn.Parameter(0.02 * torch.randn(c.history, D))  # which timestep of the history
+        self.slot_pos = nn.Parameter(0.02 * torch.randn(self.S, D))  # which token of a timestep (its type)
+        self.blocks = nn.ModuleList(Block(D, c.n_heads, c.dropout) for _ in range(c.n_layers))
+        self.ln_f = nn.LayerNorm(D)
+        self.action_head = nn.Sequential(nn.Linear(D, D), nn.GELU(), nn.Linear(D, 7))  # 6 arm dims + gripper logit
+        self.patch = c.video_size // math.isqrt(c.n_obs_queries)
+        self.video_head = nn.Linear(D, 3 * self.patch ** 2)  # each [OBS] query -> one patch of the future frame
+        self.register_buffer("mask", self.attention_mask(c.history), persistent=False)
+
+    def attention_mask(self, H):
+        """(H*S, H*S) bool, True = row may attend to column: causal across timesteps, inputs of a timestep
+        see each other, and nobody attends to a query token except the query itself."""
+        step = torch.arange(H * self.S) // self.S  # (H*S,) timestep of each token
+        is_query = (torch.arange(H * self.S) % self.S) >= self.n_inputs  # (H*S,)
+        causal = step[None, :] <= step[:, None]  # (H*S, H*S)
+        return (causal & ~is_query[None, :]) | torch.eye(H * self.S, dtype=torch.bool)
+
+    @torch.no_grad()
+    def encode_images(self, rgb):
+        """The frozen vision encoder: rgb (..., 3, I, I) float in [0, 1] -> patch tokens (..., P, image_dim)."""
+        return self.image_encoder(rgb.flatten(0, -4)).view(*rgb.shape[:-3], -1, self.config.image_dim)
+
+    def embed_steps(self, patches, state, lang, ntraj=None):
+        """The S tokens of each timestep, before time/slot embeddings (PolicyRunner caches them).
+
+        patches (B, H, P, image_dim) = encode_images(rgb); state (B, H, 7) raw; lang (B, D) =
+        text_encoder(tokens (B, L)); ntraj (B, H, N, 2) normalised p_{t:T} of each timestep (ignored by the
+        baseline). Returns (B, H, S, D)."""
+        B, H = patches.shape[:2]
+        D = self.config.dim
+        img = self.image_resampler(self.image_proj(patches.flatten(0, 1))).view(B, H, -1, D)  # (B, H, M, D)
+        lang = lang[:, None, None].expand(B, H, 1, D)  # (B, H, 1, D)
+        state = self.state_encoder(state)[:, :, None]  # (B, H, 1, D)
+        act = self.act_query.expand(B, H, 1, D)  # (B, H, 1, D)
+        obs = self.obs_queries.expand(B, H, -1, D)  # (B, H, Q, D)
+        # ==== the DTP / baseline switch: the only place trajectory tokens and [TRAJ] queries are added ====
+        if self.config.use_traj:
+            if ntraj is None:
+                raise ValueError("the DTP (use_traj=True) needs the trajectory ntraj (B, H, N, 2)")
+            traj = self.traj_resampler(ntraj.flatten(0, 1)).view(B, H, -1, D)  # (B, H, R, D)
+            traj_q = self.traj_queries.expand(B, H, -1, D)  # (B, H, R, D)
+            steps = [lang, state, img, traj, traj_q, act, obs]
+        else:
+            steps = [lang, state, img, act, obs]
+        return torch.cat(steps, 2)  # (B, H, S, D)
+
+    def transformer(self, x, valid=None):
+        """x (B, H', S, D) from embed_steps, H' <= history (the last H' timestep embeddings are used, so a
+        short history at a subtask start equals a padded one); valid (B, H') bool, False = padding.
+        Returns the final hidden states (B, H', S, D)."""
+        B, H, S, D = x.shape
+        x = x + self.step_pos[self.config.history - H:, None] + self.slot_pos  # (B, H', S, D)
+        x = x.reshape(B, H * S, D)  # (B, H'*S, D)
+        allowed = self.mask[: H * S, : H * S]  # (H'*S, H'*S)
+        if valid is not None:  # padded timesteps are never attended to (each padded token sees only itself)
+            key = valid.repeat_interleave(S, 1)[:, None, None, :]  # (B, 1, 1, H'*S)
+            allowed = (allowed & key) | torch.eye(H * S, dtype=torch.bool, device=x.device)  # (B, 1, H'*S, H'*S)
+        bias = torch.zeros(allowed.shape, device=x.device).masked_fill(~allowed, float("-inf"))  # once, not per layer
+        for block in self.blocks:
+            x = block(x, bias)
+        return self.ln_f(x).view(B, H, S, D)
+
+    def heads(self, hidden):
+        """hidden (B, H, S, D) -> dict: "arm" (B, H, 6) in [-1, 1], "gripper_logit" (B, H) (> 0: open),
+        "video" (B, H, 3, V, V) in [0, 1], and for the DTP "ntraj" (B, H, N, 2)."""
+        B, H = hidden.shape[:2]
+        c, side = self.config, math.isqrt(self.config.n_obs_queries)
+        action = self.action_head(hidden[:, :, self.act_slot])  # (B, H, 7)
+        patches = torch.sigmoid(self.video_head(hidden[:, :, self.obs_slots]))  # (B, H, Q, 3*patch*patch)
+        video = patches.view(B, H, side, side, 3, self.patch, self.patch).permute(0, 1, 4, 2, 5, 3, 6)
+        out = {"arm": torch.tanh(action[..., :6]), "gripper_logit": action[..., 6],
+               "video": video.reshape(B, H, 3, c.video_size, c.video_size)}  # (B, H, 3, V, V)
+        if c.use_traj:
+            out["ntraj"] = self.traj_head(hidden[:, :, self.traj_slots]).reshape(B, H, c.n_points, 2)  # (B, H, N, 2)
+        return out
+
+    def forward(self, patches, state, tokens, ntraj=None, valid=None):
+        """patches, state, ntraj as embed_steps; tokens (B, L) long; valid (B, H) bool or None -> heads()."""
+        steps = self.embed_steps(patches, state, self.text_encoder(tokens), ntraj)  # (B, H, S, D)
+        return self.heads(self.transformer(steps, valid))
+
+
+def policy_loss(out, action, video, ntraj, valid, config):
+    """Eq. (7): L_DTP = w_traj L_traj + w_action L_action + w_video L_video, averaged over valid timesteps.
+
+    out: the dict of DTPPolicy.forward; action (B, H, 7) with the gripper in {-1, +1}; video (B, H, 3, V, V)
+    the static frame video_ahead steps later; ntraj (B, H, N, 2) the labels p_{t:T}; valid (B, H) bool.
+    Returns a dict of scalars: "loss", "action", "arm", "gripper", "video", and "traj" for the DTP."""
+    if action.shape[-1] != 7 or action.shape[:2] != out["arm"].shape[:2]:
+        raise ValueError(f"action must be (B, H, 7) to match the predictions {tuple(out['arm'].shape[:2])}, got {tuple(action.shape)}")
+    w = valid.float()  # (B, H)
+    n = w.sum().clamp(min=1)
+    arm = (F.smooth_l1_loss(out["arm"], action[..., :6], reduction="none").mean(-1) * w).sum() / n
+    gripper_open = (action[..., 6] > 0).float()  # (B, H) BCE target: 1 = open
+    gripper = (F.binary_cross_entropy_with_logits(out["gripper_logit"], gripper_open, reduction="none") * w).sum() / n
+    l_video = (F.mse_loss(out["video"], video, reduction="none").mean((-3, -2, -1)) * w).sum() / n
+    terms = {"arm": arm, "gripper": gripper, "action": arm + gripper, "video": l_video}
+    loss = config.w_action * terms["action"] + config.w_video * l_video
+    if config.use_traj:
+        terms["traj"] = (F.mse_loss(out["ntraj"], ntraj, reduction="none").mean((-2, -1)) * w).sum() / n
+        loss = loss + config.w_traj * terms["traj"]
+    terms["loss"] = loss
+    return terms
+
+
+# ---- checkpoints ----
+def make_checkpoint(policy, vocab):
+    """What train.py saves: weights (with the state normalisation buffers), config and vocabulary."""
+    return {"format": CHECKPOINT_FORMAT, "kind": "dtp_policy", "config": dataclasses.asdict(policy.config),
+            "vocab": vocab.to_dict(), "model": policy.state_dict()}
+
+
+def load_policy(path, device="cpu"):
+    """Rebuild a policy from its checkpoint alone -> (policy in eval mode, vocab, config)."""
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"no policy checkpoint at {path}; train one: python train.py --stage policy [--no-traj]")
+    ckpt = torch.load(path, map_location=device, weights_only=False)
+    if not isinstance(ckpt, dict) or ckpt.get("kind") != "dtp_policy":
+        raise ValueError(f"{path} is not a policy checkpoint (written by python train.py --stage policy)")
+    if ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path} has checkpoint format {ckpt.get('format')}, this code reads {CHECKPOINT_FORMAT}; retrain")
+    config = PolicyConfig(**ckpt["config"])
+    policy = DTPPolicy(config).to(device)
+    try:
+        policy.load_state_dict(ckpt["model"])
+    except RuntimeError as err:
+        raise ValueError(f"{path}: weights do not match DTPPolicy({config}):\n{err}") from None
+    return policy.eval(), Vocabulary.from_dict(ckpt["vocab"]), config
+
+
+# ---- inference ----
+class PolicyRunner:
+    """Closed-loop use: reset(instruction) at each subtask start (GR-1 clears the history there), then
+    act(rgb, state, traj) once per control step. Each step's tokens are cached, so one step costs one image
+    encoding plus one pass of the transformer over the last `history` steps."""
+
+    def __init__(self, policy, vocab, device="cpu"):
+        self.policy, self.vocab, self.device = policy.eval(), vocab, torch.device(device)
+        self.config = policy.config
+        self.steps = deque(maxlen=self.config.history)
+
+    @torch.no_grad()
+    def reset(self, instruction):
+        self.lang = self.policy.text_encoder(self.vocab.encode(instruction)[None].to(self.device))  # (1, D)
+        self.steps.clear()
+        self.ntraj = None
+
+    @torch.no_grad()
+    def act(self, rgb, state, traj=None):
+        """rgb (I, I, 3) uint8; state (7,); traj (N, 2) normalised p_{t:T} from the DTM, or None to keep the
+        last one given in this subtask (the baseline ignores it). Returns the action (7,) float32,
+        gripper in {-1, +1}."""
+        c = self.config
+        rgb, state = np.asarray(rgb), np.asarray(state, dtype=np.float32)
+        if rgb.shape != (c.image_size, c.image_size, 3):
+            raise ValueError(f"rgb must be ({c.image_size}, {c.image_size}, 3) uint8, got {rgb.shape}")
+        if state.shape != (7,):
+            raise ValueError(f"state must be (7,), got {state.shape}")
+        if traj is not None:
+            traj = torch.as_tensor(np.asarray(traj, dtype=np.float32))
+            if traj.shape != (c.n_points, 2):
+                raise ValueError(f"traj must be ({c.n_points}, 2) normalised pixels, got {tuple(traj.shape)}")
+            self.ntraj = traj[None, None].to(self.device)  # (1, 1, N, 2)
+        if c.use_traj and self.ntraj is None:
+            raise ValueError("the DTP needs a trajectory at the first act() of a subtask (from the DTM)")
+        nrgb = torch.as_tensor(rgb, device=self.device).permute(2, 0, 1)[None, None].float() / 255  # (1, 1, 3, I, I)
+        patches = self.policy.encode_images(nrgb)  # (1, 1, P, image_dim)
+        state = torch.as_tensor(state, device=self.device)[None, None]  # (1, 1, 7)
+        self.steps.append(self.policy.embed_steps(patches, state, self.lang, self.ntraj))  # (1, 1, S, D)
+        out = self.policy.heads(self.policy.transformer(torch.cat(list(self.steps), 1)))  # H' = steps so far
+        arm = out["arm"][0, -1].cpu().numpy()  # (6,)
+        gripper = 1.0 if out["gripper_logit"][0, -1].item() > 0 else -1.0
+        return np.append(arm, gripper).astype(np.float32)  # (7,)
+
+
+def benchmark(n_steps=200):
+    """Mean ms per PolicyRunner.act of the tiny-default DTP with a full history (random weights: the time
+    does not depend on them)."""
+    vocab = Vocabulary.build(["open the drawer"])
+    config = PolicyConfig(vocab_size=len(vocab), max_len=vocab.max_len)
+    runner = PolicyRunner(DTPPolicy(config), vocab)
+    runner.reset("open the drawer")
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 256, (config.image_size, config.image_size, 3), dtype=np.uint8)
+    state, traj = rng.normal(size=7).astype(np.float32), rng.uniform(-1, 1, (config.n_points, 2))
+    for _ in range(2 * config.history):  # warm-up, and fill the history
+        runner.act(rgb, state, traj)
+    t0 = time.perf_counter()
+    for _ in range(n_steps):
+        runner.act(rgb, state, traj)
+    ms = 1000 * (time.perf_counter() - t0) / n_steps
+    n_params = sum(p.numel() for p in runner.policy.parameters())
+    print(f"PolicyRunner.act: {ms:.2f} ms/step over {n_steps} steps (DTP, history={config.history}, dim={config.dim}, "
+          f"{n_params / 1e6:.2f} M parameters, torch threads={torch.get_num_threads()})")
+    return ms
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--benchmark", action="store_true", help="time one control step of PolicyRunner.act")
+    args = parser.parse_args()
+    if not args.benchmark:
+        parser.error("nothing to do: pass --benchmark (training is python train.py --stage policy)")
+    benchmark()
