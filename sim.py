@@ -47,9 +47,9 @@ FORMAT_VERSION = 1                  # of the demonstration file; bump when its k
 STEP_BUDGET = 160                   # control steps per subtask in evaluation: ~2x the expert's longest
 
 # Geometry (m). Fixtures sit at fixed places per scene; every one keeps its orientation.
-BLOCK_HALF = 0.0225                 # 4.5 cm cubes: fit the 8 cm gripper opening at any yaw
+BLOCK_HALF = 0.025                  # 5 cm cubes: fit the 8 cm gripper opening at any yaw
 BLOCK_ROWS_X = (0.37, 0.47, 0.57)   # blocks stand in three rows so a push along y never hits another block
-BLOCK_Y_RANGE = 0.08                # |y| of a block's sampled position
+BLOCK_Y_RANGE = 0.07                # |y| of a block's sampled position
 BLOCK_YAW_RAD = math.radians(15)    # small yaw range: the gripper grasps without turning
 DRAWER_TRAVEL = 0.12                # the drawer opens towards the robot (-x)
 SLIDER_TRAVEL = 0.20                # the sliding door moves to the left (-y)
@@ -64,10 +64,10 @@ LIFT_SUCCESS = 0.05
 
 # Scene variants differ as CALVIN's do: table colour and where the fixtures stand (xy of each base).
 SCENE_LAYOUTS = {
-    "A": dict(table=(0.78, 0.64, 0.47, 1), drawer=(0.54, -0.35), slider=(0.80, 0.00), button=(0.37, 0.32), switch=(0.60, 0.33)),
-    "B": dict(table=(0.55, 0.42, 0.30, 1), drawer=(0.54, 0.35), slider=(0.80, 0.00), button=(0.37, -0.32), switch=(0.60, -0.33)),
-    "C": dict(table=(0.70, 0.70, 0.72, 1), drawer=(0.50, -0.35), slider=(0.80, 0.06), button=(0.60, 0.33), switch=(0.37, 0.32)),
-    "D": dict(table=(0.42, 0.45, 0.52, 1), drawer=(0.50, 0.35), slider=(0.80, -0.06), button=(0.60, -0.33), switch=(0.37, -0.32)),
+    "A": dict(table=(0.78, 0.64, 0.47, 1), drawer=(0.54, -0.40), slider=(0.80, 0.00), button=(0.38, 0.37), switch=(0.60, 0.37)),
+    "B": dict(table=(0.55, 0.42, 0.30, 1), drawer=(0.54, 0.40), slider=(0.80, 0.00), button=(0.38, -0.37), switch=(0.60, -0.37)),
+    "C": dict(table=(0.70, 0.70, 0.72, 1), drawer=(0.50, -0.40), slider=(0.80, 0.06), button=(0.60, 0.37), switch=(0.38, 0.37)),
+    "D": dict(table=(0.42, 0.45, 0.52, 1), drawer=(0.50, 0.40), slider=(0.80, -0.06), button=(0.60, -0.37), switch=(0.38, -0.37)),
 }
 BLOCK_COLOURS = {"red": (0.85, 0.15, 0.15, 1), "blue": (0.15, 0.3, 0.85, 1), "pink": (0.95, 0.5, 0.75, 1)}
 
@@ -185,6 +185,15 @@ def task_success(task, start, now):
     return on_table and (dy < -PUSH_SUCCESS if name.endswith("left") else dy > PUSH_SUCCESS)
 
 
+def symbolic_state(s):
+    """The symbolic state (as in a Chain) that a scene state from env.scene_state() is in."""
+    sym = {"drawer": "open" if s["drawer"] > DRAWER_TRAVEL / 2 else "closed",
+           "slider": "left" if s["slider"] > SLIDER_TRAVEL / 2 else "right", "led": s["led"], "lightbulb": s["lightbulb"]}
+    for colour, b in s["blocks"].items():
+        sym[f"{colour}_block"] = "lifted" if b["grasped"] and b["pos"][2] > BLOCK_HALF + LIFT_SUCCESS / 2 else "table"
+    return sym
+
+
 # ---------------------------------------------------------------------------------------------
 # 3. the scene
 # ---------------------------------------------------------------------------------------------
@@ -278,27 +287,33 @@ class Camera:
     """The static camera. intrinsics K (3x3) and extrinsics (4x4 world -> camera, OpenCV axes: x right,
     y down, z forward) give pixel (u, v) = (column, row) with the point drawn in rgb[int(v), int(u)]."""
     image_size: int
-    eye: tuple = (1.10, 0.0, 1.15)
-    target: tuple = (0.45, 0.0, 0.0)
+    eye: tuple = (1.00, 0.0, 1.20)
+    target: tuple = (0.50, 0.0, 0.0)
     up: tuple = (-1.0, 0.0, 0.0)
-    fov_deg: float = 42.0  # vertical field of view
+    fov_deg: float = 45.0  # vertical field of view
 
     def __post_init__(self):
         self.view = p.computeViewMatrix(self.eye, self.target, self.up)
         self.proj = p.computeProjectionMatrixFOV(self.fov_deg, 1.0, 0.05, 5.0)
         gl_view = np.array(self.view).reshape(4, 4).T                     # PyBullet's matrices are column-major
         self.extrinsics = np.diag([1.0, -1.0, -1.0, 1.0]) @ gl_view       # OpenGL camera (y up, -z ahead) -> OpenCV
-        f = self.image_size / (2 * math.tan(math.radians(self.fov_deg) / 2))
+        f = self.image_size / (2 * math.tan(math.radians(self.fov_deg) / 2))  # the fov is vertical
+        # TinyRenderer puts pixel centres at (column, row + 1) of the ideal pinhole with the principal point at
+        # the image centre (measured against a sphere's mask); shifting the principal point by half a pixel
+        # makes pixel (row, column) span [column, column + 1) x [row, row + 1).
         c = self.image_size / 2
-        self.intrinsics = np.array([[f, 0, c], [0, f, c], [0, 0, 1.0]])
+        self.intrinsics = np.array([[f, 0, c + 0.5], [0, f, c - 0.5], [0, 0, 1.0]])
 
-    def render(self, client, segmentation=False):
-        """(H, W, 3) uint8 rgb, and the (H, W) body-id mask when `segmentation`."""
+    def render(self, client, background, segmentation=False):
+        """(H, W, 3) uint8 rgb with `background` (rgb 0..1) where nothing is drawn, and the (H, W) body-id
+        mask when `segmentation`."""
         flags = 0 if segmentation else p.ER_NO_SEGMENTATION_MASK
-        _, _, rgb, _, seg = p.getCameraImage(self.image_size, self.image_size, self.view, self.proj,
-                                             renderer=p.ER_TINY_RENDERER, flags=flags, physicsClientId=client)
-        rgb = np.asarray(rgb, np.uint8).reshape(self.image_size, self.image_size, 4)[:, :, :3]
-        return (rgb, np.asarray(seg).reshape(self.image_size, self.image_size)) if segmentation else rgb
+        size = (self.image_size, self.image_size)
+        _, _, rgb, depth, seg = p.getCameraImage(*size, self.view, self.proj, renderer=p.ER_TINY_RENDERER,
+                                                 flags=flags, physicsClientId=client)
+        rgb = np.array(np.reshape(rgb, (*size, 4))[:, :, :3], np.uint8)
+        rgb[np.reshape(depth, size) >= 1.0] = np.round(np.multiply(background[:3], 255))  # the far plane: empty
+        return (rgb, np.reshape(seg, size)) if segmentation else rgb
 
 
 # ---------------------------------------------------------------------------------------------
@@ -308,7 +323,7 @@ ARM_JOINTS = list(range(7))
 FINGER_JOINTS = [9, 10]
 GRASP_LINK = 11                                     # panda_grasptarget: between the finger pads
 Q_DOWN = p.getQuaternionFromEuler([math.pi, 0, 0])  # gripper pointing down, fingers closing along y
-HOME_XYZ = (0.40, 0.0, 0.16)
+HOME_XYZ = (0.30, 0.0, 0.18)
 HOME_Q = [0.0, -0.2, 0.0, -2.3, 0.0, 2.1, math.pi / 4]
 
 
@@ -350,8 +365,13 @@ class TabletopEnv:
         p.resetSimulation(physicsClientId=c)
         p.setGravity(0, 0, -9.81, physicsClientId=c)
         p.setTimeStep(1.0 / PHYSICS_HZ, physicsClientId=c)
-        col, vis = _boxes(c, [((0.6, 0.75, 0.02), (0.35, 0, -0.02), self.layout["table"])])
-        self.table = p.createMultiBody(0, col, vis, physicsClientId=c)
+        # The table is invisible: render() paints it into the empty pixels, which saves a third of the
+        # rendering time (TinyRenderer's cost is mostly filled pixels; a lit plane has one colour anyway).
+        col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.8, 1.0, 0.02], physicsClientId=c)
+        self.table = p.createMultiBody(0, col, -1, [0.4, 0, -0.02], physicsClientId=c)
+        p.changeVisualShape(self.table, -1, rgbaColor=[0, 0, 0, 0], physicsClientId=c)  # else its collision box is drawn
+        # Low table friction (x 1.0 of a block = 0.4) so that a pushed cube slides rather than tips over.
+        p.changeDynamics(self.table, -1, lateralFriction=0.4, physicsClientId=c)
         self.robot = p.loadURDF(self.urdf, useFixedBase=True, physicsClientId=c)
         for j, q in zip(ARM_JOINTS + FINGER_JOINTS, HOME_Q + [FINGER_OPEN_M] * 2):
             p.resetJointState(self.robot, j, q, physicsClientId=c)
@@ -363,6 +383,10 @@ class TabletopEnv:
         for j in FINGER_JOINTS:  # friction multiplies across a contact: 1.5 x 1.0 holds a cube
             p.changeDynamics(self.robot, j, lateralFriction=1.5, frictionAnchor=True, physicsClientId=c)
         self.fixtures = build_fixtures(c, self.layout)
+        # Bodies that rest on or hang above the table never need contacts with it: ~40 % less physics time.
+        p.setCollisionFilterPair(self.robot, self.table, -1, -1, 0, physicsClientId=c)
+        for name in ("drawer", "slider", "button", "switch"):
+            p.setCollisionFilterPair(self.fixtures[name], self.table, 0, -1, 0, physicsClientId=c)
         self._set_fixture_state(sym)
         self.blocks = self._place_blocks(sym["block_rows"], rng)
         self.gripper_cmd = 1.0
@@ -381,7 +405,7 @@ class TabletopEnv:
         p.resetJointState(f["drawer"], 0, DRAWER_TRAVEL if sym["drawer"] == "open" else 0.0, physicsClientId=c)
         p.resetJointState(f["slider"], 0, SLIDER_TRAVEL if sym["slider"] == "left" else 0.0, physicsClientId=c)
         p.resetJointState(f["switch"], 0, SWITCH_TRAVEL if sym["lightbulb"] else 0.0, physicsClientId=c)
-        self.led, self.button_down = int(sym["led"]), False
+        self.led, self.button_down, self.shown = int(sym["led"]), False, {}
         self._update_lights()
 
     def _place_blocks(self, rows, rng):
@@ -443,7 +467,9 @@ class TabletopEnv:
         self.button_down = depth > BUTTON_TRIGGER / 2 if self.button_down else depth > BUTTON_TRIGGER
         self.bulb = int(p.getJointState(self.fixtures["switch"], 0, physicsClientId=self.client)[0] > SWITCH_TRAVEL / 2)
         for name, on, rgba in (("led", self.led, (0.1, 1.0, 0.1, 1)), ("bulb", self.bulb, (1.0, 0.95, 0.3, 1))):
-            p.changeVisualShape(self.fixtures[name], -1, rgbaColor=rgba if on else DARK, physicsClientId=self.client)
+            if self.shown.get(name) != on:  # recolour only on a change
+                p.changeVisualShape(self.fixtures[name], -1, rgbaColor=rgba if on else DARK, physicsClientId=self.client)
+                self.shown[name] = on
 
     # -- observing --
     def _grasp_pose(self):
@@ -464,7 +490,7 @@ class TabletopEnv:
         return {"rgb": self.render(), "state": state}
 
     def render(self):
-        return self.camera.render(self.client)
+        return self.camera.render(self.client, self.layout["table"])
 
     def held_block(self):
         """The colour of the block touching both fingers, or None."""
@@ -513,39 +539,47 @@ class Expert:
 
     def reset(self, task, instruction=None):
         self.task = as_task(task)
-        self.plan = self._plan()  # [(xyz, gripper, hold steps after reaching)]
+        self.plan = self._clear_plan()  # [(xyz, gripper, hold steps after reaching)]
+        self.looked = False             # the task's own waypoints are planned once the gripper is clear
         self.i, self.waited = 0, 0
 
     def act(self, obs):
         xyz, euler = self.env._grasp_pose()
         target, grip, hold = self.plan[self.i]
-        if np.linalg.norm(target - xyz) < REACHED_M and self.i < len(self.plan) - 1:
-            self.waited += 1
-            if self.waited > hold:
+        if np.linalg.norm(target - xyz) < REACHED_M and self.waited >= hold:
+            if self.i == len(self.plan) - 1 and not self.looked:
+                # Plan from the scene as it is now: a block pushed a moment ago has stopped sliding.
+                self.plan += self._task_plan(xyz)
+                self.looked = True
+            if self.i < len(self.plan) - 1:
                 self.i, self.waited = self.i + 1, 0
-                target, grip, _ = self.plan[self.i]
+                target, grip, hold = self.plan[self.i]
+        elif np.linalg.norm(target - xyz) < REACHED_M:
+            self.waited += 1
         move = (target - xyz) / POS_STEP_M
         move *= min(1.0, EXPERT_SPEED / max(np.linalg.norm(move), 1e-9))
         turn = np.clip(-euler / ROT_STEP_RAD, -1, 1)  # undo any drift back to pointing down
         return np.concatenate([move, turn, [grip]]).astype(np.float32)
 
-    def _plan(self):
-        env, name = self.env, self.task.name
-        s = env.scene_state()
-        e = env.ee_position()
-        grip = OPEN if name.startswith("lift") else CLOSE
-        plan = []
-        held = env.held_block()
-        if held is not None:  # put the block lifted in the previous subtask back on the table
+    def _grip(self):
+        return OPEN if self.task.name.startswith("lift") else CLOSE
+
+    def _clear_plan(self):
+        """Put down a block lifted in the previous subtask, then rise straight up to TRAVEL_Z."""
+        e, plan = self.env.ee_position(), []
+        held = self.env.held_block() is not None
+        if held:
             down = np.array([e[0], e[1], BLOCK_HALF + 0.004])
             plan += [(down, CLOSE, 0), (down, OPEN, 8)]
-            e = down
-        approach, act = self._approach_and_act(name, s)
         # Rise with the fingers open after a put-down, so they do not grab the block again.
-        plan.append((np.array([e[0], e[1], TRAVEL_Z]), OPEN if held else grip, 0))
-        plan.append((np.array([approach[0], approach[1], TRAVEL_Z]), grip, 0))
-        plan.append((np.array(approach), grip, 0))
-        return plan + act
+        plan.append((np.array([e[0], e[1], TRAVEL_Z]), OPEN if held else self._grip(), 0))
+        return plan
+
+    def _task_plan(self, e):
+        """From above the scene: travel at TRAVEL_Z, descend, do the task."""
+        approach, act = self._approach_and_act(self.task.name, self.env.scene_state())
+        grip = self._grip()
+        return [(np.array([approach[0], approach[1], TRAVEL_Z]), grip, 0), (np.array(approach), grip, 0)] + act
 
     def _approach_and_act(self, name, s):
         """Where to descend to, and the waypoints that do the task from there."""
@@ -589,7 +623,7 @@ class Expert:
             return grasp, [(grasp, CLOSE, 8), (np.array([bx, by, 0.13]), CLOSE, 0)]
         side = BLOCK_REACH + FINGER_HALF_Y
         sign = 1.0 if name.endswith("left") else -1.0   # left is -y: start on the +y side
-        z = 0.025
+        z = 0.022  # fingertips 13 mm above the table: push low, the cube must not tip
         start = by + sign * (side + 0.012)
         end = by - sign * (PUSH_DISTANCE - side)
         return (bx, start, z), [(np.array([bx, end, z]), CLOSE, 0)]

@@ -7,6 +7,155 @@ import torch
 
 
 # ==== sim ====
+import pybullet  # noqa: E402
+import sim  # noqa: E402
+from dtm import project_points  # noqa: E402
+
+
+def _state_for(task, seed):
+    """A chain's initial state, changed so that `task`'s precondition holds."""
+    state = dict(sim.sample_chain(seed).initial_state)
+    state.update(sim.TASKS[task].condition)
+    return state
+
+
+@pytest.fixture(scope="module")
+def expert_runs():
+    """The expert on every task from two states (scene, block positions, fixtures, robot start differ):
+    a fresh reset, and right after the expert has done another task. [(task, ok, start, now)]"""
+    runs = []
+    for k, task in enumerate(sim.TASK_NAMES):
+        env = sim.TabletopEnv(sim.SCENES[k % len(sim.SCENES)])
+        expert = sim.Expert(env)
+        for trial in range(2):
+            obs, _ = env.reset(seed=100 + 2 * k + trial, options={"initial_state": _state_for(task, k + 10 * trial)})
+            if trial == 1:  # carry on from another task's end, as in a chain (no reset)
+                before = "turn_on_led" if sim.TASKS[task].category != "led" else "open_drawer"
+                env.reset(seed=200 + k, options={"initial_state": {**_state_for(task, k), **sim.TASKS[before].condition}})
+                ok, obs = sim.run_subtask(env, expert, before, "", env._obs())
+                assert ok, f"expert failed {before}"
+            start = env.scene_state()
+            ok, obs = sim.run_subtask(env, expert, task, "", obs)
+            runs.append((task, ok, start, env.scene_state()))
+        env.close()
+    return runs
+
+
+def test_expert_solves_every_task_from_different_states(expert_runs):
+    failed = [task for task, ok, _, _ in expert_runs if not ok]
+    assert not failed, f"expert failed {failed}"
+    assert {task for task, *_ in expert_runs} == set(sim.TASK_NAMES)
+
+
+def test_oracle_says_no_when_another_task_was_done(expert_runs):
+    for task, ok, start, now in expert_runs:
+        assert sim.task_success(task, start, now)
+        wrong = [other for other in sim.TASK_NAMES if other != task and sim.task_success(other, start, now)]
+        assert not wrong, f"after {task} the oracle also accepts {wrong}"
+        assert sim.symbolic_state(now)[next(iter(sim.TASKS[task].condition))] == \
+            sim.apply_effect(sim.symbolic_state(start), task)[next(iter(sim.TASKS[task].condition))]
+
+
+def test_tasks_and_chains_follow_calvins_rules():
+    assert len(sim.TASKS) >= 10 and len(sim.CATEGORIES) >= 5 and sim.TASK_NAMES == sorted(sim.TASKS)
+    for task in sim.TASKS.values():
+        assert len(task.instructions) >= 3
+        assert all(text.replace(" ", "").isalpha() and text == text.lower() for text in task.instructions)
+    for seed in list(range(100)) + [sim.EVAL_SEED_OFFSET + i for i in range(100)]:
+        chain = sim.sample_chain(seed)
+        assert len(chain.tasks) == 5
+        assert len({sim.TASKS[t].category for t in chain.tasks}) == 5, chain.tasks
+        state = chain.initial_state
+        for task in chain.tasks:
+            assert sim.TASKS[task].precondition(state), (seed, chain.tasks, task, state)
+            state = sim.apply_effect(state, task)
+    assert sim.sample_chain(3).tasks == sim.sample_chain(3).tasks
+    # reset builds the chain's symbolic initial state
+    env = sim.TabletopEnv("B")
+    for seed in range(4):
+        chain = sim.sample_chain(seed)
+        env.reset(seed=seed, options={"initial_state": chain.initial_state})
+        sym = sim.symbolic_state(env.scene_state())
+        assert all(chain.initial_state[k] == v for k, v in sym.items()), (sym, chain.initial_state)
+    env.close()
+
+
+@pytest.mark.parametrize("image_size", [64, 200])
+def test_projection_matches_where_the_renderer_draws_a_sphere(image_size):
+    """project_points against the centroid of a small sphere in PyBullet's segmentation mask (same camera)."""
+    camera = sim.Camera(image_size)
+    client = pybullet.connect(pybullet.DIRECT)
+    radius = 0.04 if image_size == 64 else 0.015  # a few pixels across
+    vis = pybullet.createVisualShape(pybullet.GEOM_SPHERE, radius=radius, physicsClientId=client)
+    ball = pybullet.createMultiBody(0, -1, vis, [0, 0, 0], physicsClientId=client)
+    rng = np.random.default_rng(image_size)
+    errors = []
+    for _ in range(24):
+        xyz = rng.uniform([0.25, -0.4, 0.0], [0.8, 0.4, 0.3])  # the workspace
+        pybullet.resetBasePositionAndOrientation(ball, xyz, [0, 0, 0, 1], physicsClientId=client)
+        _, seg = camera.render(client, (0, 0, 0), segmentation=True)
+        rows, cols = np.nonzero(seg == ball)
+        assert len(rows) >= 4, "sphere not visible"
+        centroid = np.array([cols.mean() + 0.5, rows.mean() + 0.5])  # pixel i covers [i, i + 1)
+        errors.append(np.linalg.norm(project_points(xyz, camera.intrinsics, camera.extrinsics) - centroid))
+    pybullet.disconnect(client)
+    assert np.mean(errors) < 0.5 and np.max(errors) < 1.0, errors
+
+
+def test_same_seed_and_actions_give_identical_observations():
+    actions = np.random.default_rng(0).uniform(-1, 1, (40, 7))
+    envs = [sim.TabletopEnv("C"), sim.TabletopEnv("C")]
+    runs = []
+    for env in envs + envs[:1]:  # two clients, and one env reset a second time
+        obs, _ = env.reset(seed=7)
+        frames = [obs]
+        for a in actions:
+            frames.append(env.step(a)[0])
+        runs.append(frames)
+    for other in runs[1:]:
+        for a, b in zip(runs[0], other):
+            np.testing.assert_array_equal(a["rgb"], b["rgb"])
+            np.testing.assert_array_equal(a["state"], b["state"])
+    assert not np.array_equal(runs[0][0]["rgb"], runs[0][-1]["rgb"])  # the robot did move
+    for env in envs:
+        env.close()
+
+
+def test_bad_actions_raise_value_error():
+    env = sim.TabletopEnv("A")
+    env.reset(seed=0)
+    for bad in (np.zeros(6), np.zeros((1, 7)), [0, 0, 0, 0, 0, 0, np.nan], [np.inf] + [0] * 6):
+        with pytest.raises(ValueError):
+            env.step(bad)
+    obs, *_ = env.step(np.full(7, 5.0))  # out of range is clipped, not an error
+    assert obs["rgb"].shape == (64, 64, 3) and obs["rgb"].dtype == np.uint8 and obs["state"].dtype == np.float32
+    env.close()
+
+
+def test_demonstrations_replay_and_bad_files_are_reported(tmp_path):
+    path = str(tmp_path / "demos.npz")
+    sim.collect_demonstrations(path, n_chains=1, seed=5, progress=False)
+    d = sim.load_demonstrations(path)
+    T = len(d["rgb"])
+    assert T > 0 and d["seg_start"][0] == 0 and d["seg_end"][-1] == T
+    np.testing.assert_array_equal(d["seg_start"][1:], d["seg_end"][:-1])  # every frame in one segment
+    np.testing.assert_allclose(d["ee_xyz"], d["state"][:, :3], atol=1e-6)
+    # replaying the recorded actions from the same seed reproduces the recorded frames
+    env = sim.TabletopEnv("A")
+    obs, _ = env.reset(seed=5, options={"initial_state": sim.sample_chain(5).initial_state})
+    for t in range(T):
+        np.testing.assert_array_equal(obs["rgb"], d["rgb"][t])
+        obs = env.step(d["action"][t])[0]
+    env.close()
+    with pytest.raises(FileNotFoundError):
+        sim.load_demonstrations(str(tmp_path / "missing.npz"))
+    raw = open(path, "rb").read()
+    open(tmp_path / "cut.npz", "wb").write(raw[: len(raw) // 2])
+    with pytest.raises(ValueError, match="truncated"):
+        sim.load_demonstrations(str(tmp_path / "cut.npz"))
+    np.savez(tmp_path / "old.npz", **{**d, "format_version": np.array(sim.FORMAT_VERSION - 1)})
+    with pytest.raises(ValueError, match="stale"):
+        sim.load_demonstrations(str(tmp_path / "old.npz"))
 
 
 # ==== dtm ====
