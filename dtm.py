@@ -1,9 +1,10 @@
 """Stage 1 of the Diffusion Trajectory-guided Policy: the Diffusion Trajectory Model (paper Section III-C).
 
     python train.py --stage dtm          # collect demos if needed, train, evaluate -> runs/dtm.pt, runs/dtm_samples.png
+    python dtm.py                        # batch-1 sampling latency of runs/dtm.pt (DDIM-10 and DDPM-K)
 
 In:  the static-camera image o_t, the instruction l.   Out: p_{t:T}, N future end-effector pixels (normalised).
-  1. labels (III-C-1): end-effector world xyz --(K, extrinsics)--> pixels (u, v) --> p_{t:T} per frame, N points
+  1. labels (III-C-1): end-effector world xyz --(intrinsics, extrinsics)--> pixels (u, v) --> p_{t:T} per frame, N points
   2. encoders: image -> P patch tokens, instruction -> one language token
   3. DDPM (III-C-2, Eq. (4)-(6)): noise schedule, forward noising, reverse step, K-step and DDIM samplers
   4. the denoiser eps_theta(o_t, l, p^k, k): a causal transformer decoder over the N noisy points
@@ -31,8 +32,8 @@ import torch.nn.functional as F
 def project_points(points_world, intrinsics, extrinsics):
     """OpenCV pinhole projection of world points to continuous pixels (u, v) = (column, row).
 
-    points_world (..., 3) world xyz; intrinsics (3, 3) K; extrinsics (4, 4) world -> camera (OpenCV axes:
-    x right, y down, z forward). Returns (..., 2). With sim.py's K (principal point at the image centre,
+    points_world (..., 3) world xyz; intrinsics (3, 3) pinhole matrix; extrinsics (4, 4) world -> camera (OpenCV axes:
+    x right, y down, z forward). Returns (..., 2). With sim.py's intrinsics (principal point at the image centre,
     pixel i spanning [i, i + 1)) a point falls in pixel rgb[int(v), int(u)]. numpy in, numpy out.
     """
     points_world = np.asarray(points_world, dtype=np.float64)
@@ -56,7 +57,8 @@ def make_labels(ee_xyz, seg_start, seg_end, intrinsics, extrinsics, image_size, 
     """The labels p_{t:T} for every frame t: the end-effector pixels from t to its segment's end, resampled.
 
     ee_xyz (T, 3) end-effector world xyz per frame; seg_start, seg_end (S,) frame ranges [start, end).
-    Returns ntraj (T, N, 2) float32 in [-1, 1]. Frames outside every segment stay NaN (sim.py has none).
+    Returns ntraj (T, N, 2) float32, in [-1, 1] while the end effector is in view. Frames outside every
+    segment stay NaN (sim.py has none).
     The remaining path has end - t frames, a different count for every t; linear interpolation on the
     frame index resamples it to N points, so the first point is the current pixel and the last the end.
     """
@@ -390,3 +392,20 @@ def load_dtm(path, device="cpu"):
         raise ValueError(f"{path} was written by another configuration of dtm.py ({err}); "
                          f"retrain with: python train.py --stage dtm") from err
     return model.to(device).eval(), Vocabulary.from_dict(ckpt["vocab"]), config
+
+
+if __name__ == "__main__":
+    # python dtm.py [runs/dtm.pt]: batch-1 sampling latency of a trained DTM (what evaluate.py pays per query)
+    import sys
+    import time
+    model, vocab, config = load_dtm(sys.argv[1] if len(sys.argv) > 1 else "runs/dtm.pt")
+    rgb = torch.rand(1, 3, config.image_size, config.image_size)               # (1, 3, H, W)
+    tokens = vocab.encode(" ".join(vocab.words[1:3]))[None]                   # (1, L)
+    for method, steps, repeats in (("ddim", config.ddim_steps, 50), ("ddpm", None, 5)):
+        for _ in range(3):
+            model.sample(rgb, tokens, method=method, steps=steps)             # warm-up
+        t0 = time.perf_counter()
+        for _ in range(repeats):
+            model.sample(rgb, tokens, method=method, steps=steps)
+        name = f"DDIM-{steps}" if method == "ddim" else f"DDPM-{config.K}"
+        print(f"{name}, batch 1, {torch.get_num_threads()} threads: {(time.perf_counter() - t0) / repeats * 1000:.1f} ms")

@@ -75,17 +75,17 @@ class DTMConfig:
     heads: int = 4  # attention heads (dim must be divisible by it)
     K: int = 100  # DDPM diffusion steps (Diffusion Policy: 100)
     dropout: float = 0.0  # dropout in the denoiser's MLPs
-    steps: int = 1500  # optimiser steps
+    steps: int = 1200  # optimiser steps
     batch_size: int = 64  # frames per optimiser step
-    lr: float = 1e-3  # peak AdamW learning rate (linear warm-up, then cosine decay to 0)
+    lr: float = 2e-3  # peak AdamW learning rate (linear warm-up, then cosine decay to 0)
     warmup: int = 100  # linear warm-up steps
     weight_decay: float = 1e-4  # AdamW weight decay
     ema: float = 0.995  # decay of the weights' moving average that is saved and evaluated (Diffusion Policy; 0: off)
     val_fraction: float = 0.15  # fraction of chains (the last ones by seg_chain) held out for validation
     log_every: int = 100  # steps between log lines
-    val_every: int = 500  # steps between validation passes (ADE of DDIM samples)
+    val_every: int = 400  # steps between validation passes (ADE of DDIM samples)
     val_frames: int = 128  # held-out frames per validation pass
-    eval_frames: int = 512  # held-out frames in the final ADE/FDE table
+    eval_frames: int = 256  # held-out frames in the final ADE/FDE table (DDPM-K costs ~30 ms a frame on a CPU)
     ddim_steps: int = 10  # steps of the DDIM sampler in validation and in the table
     data: str = ""  # demonstrations file; "" = data/demos_<preset>.npz
     seed: int = 0  # seed of initialisation, batches, the validation frames and sampling
@@ -111,7 +111,8 @@ class DTMConfig:
 # The bigger preset overrides a few fields (README: its measured time).
 DTM_PRESETS = {
     "tiny": {},
-    "preset": dict(n_chains=200, dim=128, layers=4, steps=8000, batch_size=128, val_every=1000, log_every=200),
+    "preset": dict(n_chains=120, dim=96, layers=3, steps=4000, lr=1e-3, warmup=200, val_every=1000, log_every=200,
+                   eval_frames=512),
 }
 
 
@@ -121,6 +122,8 @@ def load_or_collect_demos(path, *, n_chains, scenes, image_size):
     if not os.path.exists(path):
         print(f"{path} not found: collecting {n_chains} chains in scene(s) {','.join(scenes)} at {image_size} px")
         sim.collect_demonstrations(path, n_chains=n_chains, scenes=scenes, image_size=image_size, progress=True)
+    else:
+        print(f"using the existing {path} (delete it to collect again with other n_chains / scenes)")
     demos = sim.load_demonstrations(path)  # a stale or truncated file raises a clear error here
     if int(demos["image_size"]) != image_size:
         raise SystemExit(f"error: {path} holds {int(demos['image_size'])} px frames but image_size={image_size}; "
