@@ -148,9 +148,10 @@ def pixel_errors(uv, uv_true):
     return dist.mean().item(), dist[:, -1].mean().item()
 
 
-def save_dtm_samples(path, rgb, instructions, ntraj, samples):
-    """Fig. 6 of the paper in miniature: generated (several DDIM samples, coloured) against true (white) p_{t:T}
-    on held-out frames. rgb (F, H, W, 3) uint8; ntraj (F, N, 2), samples (F, S, N, 2) normalised."""
+def save_trajectory_grid(path, rgb, titles, ntraj, samples, suptitle):
+    """Trajectories drawn over their frames: true p_{t:T} white dashed (dot: the current pixel) and, in colours,
+    generated ones (Fig. 6 of the paper in miniature). rgb (F, H, W, 3) uint8; ntraj (F, N, 2) and
+    samples (F, S, N, 2) normalised, S >= 0 samples per frame."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -161,17 +162,16 @@ def save_dtm_samples(path, rgb, instructions, ntraj, samples):
     fig, axes = plt.subplots(rows, cols, figsize=(2.6 * cols, 2.9 * rows), squeeze=False)
     for ax in axes.flat:
         ax.axis("off")
-    for ax, image, text, true, gen in zip(axes.flat, rgb, instructions, ntraj, samples):
+    for ax, image, text, true, gen in zip(axes.flat, rgb, titles, ntraj, samples):
         ax.imshow(image, extent=(0, size, size, 0))  # pixel (u, v) covers [u, u + 1) x [v, v + 1)
         for g, colour in zip(gen, ("yellow", "cyan", "magenta", "orange")):
             uv = dtm.denormalise_pixels(g, size)  # (N, 2)
             ax.plot(uv[:, 0], uv[:, 1], "-", color=colour, lw=1.2)
         uv = dtm.denormalise_pixels(true, size)  # (N, 2)
-        ax.plot(uv[:, 0], uv[:, 1], "--", color="white", lw=1.5)
-        ax.plot(uv[0, 0], uv[0, 1], "o", color="white", ms=3)
+        ax.plot(uv[:, 0], uv[:, 1], "--", color="white", lw=1.5, marker=".", ms=3)
+        ax.plot(uv[0, 0], uv[0, 1], "o", color="white", ms=4)
         ax.set_title(text, fontsize=7)
-    fig.suptitle("DTM: generated p_{t:T} (DDIM, colours; one per noise seed) vs. true (white dashed), held-out frames",
-                 fontsize=8)
+    fig.suptitle(suptitle, fontsize=8)
     fig.tight_layout()
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
     tmp = f"{path}.tmp{os.getpid()}.png"
@@ -249,6 +249,12 @@ def train_dtm(preset, overrides, device):
         idx = torch.as_tensor(idx, device=device)
         return rgb_all[idx], tokens_seg[frame_seg_t[idx]], ntraj_t[idx]  # (B, 3, H, W) uint8, (B, L), (B, N, 2)
 
+    # The labels of two training segments at four moments each: p_{t:T} shrinks towards the segment's end.
+    shown = [int(start + f * (end - 1 - start)) for start, end in zip(seg_start[:2], seg_end[:2]) for f in (0, 0.33, 0.66, 0.9)]
+    save_trajectory_grid(os.path.join("runs", "dtm_labels.png"), demos["rgb"][shown],
+                         [f"{demos['seg_instruction'][frame_seg[t]]}, t={t - seg_start[frame_seg[t]]}" for t in shown],
+                         ntraj_all[shown], np.zeros((len(shown), 0)),
+                         f"labels p_{{t:T}}: end-effector pixels from t to the subtask's end, N={config.n_points} points")
     rng = np.random.default_rng(config.seed)
     val_pick = np.sort(rng.choice(val_idx, min(config.val_frames, len(val_idx)), replace=False))
     # The baselines need the task's training trajectories: the table uses held-out frames of tasks seen in training.
@@ -316,9 +322,10 @@ def train_dtm(preset, overrides, device):
     samples = torch.stack([net.sample(rgb.float() / 255.0, tokens, method="ddim", steps=config.ddim_steps,
                                       generator=torch.Generator(device=device).manual_seed(seed))
                            for seed in range(3)], 1)  # (F, 3, N, 2): three noise seeds per frame
-    save_dtm_samples(os.path.join("runs", "dtm_samples.png"), demos["rgb"][show],
-                     [str(demos["seg_instruction"][frame_seg[t]]) for t in show], ntraj.cpu(), samples.cpu())
-    print(f"saved runs/dtm.pt and runs/dtm_samples.png ({time.time() - t0:.0f} s since training started)")
+    save_trajectory_grid(os.path.join("runs", "dtm_samples.png"), demos["rgb"][show],
+                         [str(demos["seg_instruction"][frame_seg[t]]) for t in show], ntraj.cpu(), samples.cpu(),
+                         "DTM: generated p_{t:T} (DDIM, one colour per noise seed) vs. true (white), held-out frames")
+    print(f"saved runs/dtm.pt, runs/dtm_labels.png and runs/dtm_samples.png ({time.time() - t0:.0f} s since training started)")
     return metrics
 
 
