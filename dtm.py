@@ -102,11 +102,12 @@ class Vocabulary:
 
     def encode(self, text):
         """Instruction -> LongTensor (L,), padded with 0 or truncated to max_len. Unknown word -> ValueError."""
-        unknown = [w for w in text.split() if w not in self.index]
+        words = text.split()
+        unknown = [w for w in words if w not in self.index]
         if unknown:
             raise ValueError(f"unknown word(s) {unknown} in instruction {text!r}; the vocabulary is "
                              f"{self.words[1:]}")
-        ids = [self.index[w] for w in text.split()][: self.max_len]
+        ids = [self.index[w] for w in words][: self.max_len]
         return torch.tensor(ids + [0] * (self.max_len - len(ids)), dtype=torch.long)  # (L,)
 
     def to_dict(self):
@@ -143,8 +144,8 @@ class ImageEncoder(nn.Module):
 
     A 4 x 4 patchify convolution (a ViT's patch embedding) then one overlapping 3 x 3 stride-2 convolution,
     so each token sees a 12 px neighbourhood, plus a learned positional embedding per grid cell.
-    Non-overlapping first layer and ReLU: on a 2-core CPU this trains ~6x faster than three 3 x 3 stride-2
-    convolutions with GELU and GroupNorm, at no visible cost in trajectory error on 64 px frames."""
+    Why not three 3 x 3 stride-2 convolutions with GroupNorm: on this CPU their forward + backward took
+    195 ms for 64 frames, this stack 30 ms, and the image encoder is most of a DTM training step."""
 
     def __init__(self, *, image_size, dim):
         super().__init__()

@@ -328,7 +328,8 @@ def test_train_dtm_end_to_end_and_reload(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     train.main(["--stage", "dtm", "--device", "cpu", "--n_chains=3", "--steps=5", "--log_every=5", "--val_every=5",
                 "--val_frames=8", "--eval_frames=8", "--K=20", "--dim=32", "--heads=2"])
-    assert (tmp_path / "data" / "demos_tiny.npz").exists() and (tmp_path / "runs" / "dtm_samples.png").exists()
+    for name in ("data/demos_tiny.npz", "runs/dtm_labels.png", "runs/dtm_samples.png"):
+        assert (tmp_path / name).exists(), name
     model, vocab, config = dtm.load_dtm(str(tmp_path / "runs" / "dtm.pt"), "cpu")
     assert (config.K, config.dim, model.n_points) == (20, 32, 16)
     instruction = sim.TASKS[sim.TASK_NAMES[0]].instructions[0]  # every phrasing sim.py can ask is in the vocabulary
