@@ -380,7 +380,10 @@ def load_dtm(path, device="cpu"):
     from train import DTMConfig  # the config dataclass lives with the training script; imported late (train imports dtm)
     if not os.path.exists(path):
         raise FileNotFoundError(f"no DTM checkpoint at {path}; train one with: python train.py --stage dtm")
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as err:  # a truncated or foreign file: pickle, zip and torch errors alike
+        raise ValueError(f"{path} is not a readable checkpoint ({err}); retrain with: python train.py --stage dtm") from err
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         found = ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__
         raise ValueError(f"{path} is not a DTM checkpoint of format {CHECKPOINT_FORMAT!r} (found {found!r}); "

@@ -312,6 +312,9 @@ def test_overfitting_one_batch():
 def test_load_dtm_rejects_missing_and_foreign_checkpoints(tmp_path):
     with pytest.raises(FileNotFoundError, match="train.py --stage dtm"):
         dtm.load_dtm(str(tmp_path / "none.pt"))
+    (tmp_path / "truncated.pt").write_bytes(b"PK\x03\x04 not a whole file")
+    with pytest.raises(ValueError, match="not a readable checkpoint"):
+        dtm.load_dtm(str(tmp_path / "truncated.pt"))
     torch.save({"format": "something-else"}, tmp_path / "other.pt")
     with pytest.raises(ValueError, match="format"):
         dtm.load_dtm(str(tmp_path / "other.pt"))
