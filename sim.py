@@ -4,6 +4,7 @@ instruction chains, a scripted expert and demonstration collection for both trai
     python sim.py --chains 20                        # the scripted expert on 20 evaluation chains (scene A)
     python sim.py --collect data/demos.npz --chains 20 --scenes A,B,C
     python sim.py --scenes-png runs/scenes.png       # a picture of the four scenes
+    taskset -c 0 python sim.py --speed --chains 20   # the expert's control steps/s on one core
 
 World frame: the robot base is at the origin on the table top (z = 0), x points away from the robot,
 y to the robot's left. The static camera faces the robot from across the table, so "left" and "right"
@@ -18,10 +19,10 @@ import argparse
 import dataclasses
 import math
 import os
-import sys
 import tempfile
 import time
 import zipfile
+import zlib
 
 import numpy as np
 import pybullet as p
@@ -201,7 +202,7 @@ def low_poly_panda_urdf():
     """The Panda URDF with its visual meshes pointed at the collision meshes: ~100k triangles less to render
     (18 ms -> 3 ms per 64 px frame with TinyRenderer). Written once into the temp folder."""
     root = os.path.join(pybullet_data.getDataPath(), "franka_panda")
-    path = os.path.join(tempfile.gettempdir(), f"dtp_panda_low_poly_{os.getuid()}.urdf")
+    path = os.path.join(tempfile.gettempdir(), f"dtp_panda_low_poly_{zlib.crc32(root.encode()):08x}.urdf")
     if not os.path.exists(path):
         text = open(os.path.join(root, "panda.urdf")).read()
         text = text.replace("package://meshes/visual/", f"{root}/meshes/collision/")
@@ -213,12 +214,12 @@ def low_poly_panda_urdf():
     return path
 
 
-def _boxes(client, parts, collide=True):
+def _boxes(client, parts):
     """One compound shape from (half_extents, centre, rgba) boxes; returns (collision id, visual id)."""
     half = [h for h, _, _ in parts]
     centre = [c for _, c, _ in parts]
     col = p.createCollisionShapeArray([p.GEOM_BOX] * len(parts), halfExtents=half, collisionFramePositions=centre,
-                                      physicsClientId=client) if collide else -1
+                                      physicsClientId=client)
     vis = p.createVisualShapeArray([p.GEOM_BOX] * len(parts), halfExtents=half, visualFramePositions=centre,
                                    rgbaColors=[c for _, _, c in parts], physicsClientId=client)
     return col, vis
@@ -271,6 +272,10 @@ def build_fixtures(client, layout):
     for name, travel in (("drawer", DRAWER_TRAVEL), ("slider", SLIDER_TRAVEL), ("button", BUTTON_TRAVEL),
                          ("switch", SWITCH_TRAVEL)):
         p.changeDynamics(ids[name], 0, jointLowerLimit=0.0, jointUpperLimit=travel, physicsClientId=client)
+    # Joint friction: a weak velocity motor towards 0. The button's spring: a weak position motor towards 0.
+    for name, force in (("drawer", 3.0), ("slider", 3.0), ("switch", 1.0)):
+        p.setJointMotorControl2(ids[name], 0, p.VELOCITY_CONTROL, targetVelocity=0, force=force, physicsClientId=client)
+    p.setJointMotorControl2(ids["button"], 0, p.POSITION_CONTROL, targetPosition=0, force=3.0, physicsClientId=client)
     # The LED and the bulb are visual-only bodies (nothing can bump into them) beside their controls.
     bx, by = layout["button"]
     sx, sy = layout["switch"]
@@ -350,7 +355,6 @@ class TabletopEnv:
         self.client = p.connect(p.DIRECT)
         self.camera = Camera(image_size)
         self.urdf = low_poly_panda_urdf()
-        self.sym = None
 
     def close(self):
         p.disconnect(self.client)
@@ -433,12 +437,6 @@ class TabletopEnv:
         finger = FINGER_OPEN_M if self.gripper_cmd > 0 else 0.0
         p.setJointMotorControlArray(self.robot, FINGER_JOINTS, p.POSITION_CONTROL, targetPositions=[finger] * 2,
                                     forces=[FINGER_FORCE_N] * 2, physicsClientId=self.client)
-        # Joint friction for the drawer, slider and switch; a weak spring pushes the button back up.
-        for name, force in (("drawer", 3.0), ("slider", 3.0), ("switch", 1.0)):
-            p.setJointMotorControl2(self.fixtures[name], 0, p.VELOCITY_CONTROL, targetVelocity=0, force=force,
-                                    physicsClientId=self.client)
-        p.setJointMotorControl2(self.fixtures["button"], 0, p.POSITION_CONTROL, targetPosition=0, force=3.0,
-                                physicsClientId=self.client)
 
     def step(self, action):
         a = np.asarray(action, dtype=np.float64)
@@ -510,10 +508,6 @@ class TabletopEnv:
         return {"drawer": joint("drawer"), "slider": joint("slider"), "switch": joint("switch"),
                 "button": joint("button"), "led": self.led, "lightbulb": self.bulb, "blocks": blocks}
 
-    def fixture_link_origin(self, name):
-        """World xyz of a fixture's moving link frame (its joint origin moved by the joint position)."""
-        return np.array(p.getLinkState(self.fixtures[name], 0, physicsClientId=self.client)[4])
-
 
 # ---------------------------------------------------------------------------------------------
 # 5. the scripted expert
@@ -549,7 +543,7 @@ class Expert:
         if np.linalg.norm(target - xyz) < REACHED_M and self.waited >= hold:
             if self.i == len(self.plan) - 1 and not self.looked:
                 # Plan from the scene as it is now: a block pushed a moment ago has stopped sliding.
-                self.plan += self._task_plan(xyz)
+                self.plan += self._task_plan()
                 self.looked = True
             if self.i < len(self.plan) - 1:
                 self.i, self.waited = self.i + 1, 0
@@ -575,7 +569,7 @@ class Expert:
         plan.append((np.array([e[0], e[1], TRAVEL_Z]), OPEN if held else self._grip(), 0))
         return plan
 
-    def _task_plan(self, e):
+    def _task_plan(self):
         """From above the scene: travel at TRAVEL_Z, descend, do the task."""
         approach, act = self._approach_and_act(self.task.name, self.env.scene_state())
         grip = self._grip()
@@ -752,6 +746,26 @@ def save_scenes_png(path, image_size=200, seed=0):
     return path
 
 
+def measure_speed(scene="A", n_chains=20, image_size=64):
+    """Control steps per second of the expert on evaluation chains: env.step (physics, IK, rendering), the
+    expert and the oracle, as in evaluation. Wall clock and CPU time (the latter ignores other processes)."""
+    env = TabletopEnv(scene, image_size)
+    expert, frames = Expert(env), {k: [] for k in ("rgb", "state", "action", "ee_xyz")}
+    wall, cpu = time.perf_counter(), time.process_time()
+    for i in range(n_chains):
+        chain = sample_chain(EVAL_SEED_OFFSET + i)
+        obs, _ = env.reset(seed=EVAL_SEED_OFFSET + i, options={"initial_state": chain.initial_state})
+        for task in chain.tasks:
+            ok, obs = run_subtask(env, expert, task, "", obs, record=frames)
+            if not ok:
+                break
+    wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+    n = len(frames["rgb"])
+    print(f"{n} control steps at {image_size} px in scene {scene}: {n / wall:.0f} steps/s wall clock, "
+          f"{n / cpu:.0f} per CPU second")
+    env.close()
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--chains", type=int, default=20, help="number of chains to evaluate or collect")
@@ -763,7 +777,10 @@ def main(argv=None):
     parser.add_argument("--scenes", default="A", help="comma-separated scenes to collect in (default A)")
     parser.add_argument("--seed", type=int, default=0, help="first demonstration chain seed")
     parser.add_argument("--scenes-png", metavar="PATH", help="write a picture of the four scenes instead")
+    parser.add_argument("--speed", action="store_true", help="measure the expert's control steps/s instead")
     args = parser.parse_args(argv)
+    if args.speed:
+        return measure_speed(args.scene, args.chains, args.image_size)
     if args.scenes_png:
         print(save_scenes_png(args.scenes_png))
         return
