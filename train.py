@@ -111,7 +111,7 @@ class DTMConfig:
 # The bigger preset overrides a few fields (README: its measured time).
 DTM_PRESETS = {
     "tiny": {},
-    "preset": dict(n_chains=120, dim=96, layers=3, steps=4000, lr=1e-3, warmup=200, val_every=1000, log_every=200,
+    "preset": dict(n_chains=120, dim=96, layers=3, steps=8000, lr=1e-3, warmup=200, val_every=1000, log_every=200,
                    eval_frames=512),
 }
 
