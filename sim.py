@@ -40,8 +40,8 @@ ARM_FORCE_N = 240.0                 # stronger than the URDF's efforts: the wris
 ARM_POSITION_GAIN = 0.3
 FINGER_OPEN_M = 0.04                # per finger: 0.08 m between the fingers when open (Panda)
 FINGER_FORCE_N = 20.0
-WORKSPACE_LOW = np.array([0.15, -0.45, 0.005])   # grasp-point targets are clamped into this box (m)
-WORKSPACE_HIGH = np.array([0.80, 0.45, 0.40])
+WORKSPACE_LOW = np.array([0.15, -0.45, 0.01])    # grasp-point targets are clamped into this box (m):
+WORKSPACE_HIGH = np.array([0.80, 0.45, 0.40])    # the fingertips, 9 mm below, stay off the table
 SCENES = ("A", "B", "C", "D")
 EVAL_SEED_OFFSET = 1_000_000        # evaluation chain i uses seed EVAL_SEED_OFFSET + i
 FORMAT_VERSION = 1                  # of the demonstration file; bump when its keys change
@@ -705,7 +705,7 @@ def load_demonstrations(path):
     try:
         with np.load(path, allow_pickle=False) as f:
             data = {k: f[k] for k in f.files}
-    except (zipfile.BadZipFile, EOFError, OSError, ValueError) as e:
+    except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError) as e:
         raise ValueError(f"{path} is truncated or corrupt ({e}); delete it and collect again") from e
     missing = [k for k in DEMO_KEYS if k not in data]
     if "format_version" not in data or int(data["format_version"]) != FORMAT_VERSION:
