@@ -6,7 +6,8 @@ In: an instruction l, the last h static-camera frames o and robot states s of th
 the 2D end-effector trajectory p_{t:T} (N pixel points, normalised to [-1, 1]; labels from dtm.make_labels
 while training, the DTM's samples at test time). Out: the action a_t (6 relative arm dims in [-1, 1] and
 the gripper, +1 open / -1 close), plus the auxiliary predictions L_traj and L_video are computed on.
-With `use_traj=False` the same network without trajectory tokens is the GR-1 baseline (no pre-training).
+With `use_traj=False` the same network without trajectory tokens is the GR-1 baseline (no video
+pre-training). As in the paper the vision encoder is frozen; here it carries the DTM's trained weights.
 
     python train.py --stage policy            # train the DTP -> runs/policy.pt  (--no-traj: the baseline)
     python policy.py --benchmark              # time one control step of PolicyRunner.act on this CPU
@@ -69,6 +70,8 @@ class PolicyConfig:
     n_img_latents: int = 4  # M, perceiver-resampler latents per frame
     n_traj_latents: int = 4  # R, diffusion-trajectory-resampler latents and [TRAJ] queries per step
     n_obs_queries: int = 4  # Q, [OBS] queries; each predicts one square patch of the future frame
+    state_octaves: int = 6  # Fourier features sin/cos(2^k pi nstate), k < state_octaves, of the state (0: off)
+    huber_beta: float = 1.0  # smooth-L1 beta of L_action (torch's default 1.0; smaller is closer to L1)
     video_size: int = 16  # V, side of the predicted future frame (GR-1 predicts a full frame; low-res here)
     video_ahead: int = 3  # the [OBS] queries predict the static frame this many steps ahead
     dropout: float = 0.0  # dropout in attention and MLPs (0: the data is plentiful for this model size)
@@ -76,7 +79,8 @@ class PolicyConfig:
     w_action: float = 1.0  # weight of L_action in Eq. (7)
     w_video: float = 1.0  # weight of L_video in Eq. (7)
     traj_noise: float = 0.02  # std of Gaussian noise on the labelled trajectory input (normalised units)
-    traj_stale: int = 0  # the trajectory input of step t is the label of a random step in [t - traj_stale, t]
+    traj_stale: int = 200  # the trajectory input of step t is the label of a random step in [t - traj_stale, t]
+    state_noise: float = 0.0  # std (m) of a Gaussian offset on the xyz of a window's state input (closed-loop drift)
     batch_size: int = 32  # windows per optimiser step
     steps: int = 2000  # optimiser steps
     lr: float = 1e-3  # peak AdamW learning rate (cosine decay after a linear warm-up)
@@ -106,8 +110,10 @@ class PolicyConfig:
             raise ValueError(f"PolicyConfig.video_size ({self.video_size}) must divide image_size ({self.image_size})")
         if not 0 < self.val_fraction < 1:
             raise ValueError(f"PolicyConfig.val_fraction must be in (0, 1), got {self.val_fraction}")
-        if min(self.video_ahead, self.traj_stale, self.warmup) < 0 or min(self.traj_noise, self.dropout) < 0:
-            raise ValueError("PolicyConfig: video_ahead, traj_stale, warmup, traj_noise, dropout must be >= 0")
+        if min(self.video_ahead, self.traj_stale, self.warmup, self.state_octaves) < 0 or min(self.traj_noise, self.state_noise, self.dropout) < 0:
+            raise ValueError("PolicyConfig: video_ahead, traj_stale, warmup, state_octaves, traj_noise, state_noise, dropout must be >= 0")
+        if self.huber_beta <= 0 or self.lr <= 0:
+            raise ValueError(f"PolicyConfig: huber_beta ({self.huber_beta}) and lr ({self.lr}) must be > 0")
 
 
 # The bigger named preset overrides a few fields of the tiny defaults (README: its measured time).
@@ -195,13 +201,16 @@ class TrajectoryResampler(nn.Module):
 
 
 class StateEncoder(nn.Module):
-    """Robot state s_t (7: xyz, Euler, gripper) -> one token, after the dataset's normalisation."""
+    """Robot state s_t (7: xyz, Euler, gripper) -> one token, after the dataset's normalisation.
+    Fourier features of the normalised state (NeRF's positional encoding) let a small MLP resolve the
+    centimetre-scale positions where the expert changes direction; GR-1 feeds the state to linear layers."""
 
-    def __init__(self, dim):
+    def __init__(self, dim, octaves):
         super().__init__()
         self.register_buffer("mean", torch.zeros(STATE_FEATURES))  # set by set_stats from the training frames
         self.register_buffer("std", torch.ones(STATE_FEATURES))
-        self.net = nn.Sequential(nn.Linear(STATE_FEATURES, dim), nn.GELU(), nn.Linear(dim, dim))
+        self.register_buffer("freqs", math.pi * 2.0 ** torch.arange(octaves))  # (octaves,)
+        self.net = nn.Sequential(nn.Linear(STATE_FEATURES * (1 + 2 * octaves), dim), nn.GELU(), nn.Linear(dim, dim))
 
     def set_stats(self, states):
         """states (T, 7): the training frames; stored in the checkpoint with the weights."""
@@ -211,7 +220,8 @@ class StateEncoder(nn.Module):
 
     def forward(self, state):
         nstate = (state_features(state) - self.mean) / self.std  # (..., 10)
-        return self.net(nstate)  # (..., D)
+        angles = (nstate[..., None] * self.freqs).flatten(-2)  # (..., 10 * octaves)
+        return self.net(torch.cat([nstate, angles.sin(), angles.cos()], -1))  # (..., D)
 
 
 # ---- the policy ----
@@ -230,7 +240,7 @@ class DTPPolicy(nn.Module):
         self.image_proj = nn.Linear(c.image_dim, D)
         self.image_resampler = PerceiverResampler(dim=D, n_latents=c.n_img_latents, n_heads=c.n_heads, dropout=c.dropout)
         self.text_encoder = TextEncoder(vocab_size=c.vocab_size, dim=D, max_len=c.max_len)
-        self.state_encoder = StateEncoder(D)
+        self.state_encoder = StateEncoder(D, c.state_octaves)
         self.act_query = nn.Parameter(0.02 * torch.randn(1, D))
         self.obs_queries = nn.Parameter(0.02 * torch.randn(c.n_obs_queries, D))
         R = c.n_traj_latents if c.use_traj else 0
@@ -336,7 +346,8 @@ def policy_loss(out, action, video, ntraj, valid, config):
         raise ValueError(f"action must be (B, H, 7) to match the predictions {tuple(out['arm'].shape[:2])}, got {tuple(action.shape)}")
     w = valid.float()  # (B, H)
     n = w.sum().clamp(min=1)
-    arm = (F.smooth_l1_loss(out["arm"], action[..., :6], reduction="none").mean(-1) * w).sum() / n
+    arm = F.smooth_l1_loss(out["arm"], action[..., :6], reduction="none", beta=config.huber_beta)  # (B, H, 6)
+    arm = (arm.mean(-1) * w).sum() / n
     gripper_open = (action[..., 6] > 0).float()  # (B, H) BCE target: 1 = open
     gripper = (F.binary_cross_entropy_with_logits(out["gripper_logit"], gripper_open, reduction="none") * w).sum() / n
     l_video = (F.mse_loss(out["video"], video, reduction="none").mean((-3, -2, -1)) * w).sum() / n

@@ -378,9 +378,12 @@ def sample_windows(data, frames, config, generator, noise=True):
     ntraj_in = data["ntraj"][torch.minimum(idx, t0)]  # (B, H, N, 2)
     ntraj = data["ntraj"][idx]  # (B, H, N, 2) the L_traj target: the current p_{t:T}
     future = torch.minimum(idx + c.video_ahead, end - 1)  # (B, H) the frame L_video predicts
-    if noise:  # the policy learns to tolerate the DTM's errors
+    state = data["state"][idx]  # (B, H, 7)
+    if noise:  # the policy learns to tolerate the DTM's errors, and to act from slightly off the expert's path
         ntraj_in = ntraj_in + c.traj_noise * torch.randn(ntraj_in.shape, generator=generator)  # (B, H, N, 2)
-    return {"patches": data["patches"][idx].float(), "state": data["state"][idx], "tokens": data["tokens"][t], "ntraj_in": ntraj_in,
+        offset = c.state_noise * torch.randn(B, 1, 3, generator=generator)  # (B, 1, 3) one offset per window
+        state = torch.cat([state[..., :3] + offset, state[..., 3:]], -1)  # (B, H, 7)
+    return {"patches": data["patches"][idx].float(), "state": state, "tokens": data["tokens"][t], "ntraj_in": ntraj_in,
             "valid": valid, "action": data["action"][idx], "ntraj": ntraj,
             "video": data["video"][future].float() / 255}  # video (B, H, 3, V, V)
 
