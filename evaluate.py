@@ -263,6 +263,7 @@ def main(argv=None):
     parser.add_argument("--json", default=None, help="where to write the numbers (default runs/eval_<policy>.json)")
     parser.add_argument("--gif", default=None, help="save a rollout GIF of the first chain here")
     parser.add_argument("--device", default="cpu", help="torch device for the networks (default cpu)")
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1: fastest at batch 1)")
     args = parser.parse_args(argv)
     if args.chains < 1:
         parser.error("--chains must be >= 1")
@@ -270,6 +271,9 @@ def main(argv=None):
         parser.error("--replan must be >= 0")
 
     import torch
+    # Batch-1 inference of a small network: one thread is faster than two (thread hand-off costs more
+    # than the matrix products), and much faster when the other core is busy.
+    torch.set_num_threads(args.threads)
     env, agent = make_agent(args.policy, scene=args.scene, runs_dir=args.runs, device=torch.device(args.device),
                             replan=args.replan)
     results = evaluate_chains(env, agent, n_chains=args.chains, gif_path=args.gif)
