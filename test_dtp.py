@@ -619,3 +619,40 @@ def test_run_chain_follows_calvin_protocol(monkeypatch):
     assert result["n_done"] == 2 and result["success"] == [True, True, False]
     assert seen == ["do a", "do b", "do c"]
     assert env.resets == 1 and env.steps == 3 + 2 + 20  # one reset per chain, none between subtasks
+
+
+def test_readme_pipeline_end_to_end(tmp_path, monkeypatch):
+    """The README's three commands in miniature, through the same functions the CLI uses: collect 3 chains,
+    train each stage a few steps, evaluate the DTP, the baseline and the expert on one chain."""
+    import json
+    import evaluate
+    import train
+    monkeypatch.chdir(tmp_path)
+    train.main(["--stage", "dtm", "--device", "cpu", "--n_chains=3", "--steps=3", "--log_every=3", "--val_every=3",
+                "--val_frames=4", "--eval_frames=4", "--K=10", "--dim=32", "--heads=2"])
+    for flag in ([], ["--no-traj"]):
+        train.main(["--stage", "policy", "--device", "cpu", *flag, "--steps=3", "--log_every=3", "--val_every=3"])
+    for policy in ("dtp", "baseline", "expert"):
+        results = evaluate.main(["--chains", "1", "--policy", policy, "--gif", f"runs/{policy}.gif"])
+        with open(tmp_path / "runs" / f"eval_{policy}.json") as f:
+            saved = json.load(f)
+        assert saved["success_rates"] == evaluate.count_success([results["chains"][0]["n_done"]])
+        assert saved["avg_len"] == results["chains"][0]["n_done"] and saved["n_chains"] == 1
+        assert (tmp_path / "runs" / f"{policy}.gif").stat().st_size > 0
+    assert saved["avg_len"] == 5  # the expert completes its chain
+    assert (tmp_path / "runs" / "eval_success.png").exists()
+    assert (tmp_path / "runs" / "eval_dtp_trajectories.png").exists()  # the DTM's trajectories were drawn
+    with pytest.raises(FileNotFoundError, match="train"):  # a missing checkpoint says how to make one
+        evaluate.main(["--chains", "1", "--runs", "no_such_dir"])
+    with pytest.raises(SystemExit, match="baseline"):  # a baseline checkpoint in the DTP's place is refused
+        evaluate.main(["--chains", "1", "--runs", str(_baseline_as_dtp(tmp_path))])
+
+
+def _baseline_as_dtp(tmp_path):
+    """A runs folder whose policy.pt is really a baseline checkpoint: evaluate.py must refuse it."""
+    import shutil
+    folder = tmp_path / "mixed"
+    folder.mkdir()
+    shutil.copy(tmp_path / "runs" / "policy_baseline.pt", folder / "policy.pt")
+    shutil.copy(tmp_path / "runs" / "dtm.pt", folder / "dtm.pt")
+    return folder
