@@ -399,17 +399,19 @@ def load_dtm(path, device="cpu"):
 
 
 if __name__ == "__main__":
-    # python dtm.py [runs/dtm.pt]: batch-1 sampling latency of a trained DTM (what evaluate.py pays per query)
+    # python dtm.py [runs/dtm.pt]: batch-1 sampling latency of a trained DTM (what evaluate.py pays per query).
+    # Median and minimum of many runs: on a shared machine the minimum is the cost without preemption.
     import sys
     import time
     model, vocab, config = load_dtm(sys.argv[1] if len(sys.argv) > 1 else "runs/dtm.pt")
     rgb = torch.rand(1, 3, config.image_size, config.image_size)               # (1, 3, H, W)
     tokens = vocab.encode(" ".join(vocab.words[1:3]))[None]                   # (1, L)
     for method, steps, repeats in (("ddim", config.ddim_steps, 50), ("ddpm", None, 5)):
-        for _ in range(3):
-            model.sample(rgb, tokens, method=method, steps=steps)             # warm-up
-        t0 = time.perf_counter()
+        model.sample(rgb, tokens, method=method, steps=steps)                 # warm-up
+        times = []
         for _ in range(repeats):
+            t0 = time.perf_counter()
             model.sample(rgb, tokens, method=method, steps=steps)
+            times.append((time.perf_counter() - t0) * 1000)
         name = f"DDIM-{steps}" if method == "ddim" else f"DDPM-{config.K}"
-        print(f"{name}, batch 1, {torch.get_num_threads()} threads: {(time.perf_counter() - t0) / repeats * 1000:.1f} ms")
+        print(f"{name}, batch 1, {torch.get_num_threads()} threads: median {np.median(times):.1f} ms, min {min(times):.1f} ms")
