@@ -630,9 +630,12 @@ DEMO_KEYS = ("format_version", "image_size", "task_names", "rgb", "state", "acti
              "seg_end", "seg_task", "seg_instruction", "seg_scene", "seg_chain", "intrinsics", "extrinsics")
 
 
-def run_subtask(env, agent, task, instruction, obs, record=None, step_budget=STEP_BUDGET):
+def run_subtask(env, agent, task, instruction, obs, record=None, step_budget=STEP_BUDGET, noise=None):
     """Play one subtask until the oracle says success or the budget runs out. Returns (success, obs).
-    With `record` (a dict of lists), appends each frame's rgb, state, ee xyz and the action taken from it."""
+    With `record` (a dict of lists), appends each frame's rgb, state, ee xyz and the action taken from it.
+    With `noise` = (rng, sigma), the arm part of each executed action gets N(0, sigma^2) added while the
+    clean action is recorded (DART, Laskey et al. 2017): the expert corrects the perturbation, so the data
+    shows how to come back to its path, the states a learned policy drifts into."""
     start = env.scene_state()
     agent.reset(task, instruction)
     for _ in range(step_budget):
@@ -641,16 +644,21 @@ def run_subtask(env, agent, task, instruction, obs, record=None, step_budget=STE
             for key, value in (("rgb", obs["rgb"]), ("state", obs["state"]), ("action", action),
                                ("ee_xyz", env.ee_position())):
                 record[key].append(value)
+        if noise is not None:
+            rng, sigma = noise
+            action = action.copy()
+            action[:3] = np.clip(action[:3] + sigma * rng.standard_normal(3), -1, 1)  # xyz only: yaw stays down
         obs, *_ = env.step(action)
         if task_success(task, start, env.scene_state()):
             return True, obs
     return False, obs
 
 
-def collect_demonstrations(path, *, n_chains, scenes=("A",), image_size=64, seed=0, progress=True):
+def collect_demonstrations(path, *, n_chains, scenes=("A",), image_size=64, seed=0, action_noise=0.0, progress=True):
     """The expert plays n_chains random chains (seeds seed..seed+n_chains-1, all < EVAL_SEED_OFFSET), cycling
     through `scenes`, with no reset between subtasks (CALVIN's play data). Only successful subtasks are kept:
-    if the expert fails, the rest of that chain is dropped. Writes one .npz atomically; returns path."""
+    if the expert fails, the rest of that chain is dropped. action_noise: sigma of the DART perturbation of
+    the executed xyz actions (in action units; run_subtask). Writes one .npz atomically; returns path."""
     if seed + n_chains > EVAL_SEED_OFFSET:
         raise ValueError("demonstration seeds must stay below EVAL_SEED_OFFSET (those are the evaluation chains)")
     frames = {k: [] for k in ("rgb", "state", "action", "ee_xyz")}
@@ -664,7 +672,8 @@ def collect_demonstrations(path, *, n_chains, scenes=("A",), image_size=64, seed
         obs, _ = env.reset(seed=seed + i, options={"initial_state": chain.initial_state})
         for task in chain.tasks:
             instruction, start = instruction_for(task, rng), len(frames["rgb"])
-            ok, obs = run_subtask(env, expert, task, instruction, obs, record=frames)
+            ok, obs = run_subtask(env, expert, task, instruction, obs, record=frames,
+                                  noise=(rng, action_noise) if action_noise > 0 else None)
             if not ok:  # drop the failed segment's frames and the rest of the chain
                 for values in frames.values():
                     del values[start:]
@@ -776,6 +785,7 @@ def main(argv=None):
     parser.add_argument("--collect", metavar="PATH", help="collect demonstrations into this .npz instead")
     parser.add_argument("--scenes", default="A", help="comma-separated scenes to collect in (default A)")
     parser.add_argument("--seed", type=int, default=0, help="first demonstration chain seed")
+    parser.add_argument("--action-noise", type=float, default=0.0, help="DART noise on the executed xyz actions")
     parser.add_argument("--scenes-png", metavar="PATH", help="write a picture of the four scenes instead")
     parser.add_argument("--speed", action="store_true", help="measure the expert's control steps/s instead")
     args = parser.parse_args(argv)
@@ -790,7 +800,7 @@ def main(argv=None):
         if bad:
             parser.error(f"unknown scenes {bad}; choose from {SCENES}")
         collect_demonstrations(args.collect, n_chains=args.chains, scenes=scenes, image_size=args.image_size,
-                               seed=args.seed)
+                               seed=args.seed, action_noise=args.action_noise)
         print(f"wrote {args.collect}")
         return
     import evaluate  # here, not at the top: evaluate.py imports sim
