@@ -8,6 +8,8 @@ while training, the DTM's samples at test time). Out: the action a_t (6 relative
 the gripper, +1 open / -1 close), plus the auxiliary predictions L_traj and L_video are computed on.
 With `use_traj=False` the same network without trajectory tokens is the GR-1 baseline (no video
 pre-training). As in the paper the vision encoder is frozen; here it carries the DTM's trained weights.
+Training feeds the current label p_{t:T} of every step (Sec. III-D), so at test time the DTM should be
+asked for a new p_{t:T} at every step (python evaluate.py --replan 1); traj_stale > 0 trains for older ones.
 
     python train.py --stage policy            # train the DTP -> runs/policy.pt  (--no-traj: the baseline)
     python policy.py --benchmark              # time one control step of PolicyRunner.act on this CPU
@@ -71,16 +73,16 @@ class PolicyConfig:
     n_traj_latents: int = 4  # R, diffusion-trajectory-resampler latents and [TRAJ] queries per step
     n_obs_queries: int = 4  # Q, [OBS] queries; each predicts one square patch of the future frame
     state_octaves: int = 6  # Fourier features sin/cos(2^k pi nstate), k < state_octaves, of the state (0: off)
-    huber_beta: float = 1.0  # smooth-L1 beta of L_action (torch's default 1.0; smaller is closer to L1)
+    huber_beta: float = 0.05  # smooth-L1 beta of L_action (torch's default 1.0 averages the expert's sharp turns)
     video_size: int = 16  # V, side of the predicted future frame (GR-1 predicts a full frame; low-res here)
     video_ahead: int = 3  # the [OBS] queries predict the static frame this many steps ahead
-    dropout: float = 0.0  # dropout in attention and MLPs (0: the data is plentiful for this model size)
+    dropout: float = 0.0  # dropout in attention and MLPs (0: the noise on the state and trajectory inputs regularises)
     w_traj: float = 1.0  # weight of L_traj in Eq. (7)
     w_action: float = 1.0  # weight of L_action in Eq. (7)
     w_video: float = 1.0  # weight of L_video in Eq. (7)
-    traj_noise: float = 0.02  # std of Gaussian noise on the labelled trajectory input (normalised units)
-    traj_stale: int = 200  # the trajectory input of step t is the label of a random step in [t - traj_stale, t]
-    state_noise: float = 0.0  # std (m) of a Gaussian offset on the xyz of a window's state input (closed-loop drift)
+    traj_noise: float = 0.04  # std of the Gaussian shift and of the per-point noise on the labelled trajectory input
+    traj_stale: int = 0  # the trajectory input of step t is the label of a random step in [t - traj_stale, t]
+    state_noise: float = 0.01  # std (m) of a Gaussian offset on the xyz of a window's state input (closed-loop drift)
     batch_size: int = 32  # windows per optimiser step
     steps: int = 2000  # optimiser steps
     lr: float = 1e-3  # peak AdamW learning rate (cosine decay after a linear warm-up)
@@ -119,7 +121,7 @@ class PolicyConfig:
 # The bigger named preset overrides a few fields of the tiny defaults (README: its measured time).
 PRESETS = {
     "tiny": {},
-    "preset": dict(history=6, dim=128, n_layers=4, n_heads=4, n_img_latents=6, steps=6000, batch_size=32),
+    "preset": dict(dim=96, n_layers=3, n_img_latents=6, steps=5000),
 }
 
 
@@ -187,17 +189,20 @@ class PerceiverResampler(nn.Module):
 
 
 class TrajectoryResampler(nn.Module):
-    """The diffusion trajectory resampler (Sec. III-D): N point tokens of p_{t:T} -> R latents."""
+    """The diffusion trajectory resampler (Sec. III-D): N point tokens of p_{t:T} -> R latents.
+    Each point token also sees its displacement from the first point (the current end-effector pixel), so
+    "where to move next" is one linear map away; the paper does not say how points are embedded."""
 
     def __init__(self, *, dim, n_points, n_latents, n_heads, dropout):
         super().__init__()
-        self.point = nn.Linear(2, dim)
+        self.point = nn.Linear(4, dim)
         self.pos = nn.Parameter(0.02 * torch.randn(n_points, dim))  # which of the N points (time along the path)
         self.resampler = PerceiverResampler(dim=dim, n_latents=n_latents, n_heads=n_heads, dropout=dropout)
 
     def forward(self, ntraj):
         """ntraj (B, N, 2) normalised pixels -> (B, R, D)."""
-        return self.resampler(self.point(ntraj) + self.pos)  # (B, R, D)
+        points = torch.cat([ntraj, 4.0 * (ntraj - ntraj[:, :1])], -1)  # (B, N, 4); x4: displacements are small
+        return self.resampler(self.point(points) + self.pos)  # (B, R, D)
 
 
 class StateEncoder(nn.Module):
@@ -396,13 +401,13 @@ class PolicyRunner:
         self.config = policy.config
         self.steps = deque(maxlen=self.config.history)
 
-    @torch.no_grad()
+    @torch.inference_mode()  # no autograd bookkeeping: faster than no_grad at batch 1
     def reset(self, instruction):
         self.lang = self.policy.text_encoder(self.vocab.encode(instruction)[None].to(self.device))  # (1, D)
         self.steps.clear()
         self.ntraj = None
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def act(self, rgb, state, traj=None):
         """rgb (I, I, 3) uint8; state (7,); traj (N, 2) normalised p_{t:T} from the DTM, or None to keep the
         last one given in this subtask (the baseline ignores it). Returns the action (7,) float32,
@@ -442,13 +447,15 @@ def benchmark(n_steps=200):
     state, traj = rng.normal(size=7).astype(np.float32), rng.uniform(-1, 1, (config.n_points, 2))
     for _ in range(2 * config.history):  # warm-up, and fill the history
         runner.act(rgb, state, traj)
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
     for _ in range(n_steps):
         runner.act(rgb, state, traj)
-    ms = 1000 * (time.perf_counter() - t0) / n_steps
+    ms, cpu_ms = (1000 * (time.perf_counter() - t0) / n_steps, 1000 * (time.process_time() - cpu0) / n_steps)
     n_params = sum(p.numel() for p in runner.policy.parameters())
-    print(f"PolicyRunner.act: {ms:.2f} ms/step over {n_steps} steps (DTP, history={config.history}, dim={config.dim}, "
-          f"{n_params / 1e6:.2f} M parameters, torch threads={torch.get_num_threads()})")
+    # CPU time too: on a machine shared with other jobs the wall time also counts the time spent waiting.
+    print(f"PolicyRunner.act: {ms:.2f} ms/step wall, {cpu_ms:.2f} ms/step CPU, over {n_steps} steps (DTP, "
+          f"history={config.history}, dim={config.dim}, {n_params / 1e6:.2f} M parameters, "
+          f"torch threads={torch.get_num_threads()})")
     return ms
 
 

@@ -362,10 +362,9 @@ def sample_windows(data, frames, config, generator, noise=True):
     """B windows of H frames that end at random frames of `frames` (LongTensor of allowed window ends).
 
     The history never crosses a subtask segment: steps before the segment start are padding (valid False,
-    filled with the first frame) at the start of the window, as GR-1 pads. The trajectory input of every
-    step comes from one frame t0 <= t of the window, up to traj_stale steps old, because at test time
-    the DTM is asked only at the start of a subtask (and every --replan steps); the paper feeds the current
-    label p_{t:T}, which is traj_stale = 0. Returns a dict of batch tensors (see train_policy)."""
+    filled with the first frame) at the start of the window, as GR-1 pads. The trajectory input is the
+    label of one frame t0 <= t, up to traj_stale steps old, for a DTM asked only every --replan steps;
+    traj_stale = 0 is the paper's current label p_{t:T}. Returns a dict of batch tensors (see train_policy)."""
     c = config
     B, H = c.batch_size, c.history
     t = frames[torch.randint(len(frames), (B,), generator=generator)]  # (B,) last frame of each window
@@ -380,7 +379,9 @@ def sample_windows(data, frames, config, generator, noise=True):
     future = torch.minimum(idx + c.video_ahead, end - 1)  # (B, H) the frame L_video predicts
     state = data["state"][idx]  # (B, H, 7)
     if noise:  # the policy learns to tolerate the DTM's errors, and to act from slightly off the expert's path
-        ntraj_in = ntraj_in + c.traj_noise * torch.randn(ntraj_in.shape, generator=generator)  # (B, H, N, 2)
+        # The DTM's errors are mostly a shift of the whole path (measured: ~2/3 of the mean error), plus a wiggle.
+        shift = torch.randn(B, H, 1, 2, generator=generator)  # (B, H, 1, 2)
+        ntraj_in = ntraj_in + c.traj_noise * (shift + torch.randn(ntraj_in.shape, generator=generator))  # (B, H, N, 2)
         offset = c.state_noise * torch.randn(B, 1, 3, generator=generator)  # (B, 1, 3) one offset per window
         state = torch.cat([state[..., :3] + offset, state[..., 3:]], -1)  # (B, H, 7)
     return {"patches": data["patches"][idx].float(), "state": state, "tokens": data["tokens"][t], "ntraj_in": ntraj_in,
@@ -411,6 +412,7 @@ def train_policy(preset, overrides, device, use_traj):
     from dtm import Vocabulary, load_dtm
     from policy import PRESETS, DTPPolicy, PolicyConfig, make_checkpoint, policy_loss
     import sim
+    t_start = time.time()
 
     # 1. data: the demonstrations of stage 1 (collected with stage 1's settings when missing), the frozen
     # image encoder of the trained DTM, the labels p_{t:T}, a split by chain
@@ -487,7 +489,7 @@ def train_policy(preset, overrides, device, use_traj):
     # 4. save: weights with the state normalisation, config and vocabulary (load_policy rebuilds from it)
     path = os.path.join("runs", "policy.pt" if use_traj else "policy_baseline.pt")
     atomic_save(make_checkpoint(policy.cpu(), vocab), path)
-    print(f"wrote {path} ({time.time() - t0:.0f} s of training)")
+    print(f"wrote {path} ({time.time() - t0:.0f} s of training, {time.time() - t_start:.0f} s in all)")
     return path
 
 
