@@ -82,7 +82,7 @@ class PolicyConfig:
     w_video: float = 1.0  # weight of L_video in Eq. (7)
     traj_noise: float = 0.04  # std of the Gaussian shift and of the per-point noise on the labelled trajectory input
     traj_stale: int = 0  # the trajectory input of step t is the label of a random step in [t - traj_stale, t]
-    state_noise: float = 0.01  # std (m) of a Gaussian offset on the xyz of a window's state input (closed-loop drift)
+    state_noise: float = 0.03  # std (m) of a Gaussian offset on the xyz of a window's state input (closed-loop drift)
     batch_size: int = 32  # windows per optimiser step
     steps: int = 2000  # optimiser steps
     lr: float = 1e-3  # peak AdamW learning rate (cosine decay after a linear warm-up)
@@ -381,7 +381,10 @@ def load_policy(path, device="cpu"):
         raise ValueError(f"{path} is not a policy checkpoint (written by python train.py --stage policy)")
     if ckpt.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path} has checkpoint format {ckpt.get('format')}, this code reads {CHECKPOINT_FORMAT}; retrain")
-    config = PolicyConfig(**ckpt["config"])
+    try:
+        config = PolicyConfig(**ckpt["config"])
+    except (TypeError, ValueError) as err:  # fields renamed or removed since it was written
+        raise ValueError(f"{path} was written by another version of policy.py ({err}); retrain") from None
     policy = DTPPolicy(config).to(device)
     try:
         policy.load_state_dict(ckpt["model"])

@@ -527,6 +527,11 @@ def test_policy_errors_are_clear(tmp_path):
     torch.save(ckpt, tmp_path / "mismatch.pt")
     with pytest.raises(ValueError, match="do not match"):
         load_policy(str(tmp_path / "mismatch.pt"))
+    ckpt = make_checkpoint(policy, vocab)
+    ckpt["config"]["no_such_field"] = 1  # a checkpoint of another version of PolicyConfig
+    torch.save(ckpt, tmp_path / "old.pt")
+    with pytest.raises(ValueError, match="another version"):
+        load_policy(str(tmp_path / "old.pt"))
     torch.save({"model": {}}, tmp_path / "other.pt")
     with pytest.raises(ValueError, match="not a policy checkpoint"):
         load_policy(str(tmp_path / "other.pt"))
