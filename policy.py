@@ -84,7 +84,7 @@ class PolicyConfig:
     traj_stale: int = 0  # the trajectory input of step t is the label of a random step in [t - traj_stale, t]
     state_noise: float = 0.03  # std (m) of a Gaussian offset on the xyz of a window's state input (closed-loop drift)
     batch_size: int = 32  # windows per optimiser step
-    steps: int = 2000  # optimiser steps
+    steps: int = 1500  # optimiser steps (~5 min on 2 CPU cores)
     lr: float = 1e-3  # peak AdamW learning rate (cosine decay after a linear warm-up)
     warmup: int = 100  # linear warm-up steps
     weight_decay: float = 0.01  # AdamW weight decay
