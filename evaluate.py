@@ -183,7 +183,7 @@ def plot_success(runs_dir=RUNS, path=None):
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    save_figure(fig, path)
+    sim.save_figure(fig, path)
     return path
 
 
@@ -206,16 +206,7 @@ def plot_generated(generated, path):
         ax.scatter(uv[:, 0], uv[:, 1], c=np.linspace(0, 1, len(uv)), cmap="RdYlGn_r", s=9, zorder=3)
         ax.set_title(instruction, fontsize=7)
     fig.tight_layout()
-    save_figure(fig, path)
-
-
-def save_figure(fig, path):
-    import matplotlib.pyplot as plt
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    tmp = f"{path}.tmp{os.getpid()}.png"
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    os.replace(tmp, path)
+    sim.save_figure(fig, path)
 
 
 def save_gif(frames, path, scale=4):

@@ -747,12 +747,18 @@ def save_scenes_png(path, image_size=200, seed=0):
         ax.axis("off")
         env.close()
     fig.tight_layout()
+    save_figure(fig, path, dpi=100)
+    return path
+
+
+def save_figure(fig, path, dpi=110):
+    """Write a matplotlib figure atomically (temporary file, then rename) and close it; every picture uses this."""
+    import matplotlib.pyplot as plt
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
     tmp = f"{path}.tmp{os.getpid()}.png"
-    fig.savefig(tmp, dpi=100)
+    fig.savefig(tmp, dpi=dpi)
     plt.close(fig)
     os.replace(tmp, path)
-    return path
 
 
 def measure_speed(scene="A", n_chains=20, image_size=64):

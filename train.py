@@ -156,6 +156,7 @@ def save_trajectory_grid(path, rgb, titles, ntraj, samples, suptitle):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import dtm
+    import sim
     size = rgb.shape[1]
     cols = 4
     rows = (len(rgb) + cols - 1) // cols
@@ -173,11 +174,7 @@ def save_trajectory_grid(path, rgb, titles, ntraj, samples, suptitle):
         ax.set_title(text, fontsize=7)
     fig.suptitle(suptitle, fontsize=8)
     fig.tight_layout()
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    tmp = f"{path}.tmp{os.getpid()}.png"
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    os.replace(tmp, path)
+    sim.save_figure(fig, path)
 
 
 def dtm_table(model, rgb, tokens, ntraj, task_mean, *, ddim_steps, seed):
