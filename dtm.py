@@ -344,34 +344,50 @@ class DiffusionTrajectoryModel(nn.Module):
         nx_k = self.scheduler.add_noise(ntraj, eps, k)                              # (B, N, 2)
         return F.mse_loss(self.denoiser(nx_k, k, self.condition(rgb, tokens)), eps)
 
-    def sample(self, rgb, tokens, method="ddim", steps=None, generator=None):
+    def sample(self, rgb, tokens, method="ddim", steps=None, generator=None, start=None):
         """Generate p_{t:T}: rgb (B, 3, H, W) in [0, 1], tokens (B, L) -> (B, N, 2) normalised trajectories.
-        method "ddpm": the K-step chain of Eq. (5); "ddim": `steps` deterministic DDIM steps (default 10)."""
+        method "ddpm": the K-step chain of Eq. (5); "ddim": `steps` deterministic DDIM steps (default 10).
+        start (B, 2) or None: the known first point p_t, the current end-effector pixel (project_points of the
+        robot state). It is inpainted (Diffuser, Janner et al. 2022): after every reverse step the first
+        point is replaced by p_t noised to the new step's level, so the causal denoiser decodes the rest of
+        the path from the true p_t instead of guessing where the gripper is from the image."""
+        if start is not None and tuple(start.shape) != (len(rgb), 2):
+            raise ValueError(f"start must be (B, 2) = ({len(rgb)}, 2) normalised pixels, got {tuple(start.shape)}")
         # inference_mode skips all autograd bookkeeping: ~10% faster than no_grad at batch 1 on a CPU. The clone,
         # outside it, hands back an ordinary tensor that callers may modify in place.
         with torch.inference_mode():
-            nx = self._reverse_process(rgb, tokens, method, steps, generator)      # (B, N, 2)
+            nx = self._reverse_process(rgb, tokens, method, steps, generator, start)  # (B, N, 2)
         return nx.clone()
 
-    def _reverse_process(self, rgb, tokens, method, steps, generator):
+    def _reverse_process(self, rgb, tokens, method, steps, generator, start=None):
         cond = self.condition(rgb, tokens)                                          # (B, 1 + P, D)
         B, sched = len(rgb), self.scheduler
+
+        def inpaint(nx, k):  # the first point := p_t at noise level k (-1: clean)
+            if start is None:
+                return nx
+            z = torch.randn(start.shape, generator=generator, device=rgb.device)   # (B, 2)
+            first = sched.add_noise(start, z, k) if k >= 0 else start               # (B, 2)
+            return torch.cat([first[:, None], nx[:, 1:]], 1)                        # (B, N, 2)
+
         # 1. start from pure noise p^K ~ N(0, I)
         nx = torch.randn((B, self.n_points, 2), generator=generator, device=rgb.device)  # (B, N, 2)
         if method == "ddpm":
             if steps not in (None, sched.K):
                 raise ValueError(f"DDPM sampling runs all K={sched.K} steps; got steps={steps} (use method='ddim')")
+            nx = inpaint(nx, sched.K - 1)
             for k in reversed(range(sched.K)):
                 # 2. predict the noise in p^k, 3. remove it and add sigma z (Eq. (5))
                 eps = sched.clip_eps(self.denoiser(nx, torch.full((B,), k, device=rgb.device), cond), k, nx)
                 z = torch.randn(nx.shape, generator=generator, device=rgb.device)
-                nx = sched.step(eps, k, nx, noise=z)
+                nx = inpaint(sched.step(eps, k, nx, noise=z), k - 1)
         elif method == "ddim":
             timesteps = sched.ddim_timesteps(10 if steps is None else steps)
+            nx = inpaint(nx, timesteps[0])
             for k, k_prev in zip(timesteps, timesteps[1:] + [-1]):
                 # 2. predict the noise in p^k, 3. jump deterministically to p^{k_prev}
                 eps = sched.clip_eps(self.denoiser(nx, torch.full((B,), k, device=rgb.device), cond), k, nx)
-                nx = sched.ddim_step(eps, k, k_prev, nx)
+                nx = inpaint(sched.ddim_step(eps, k, k_prev, nx), k_prev)
         else:
             raise ValueError(f"unknown sampling method {method!r}; use 'ddim' or 'ddpm'")
         return nx.clamp(-1.0, 1.0)                                                   # labels live in [-1, 1]

@@ -394,7 +394,12 @@ class TabletopEnv:
         self._set_fixture_state(sym)
         self.blocks = self._place_blocks(sym["block_rows"], rng)
         self.gripper_cmd = 1.0
-        self._hold_arm(self._ik(np.array(HOME_XYZ), Q_DOWN))
+        # Start the arm at rest at the home pose: HOME_Q only seeds the IK, and holding an IK target from
+        # HOME_Q's own pose would make the first action of every chain a 12 cm jump.
+        home = self._ik(np.array(HOME_XYZ), Q_DOWN)
+        for j, q in zip(ARM_JOINTS, home):
+            p.resetJointState(self.robot, j, q, physicsClientId=c)
+        self._hold_arm(home)
         for _ in range(SUBSTEPS):
             p.stepSimulation(physicsClientId=c)
         return self._obs(), {"initial_state": sym}
