@@ -42,35 +42,51 @@ def count_success(results):
 class PolicyAgent:
     """The learned policy in the protocol's agent interface (`reset(task, instruction)`, `act(obs)`).
     It sees only the instruction, never the task name.  With a DTM, the trajectory p_{t:T} is generated
-    at the start of each subtask and, when replan > 0, again every `replan` steps (Sec. III-C, Eq. 2)."""
+    at the start of each subtask and, when replan > 0, again every `replan` steps (Sec. III-C, Eq. 2).
+    With a camera, each sample starts from the known end-effector pixel p_t (the robot state projected
+    as the labels are, see DiffusionTrajectoryModel.sample), and every sample of one subtask starts from
+    the same noise, so the plan does not jitter from one replanning to the next and runs are repeatable."""
 
-    def __init__(self, runner, dtm=None, dtm_vocab=None, *, replan=0, sampler="ddim", sampler_steps=10):
+    def __init__(self, runner, dtm=None, dtm_vocab=None, *, replan=0, sampler="ddim", sampler_steps=10, camera=None):
         self.runner, self.dtm, self.dtm_vocab = runner, dtm, dtm_vocab
         self.replan, self.sampler, self.sampler_steps = replan, sampler, sampler_steps
+        self.camera = camera  # sim.Camera (intrinsics, extrinsics) or None: no inpainting of p_t
         self.generated = []  # (rgb, instruction, trajectory in pixels) for the overlay picture
+        self.n_subtasks = 0  # seeds the DTM's noise of each subtask
 
     def reset(self, task, instruction):
         self.runner.reset(instruction)
         self.instruction, self.t, self.ntraj = instruction, 0, None
+        self.n_subtasks += 1
 
     def act(self, obs):
         if self.dtm is not None and (self.t == 0 or (self.replan > 0 and self.t % self.replan == 0)):
+            start = None
+            if self.camera is not None:  # p_t: the grasp point obs["state"][:3] seen by the static camera
+                from dtm import normalise_pixels, project_points
+                uv = project_points(obs["state"][:3].astype(np.float64), self.camera.intrinsics, self.camera.extrinsics)
+                start = normalise_pixels(uv, obs["rgb"].shape[0])
             self.ntraj = generate_trajectory(self.dtm, self.dtm_vocab, obs["rgb"], self.instruction,
-                                             method=self.sampler, steps=self.sampler_steps)  # (N, 2) in [-1, 1]
+                                             method=self.sampler, steps=self.sampler_steps, start=start,
+                                             seed=self.n_subtasks)  # (N, 2) in [-1, 1]
             if len(self.generated) < 16:
                 self.generated.append((obs["rgb"], self.instruction, self.ntraj))
         self.t += 1
         return self.runner.act(obs["rgb"], obs["state"], traj=self.ntraj)
 
 
-def generate_trajectory(dtm, vocab, rgb, instruction, *, method="ddim", steps=10):
-    """One DTM sample p_{t:T} for one frame: (H, W, 3) uint8 -> (N, 2) normalised pixels."""
+def generate_trajectory(dtm, vocab, rgb, instruction, *, method="ddim", steps=10, start=None, seed=None):
+    """One DTM sample p_{t:T} for one frame: (H, W, 3) uint8 -> (N, 2) normalised pixels.
+    start: (2,) the known first point in normalised pixels, inpainted (or None); seed: of the initial noise."""
     import torch
     device = next(dtm.parameters()).device
     x = torch.from_numpy(rgb).to(device).permute(2, 0, 1)[None].float() / 255.0  # (1, 3, H, W)
     tokens = vocab.encode(instruction)[None].to(device)  # (1, L)
+    generator = None if seed is None else torch.Generator(device=device).manual_seed(seed)
+    if start is not None:
+        start = torch.as_tensor(np.asarray(start, dtype=np.float32), device=device).reshape(1, 2)  # (1, 2)
     with torch.no_grad():
-        ntraj = dtm.sample(x, tokens, method=method, steps=steps)  # (1, N, 2)
+        ntraj = dtm.sample(x, tokens, method=method, steps=steps, generator=generator, start=start)  # (1, N, 2)
     return ntraj[0].cpu().numpy()
 
 
@@ -240,7 +256,7 @@ def make_agent(policy, *, scene, runs_dir, device, replan):
     elif policy == "dtp":
         raise SystemExit(f"error: {ckpt} is a baseline checkpoint (use_traj=False); use --policy baseline")
     env = sim.TabletopEnv(scene=scene, image_size=config.image_size)
-    return env, PolicyAgent(PolicyRunner(model, vocab, device=device), dtm, dtm_vocab, replan=replan)
+    return env, PolicyAgent(PolicyRunner(model, vocab, device=device), dtm, dtm_vocab, replan=replan, camera=env.camera)
 
 
 def main(argv=None):
@@ -248,8 +264,9 @@ def main(argv=None):
     parser.add_argument("--chains", type=int, default=20, help="number of evaluation chains (default 20)")
     parser.add_argument("--policy", choices=["dtp", "baseline", "expert"], default="dtp")
     parser.add_argument("--scene", choices=sim.SCENES, default="A", help="evaluation scene (default A)")
-    parser.add_argument("--replan", type=int, default=0,
-                        help="DTP: also ask the DTM for a new trajectory every K steps (0: only at each subtask start)")
+    parser.add_argument("--replan", type=int, default=1,
+                        help="DTP: also ask the DTM for a new trajectory every K steps (default 1: every step, as the "
+                             "policy is trained; 0: only at each subtask start)")
     parser.add_argument("--runs", default=RUNS, help="folder with the checkpoints; results are written there too")
     parser.add_argument("--json", default=None, help="where to write the numbers (default runs/eval_<policy>.json)")
     parser.add_argument("--gif", default=None, help="save a rollout GIF of the first chain here")

@@ -8,8 +8,8 @@ while training, the DTM's samples at test time). Out: the action a_t (6 relative
 the gripper, +1 open / -1 close), plus the auxiliary predictions L_traj and L_video are computed on.
 With `use_traj=False` the same network without trajectory tokens is the GR-1 baseline (no video
 pre-training). As in the paper the vision encoder is frozen; here it carries the DTM's trained weights.
-Training feeds the current label p_{t:T} of every step (Sec. III-D), so at test time the DTM should be
-asked for a new p_{t:T} at every step (python evaluate.py --replan 1); traj_stale > 0 trains for older ones.
+Training feeds the current label p_{t:T} of every step (Sec. III-D), so at test time the DTM is asked
+for a new p_{t:T} at every step (evaluate.py's default --replan 1); traj_stale > 0 trains for older ones.
 
     python train.py --stage policy            # train the DTP -> runs/policy.pt  (--no-traj: the baseline)
     python policy.py --benchmark              # time one control step of PolicyRunner.act on this CPU
@@ -80,9 +80,11 @@ class PolicyConfig:
     w_traj: float = 1.0  # weight of L_traj in Eq. (7)
     w_action: float = 1.0  # weight of L_action in Eq. (7)
     w_video: float = 1.0  # weight of L_video in Eq. (7)
-    traj_noise: float = 0.04  # std of the Gaussian shift and of the per-point noise on the labelled trajectory input
+    # The paper feeds the clean labels (Sec. III-D). Measured (README): noise of 0.04 on the trajectory input
+    # taught the policy to ignore it, since the per-point noise (1.3 px) hides the ~1 px step between points.
+    traj_noise: float = 0.0  # std of the Gaussian shift and of the per-point noise on the labelled trajectory input
     traj_stale: int = 0  # the trajectory input of step t is the label of a random step in [t - traj_stale, t]
-    state_noise: float = 0.03  # std (m) of a Gaussian offset on the xyz of a window's state input (closed-loop drift)
+    state_noise: float = 0.0  # std (m) of a Gaussian offset on the xyz of a window's state input (0: off, as the paper)
     batch_size: int = 32  # windows per optimiser step
     steps: int = 1500  # optimiser steps (~5 min on 2 CPU cores)
     lr: float = 1e-3  # peak AdamW learning rate (cosine decay after a linear warm-up)

@@ -277,6 +277,34 @@ def test_oracle_eps_makes_both_samplers_return_x0():
         model.sample(rgb, tokens, method="ddpm", steps=10)
 
 
+def test_inpainting_fixes_the_first_point_and_keeps_the_rest():
+    torch.manual_seed(0)
+    model = small_dtm().eval()
+    x0 = torch.rand(3, 8, 2) * 1.8 - 0.9  # (B, N, 2)
+    model.denoiser = OracleDenoiser(x0, model.scheduler)
+    rgb, tokens = torch.rand(3, 3, 16, 16), torch.ones(3, 4, dtype=torch.long)
+    start = torch.tensor([[0.5, -0.5], [0.0, 0.0], [-0.7, 0.2]])  # not x0's first points
+    for method, steps in (("ddpm", None), ("ddim", 10)):
+        out = model.sample(rgb, tokens, method=method, steps=steps, start=start)
+        np.testing.assert_allclose(out[:, 0], start, atol=1e-6)  # exactly the known p_t
+        np.testing.assert_allclose(out[:, 1:], x0[:, 1:], atol=1e-3)  # the oracle's other points are untouched
+    with pytest.raises(ValueError, match="start"):
+        model.sample(rgb, tokens, start=torch.zeros(2, 2))
+
+
+def test_inpainted_start_is_the_first_label_point():
+    # evaluate.PolicyAgent projects obs["state"][:3]; make_labels projects env.ee_position(): the same pixel.
+    env = sim.TabletopEnv("A", image_size=64)
+    obs, _ = env.reset(seed=0)
+    for _ in range(3):
+        obs, *_ = env.step(np.array([0.5, -0.3, -0.4, 0, 0, 0, 1.0]))
+    labels = dtm.make_labels(env.ee_position()[None], np.array([0]), np.array([1]), env.camera.intrinsics,
+                             env.camera.extrinsics, 64, n_points=4)
+    uv = dtm.project_points(obs["state"][:3].astype(np.float64), env.camera.intrinsics, env.camera.extrinsics)
+    np.testing.assert_allclose(dtm.normalise_pixels(uv, 64), labels[0, 0], atol=1e-4)
+    env.close()
+
+
 def test_denoiser_is_causal_over_points():
     torch.manual_seed(0)
     den = small_dtm().denoiser.eval()
