@@ -131,13 +131,15 @@ def load_or_collect_demos(path, *, n_chains, scenes, image_size):
     return demos
 
 
-def dtm_errors(model, rgb, tokens, ntraj, *, method, steps, seed, chunk=256):
+def dtm_errors(model, rgb, tokens, ntraj, *, method, steps, seed, chunk=256, inpaint=False):
     """ADE and FDE in pixels of the DTM's samples against the labels: rgb (F, 3, H, W) uint8, tokens (F, L),
-    ntraj (F, N, 2). ADE = mean distance over the N points, FDE = distance of the last point; both averaged."""
+    ntraj (F, N, 2). ADE = mean distance over the N points, FDE = distance of the last point; both averaged.
+    inpaint: give the sampler the true first point p_t (known from the robot state at test time)."""
     import dtm
     generator = torch.Generator(device=rgb.device).manual_seed(seed)
     samples = torch.cat([model.sample(rgb[i:i + chunk].float() / 255.0, tokens[i:i + chunk], method=method,
-                                      steps=steps, generator=generator) for i in range(0, len(rgb), chunk)])  # (F, N, 2)
+                                      steps=steps, generator=generator, start=ntraj[i:i + chunk, 0] if inpaint else None)
+                         for i in range(0, len(rgb), chunk)])  # (F, N, 2)
     return pixel_errors(dtm.denormalise_pixels(samples, model.image_size),
                         dtm.denormalise_pixels(ntraj, model.image_size)), samples
 
@@ -188,10 +190,11 @@ def dtm_table(model, rgb, tokens, ntraj, task_mean, *, ddim_steps, seed):
     line = torch.linspace(0.0, 1.0, N, device=ntraj.device)[None, :, None]  # (1, N, 1)
     start, end = ntraj[:, :1], task_mean[:, -1:]  # (F, 1, 2) each
     rows = []
-    for method, steps in (("ddpm", None), ("ddim", ddim_steps)):
+    for method, steps, inpaint in (("ddpm", None, False), ("ddim", ddim_steps, False), ("ddim", ddim_steps, True)):
         t0 = time.time()
-        (ade, fde), _ = dtm_errors(model, rgb, tokens, ntraj, method=method, steps=steps, seed=seed)
+        (ade, fde), _ = dtm_errors(model, rgb, tokens, ntraj, method=method, steps=steps, seed=seed, inpaint=inpaint)
         name = f"DTM, DDPM-{model.scheduler.K}" if method == "ddpm" else f"DTM, DDIM-{steps}"
+        name += ", p_t inpainted" if inpaint else ""
         rows.append((name, ade, fde, (time.time() - t0) / len(rgb) * 1000))
     for name, guess in (("mean training trajectory of the task", task_mean),
                         ("straight line to the task's mean end", start + line * (end - start))):
