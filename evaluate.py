@@ -69,7 +69,7 @@ class PolicyAgent:
             self.ntraj = generate_trajectory(self.dtm, self.dtm_vocab, obs["rgb"], self.instruction,
                                              method=self.sampler, steps=self.sampler_steps, start=start,
                                              seed=self.n_subtasks)  # (N, 2) in [-1, 1]
-            if len(self.generated) < 16:
+            if self.t == 0 and len(self.generated) < 16:  # the picture: the trajectory at each subtask start
                 self.generated.append((obs["rgb"], self.instruction, self.ntraj))
         self.t += 1
         return self.runner.act(obs["rgb"], obs["state"], traj=self.ntraj)

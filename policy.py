@@ -94,6 +94,7 @@ class PolicyConfig:
     log_every: int = 100  # steps between log lines
     val_every: int = 500  # steps between validation passes
     seed: int = 0  # seed of initialisation and batch sampling (the same for DTP and baseline)
+    data: str = ""  # demonstrations file; "" = stage 1's data/demos_<preset>.npz (e.g. DART data from sim.py --collect)
 
     def __post_init__(self):
         for name in ("image_size", "image_dim", "vocab_size", "max_len", "history", "n_points", "dim", "n_layers", "n_heads",

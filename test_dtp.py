@@ -563,6 +563,9 @@ def test_policy_errors_are_clear(tmp_path):
     torch.save({"model": {}}, tmp_path / "other.pt")
     with pytest.raises(ValueError, match="not a policy checkpoint"):
         load_policy(str(tmp_path / "other.pt"))
+    import train
+    with pytest.raises(SystemExit, match="not found; collect it first"):
+        train.train_policy("tiny", [f"--data={tmp_path / 'no_demos.npz'}"], torch.device("cpu"), use_traj=True)
 
 
 def test_policy_windows_stay_inside_one_segment():

@@ -414,13 +414,16 @@ def train_policy(preset, overrides, device, use_traj):
     import sim
     t_start = time.time()
 
-    # 1. data: the demonstrations of stage 1 (collected with stage 1's settings when missing), the frozen
-    # image encoder of the trained DTM, the labels p_{t:T}, a split by chain
+    # 1. data: the demonstrations of stage 1 (collected with stage 1's settings when missing) or --data, the
+    # frozen image encoder of the trained DTM, the labels p_{t:T}, a split by chain
     if preset not in PRESETS or preset not in DTM_PRESETS:
         raise SystemExit(f"error: unknown policy preset {preset!r}; choose from {', '.join(PRESETS)}")
     config = apply_overrides(PolicyConfig(**PRESETS[preset]), overrides)
     data_config = DTMConfig(**DTM_PRESETS[preset])
-    demos = load_or_collect_demos(os.path.join("data", f"demos_{preset}.npz"), n_chains=data_config.n_chains,
+    if config.data and not os.path.exists(config.data):
+        raise SystemExit(f"error: --data={config.data} not found; collect it first, e.g. "
+                         f"python sim.py --collect {config.data} --chains 40 --action-noise 0.3")
+    demos = load_or_collect_demos(config.data or os.path.join("data", f"demos_{preset}.npz"), n_chains=data_config.n_chains,
                                   scenes=data_config.scenes, image_size=data_config.image_size)
     dtm_path = os.path.join("runs", "dtm.pt")
     if not os.path.exists(dtm_path):
