@@ -43,11 +43,10 @@ def oracle_trajectory(env, path, n_points, image_size):
     """The rest of the expert's path from the point nearest the gripper, as normalised p_{t:T} (N, 2)."""
     e = env.ee_position()
     k = int(np.argmin(np.linalg.norm(path - e, axis=1)))
-    rest = np.concatenate([[e], path[k + 1:]]) if k + 1 < len(path) else np.array([e, e])
-    uv = D.project_points(rest, env.camera.intrinsics, env.camera.extrinsics)  # (R, 2)
-    index = np.linspace(0, len(uv) - 1, n_points)
-    uv = np.stack([np.interp(index, np.arange(len(uv)), uv[:, c]) for c in (0, 1)], -1)  # (N, 2)
-    return D.normalise_pixels(uv, image_size)
+    rest = np.concatenate([[e], path[k + 1:]]) if k + 1 < len(path) else np.array([e, e])  # (R, 3)
+    # the label of the first frame of a segment that is `rest`: projected, resampled to N points, normalised
+    return D.make_labels(rest, np.array([0]), np.array([len(rest)]), env.camera.intrinsics, env.camera.extrinsics,
+                         image_size, n_points=n_points)[0]  # (N, 2)
 
 
 def main(argv=None):
