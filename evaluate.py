@@ -47,7 +47,7 @@ class PolicyAgent:
     as the labels are, see DiffusionTrajectoryModel.sample), and every sample of one subtask starts from
     the same noise, so the plan does not jitter from one replanning to the next and runs are repeatable."""
 
-    def __init__(self, runner, dtm=None, dtm_vocab=None, *, replan=0, sampler="ddim", sampler_steps=10, camera=None):
+    def __init__(self, runner, dtm=None, dtm_vocab=None, *, replan=1, sampler="ddim", sampler_steps=10, camera=None):
         self.runner, self.dtm, self.dtm_vocab = runner, dtm, dtm_vocab
         self.replan, self.sampler, self.sampler_steps = replan, sampler, sampler_steps
         self.camera = camera  # sim.Camera (intrinsics, extrinsics) or None: no inpainting of p_t
