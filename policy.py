@@ -76,7 +76,7 @@ class PolicyConfig:
     huber_beta: float = 0.05  # smooth-L1 beta of L_action (torch's default 1.0 averages the expert's sharp turns)
     video_size: int = 16  # V, side of the predicted future frame (GR-1 predicts a full frame; low-res here)
     video_ahead: int = 3  # the [OBS] queries predict the static frame this many steps ahead
-    dropout: float = 0.0  # dropout in attention and MLPs (0: the noise on the state and trajectory inputs regularises)
+    dropout: float = 0.0  # dropout in attention and MLPs (0: off; measured runs all used 0)
     w_traj: float = 1.0  # weight of L_traj in Eq. (7)
     w_action: float = 1.0  # weight of L_action in Eq. (7)
     w_video: float = 1.0  # weight of L_video in Eq. (7)

@@ -28,15 +28,9 @@ from policy import PolicyRunner, load_policy  # noqa: E402
 def expert_path(env, chain, seed, task, instruction):
     """The expert's grasp-point path (T+1, 3) for the chain's first subtask, from the chain's reset."""
     obs, _ = env.reset(seed=seed, options={"initial_state": chain.initial_state})
-    expert = sim.Expert(env)
-    expert.reset(task, instruction)
-    start, path = env.scene_state(), [env.ee_position()]
-    for _ in range(sim.STEP_BUDGET):
-        obs, *_ = env.step(expert.act(obs))
-        path.append(env.ee_position())
-        if sim.task_success(task, start, env.scene_state()):
-            break
-    return np.array(path)
+    record = {key: [] for key in ("rgb", "state", "action", "ee_xyz")}
+    sim.run_subtask(env, sim.Expert(env), task, instruction, obs, record=record)
+    return np.array(record["ee_xyz"] + [env.ee_position()])
 
 
 def oracle_trajectory(env, path, n_points, image_size):
@@ -64,6 +58,8 @@ def main(argv=None):
     model, dtm_vocab, _ = D.load_dtm(os.path.join(args.runs, "dtm.pt"))
     env = sim.TabletopEnv(args.scene, image_size=config.image_size)
     runner = PolicyRunner(policy, vocab)
+    # the DTM's trajectories exactly as evaluate.py makes them (p_t inpainted, one noise seed per subtask)
+    agent = evaluate.PolicyAgent(runner, model, dtm_vocab, replan=args.replan, camera=env.camera)
     done = []
     for i in range(args.chains):
         seed = sim.EVAL_SEED_OFFSET + i
@@ -72,19 +68,17 @@ def main(argv=None):
         instruction = sim.instruction_for(task, np.random.default_rng(seed))  # as evaluate.run_chain draws it
         path = expert_path(env, chain, seed, task, instruction)
         obs, _ = env.reset(seed=seed, options={"initial_state": chain.initial_state})
-        runner.reset(instruction)
+        agent.reset(task, instruction)
         expert = sim.Expert(env)
         expert.reset(task, instruction)
-        start, errors, ok, ntraj = env.scene_state(), [], False, None
+        start, errors, ok = env.scene_state(), [], False
         for t in range(sim.STEP_BUDGET):
-            if t == 0 or (args.replan and t % args.replan == 0):
-                if args.trajectory == "oracle":
+            if args.trajectory == "dtm":
+                action = agent.act(obs)
+            else:
+                if t == 0 or (args.replan and t % args.replan == 0):
                     ntraj = oracle_trajectory(env, path, config.n_points, config.image_size)
-                else:
-                    uv = D.project_points(obs["state"][:3].astype(np.float64), env.camera.intrinsics, env.camera.extrinsics)
-                    ntraj = evaluate.generate_trajectory(model, dtm_vocab, obs["rgb"], instruction,
-                                                         start=D.normalise_pixels(uv, config.image_size), seed=i)
-            action = runner.act(obs["rgb"], obs["state"], traj=ntraj)
+                action = runner.act(obs["rgb"], obs["state"], traj=ntraj)
             errors.append(np.abs(action[:3] - expert.act(obs)[:3]).mean())
             obs, *_ = env.step(action)
             if sim.task_success(task, start, env.scene_state()):
