@@ -39,40 +39,75 @@ def count_success(results):
 
 
 # 2. the agents -----------------------------------------------------------------------------------
+PLAN_WINDOW = 4.0  # plan points the gripper may advance along a plan in one step (measured: README, "Replanning")
+
+
 class PolicyAgent:
     """The learned policy in the protocol's agent interface (`reset(task, instruction)`, `act(obs)`).
-    It sees only the instruction, never the task name.  With a DTM, the trajectory p_{t:T} is generated
-    at the start of each subtask and, when replan > 0, again every `replan` steps (Sec. III-C, Eq. 2).
+    It sees only the instruction, never the task name.  With a DTM, the plan p_{0:T} is generated from
+    the subtask's first observation (Sec. III-C: "initial visual observations") and, when replan > 0,
+    again every `replan` steps; at every step in between the policy gets p_{t:T}, the rest of the plan
+    from where the gripper is now (`remaining_plan`), as it was trained on the rest of the recorded path.
     With a camera, each sample starts from the known end-effector pixel p_t (the robot state projected
     as the labels are, see DiffusionTrajectoryModel.sample), and every sample of one subtask starts from
-    the same noise, so the plan does not jitter from one replanning to the next and runs are repeatable."""
+    the same noise, so runs are repeatable."""
 
-    def __init__(self, runner, dtm=None, dtm_vocab=None, *, replan=1, sampler="ddim", sampler_steps=10, camera=None):
+    def __init__(self, runner, dtm=None, dtm_vocab=None, *, replan=0, sampler="ddim", sampler_steps=10, camera=None):
         self.runner, self.dtm, self.dtm_vocab = runner, dtm, dtm_vocab
         self.replan, self.sampler, self.sampler_steps = replan, sampler, sampler_steps
-        self.camera = camera  # sim.Camera (intrinsics, extrinsics) or None: no inpainting of p_t
+        self.camera = camera  # sim.Camera (intrinsics, extrinsics) or None: no inpainting, the plan is fed as made
         self.generated = []  # (rgb, instruction, trajectory in pixels) for the overlay picture
         self.n_subtasks = 0  # seeds the DTM's noise of each subtask
 
     def reset(self, task, instruction):
         self.runner.reset(instruction)
         self.instruction, self.t, self.ntraj = instruction, 0, None
+        self.plan, self.progress = None, 0.0
         self.n_subtasks += 1
 
+    def gripper_pixel(self, obs):
+        """p_t: the grasp point obs["state"][:3] seen by the static camera, normalised as the labels (2,)."""
+        from dtm import normalise_pixels, project_points
+        uv = project_points(obs["state"][:3].astype(np.float64), self.camera.intrinsics, self.camera.extrinsics)
+        return normalise_pixels(uv, obs["rgb"].shape[0])
+
     def act(self, obs):
-        if self.dtm is not None and (self.t == 0 or (self.replan > 0 and self.t % self.replan == 0)):
-            start = None
-            if self.camera is not None:  # p_t: the grasp point obs["state"][:3] seen by the static camera
-                from dtm import normalise_pixels, project_points
-                uv = project_points(obs["state"][:3].astype(np.float64), self.camera.intrinsics, self.camera.extrinsics)
-                start = normalise_pixels(uv, obs["rgb"].shape[0])
-            self.ntraj = generate_trajectory(self.dtm, self.dtm_vocab, obs["rgb"], self.instruction,
-                                             method=self.sampler, steps=self.sampler_steps, start=start,
-                                             seed=self.n_subtasks)  # (N, 2) in [-1, 1]
-            if self.t == 0 and len(self.generated) < 16:  # the picture: the trajectory at each subtask start
-                self.generated.append((obs["rgb"], self.instruction, self.ntraj))
+        if self.dtm is not None:
+            current = None if self.camera is None else self.gripper_pixel(obs)
+            if self.t == 0 or (self.replan > 0 and self.t % self.replan == 0):
+                self.plan = generate_trajectory(self.dtm, self.dtm_vocab, obs["rgb"], self.instruction,
+                                                method=self.sampler, steps=self.sampler_steps, start=current,
+                                                seed=self.n_subtasks)  # (N, 2) in [-1, 1]
+                self.progress = 0.0
+                if self.t == 0 and len(self.generated) < 16:  # the picture: the plan of each subtask
+                    self.generated.append((obs["rgb"], self.instruction, self.plan))
+            if current is None:
+                self.ntraj = self.plan
+            else:
+                self.ntraj, self.progress = remaining_plan(self.plan, self.progress, current)
         self.t += 1
         return self.runner.act(obs["rgb"], obs["state"], traj=self.ntraj)
+
+
+def remaining_plan(plan, progress, current, window=PLAN_WINDOW):
+    """p_{t:T} from a plan made at an earlier step: the rest of the plan from where the gripper is now.
+
+    plan (N, 2): normalised pixels, evenly spaced in time as make_labels' are; progress: the fractional
+    plan index reached so far; current (2,): the gripper's pixel now. The gripper's place on the plan is
+    the point nearest `current` among indices [progress, progress + window]: it only moves forward, so
+    a path that comes back over itself (pressing the button: down, then up along the same pixels) is
+    not cut short. From there to the end, the plan is resampled to N points and the first one is
+    `current`, as the label of a recorded path starts at the current pixel.
+    Returns (ntraj (N, 2) float32, the new progress)."""
+    plan = np.asarray(plan, dtype=np.float64)
+    n = len(plan)
+    hi = min(progress + window, n - 1.0)
+    candidates = np.linspace(progress, hi, int(round((hi - progress) * 8)) + 1)  # 1/8-point steps
+    along = lambda s: np.stack([np.interp(s, np.arange(n), plan[:, c]) for c in (0, 1)], -1)  # (len(s), 2)
+    progress = float(candidates[np.argmin(np.linalg.norm(along(candidates) - current, axis=1))])
+    rest = along(np.linspace(progress, n - 1.0, n))  # (N, 2)
+    rest[0] = current
+    return rest.astype(np.float32), progress
 
 
 def generate_trajectory(dtm, vocab, rgb, instruction, *, method="ddim", steps=10, start=None, seed=None):
@@ -264,9 +299,9 @@ def main(argv=None):
     parser.add_argument("--chains", type=int, default=20, help="number of evaluation chains (default 20)")
     parser.add_argument("--policy", choices=["dtp", "baseline", "expert"], default="dtp")
     parser.add_argument("--scene", choices=sim.SCENES, default="A", help="evaluation scene (default A)")
-    parser.add_argument("--replan", type=int, default=1,
-                        help="DTP: also ask the DTM for a new trajectory every K steps (default 1: every step, as the "
-                             "policy is trained; 0: only at each subtask start)")
+    parser.add_argument("--replan", type=int, default=0,
+                        help="DTP: also ask the DTM for a new plan every K steps (default 0: one plan per subtask, "
+                             "from its first frame; the policy always gets the rest of the latest plan)")
     parser.add_argument("--runs", default=RUNS, help="folder with the checkpoints; results are written there too")
     parser.add_argument("--json", default=None, help="where to write the numbers (default runs/eval_<policy>.json)")
     parser.add_argument("--gif", default=None, help="save a rollout GIF of the first chain here")

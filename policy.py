@@ -8,8 +8,9 @@ while training, the DTM's samples at test time). Out: the action a_t (6 relative
 the gripper, +1 open / -1 close), plus the auxiliary predictions L_traj and L_video are computed on.
 With `use_traj=False` the same network without trajectory tokens is the GR-1 baseline (no video
 pre-training). As in the paper the vision encoder is frozen; here it carries the DTM's trained weights.
-Training feeds the current label p_{t:T} of every step (Sec. III-D), so at test time the DTM is asked
-for a new p_{t:T} at every step (evaluate.py's default --replan 1); traj_stale > 0 trains for older ones.
+Training feeds the current label p_{t:T} of every step (Sec. III-D): the rest of the recorded path from the
+gripper's pixel. At test time the DTM plans once per subtask and evaluate.py feeds the rest of that plan from
+the gripper's pixel at every step (evaluate.remaining_plan); traj_stale > 0 trains for stale inputs instead.
 
     python train.py --stage policy            # train the DTP -> runs/policy.pt  (--no-traj: the baseline)
     python policy.py --benchmark              # time one control step of PolicyRunner.act on this CPU

@@ -657,6 +657,27 @@ def test_run_chain_follows_calvin_protocol(monkeypatch):
     assert env.resets == 1 and env.steps == 3 + 2 + 20  # one reset per chain, none between subtasks
 
 
+def test_remaining_plan_follows_the_gripper_forward_along_the_plan():
+    from evaluate import remaining_plan
+    # A straight plan along u, 11 points 0.1 apart; the gripper is 0.03 off it, level with index 2.2.
+    line = np.stack([np.linspace(-0.5, 0.5, 11), np.zeros(11)], -1)
+    rest, progress = remaining_plan(line, 0.0, np.array([-0.28, 0.03]))
+    assert progress == pytest.approx(2.25, abs=0.07)  # candidates are 1/8 point apart
+    assert rest.shape == (11, 2) and np.allclose(rest[0], [-0.28, 0.03])  # p_t first, as in the labels
+    assert np.allclose(rest[-1], [0.5, 0.0]) and np.allclose(rest[1:, 1], 0.0)
+    assert np.all(np.diff(rest[1:, 0]) > 0)  # the rest of the plan, in order, evenly spaced in time
+    assert np.allclose(np.diff(rest[1:, 0]), (0.5 - rest[1, 0]) / 9, atol=1e-6)
+    # The gripper never moves backwards along the plan, even when it is back at the start.
+    _, again = remaining_plan(line, progress, np.array([-0.5, 0.0]))
+    assert again == progress
+    # Pressing a button: down along v (indices 0-5), then back up over the same pixels (5-10). Near the
+    # start, the gripper is on the way down, not almost done (index 9 is as near, but out of the window).
+    press = np.stack([np.zeros(11), np.r_[np.linspace(0, 0.5, 6), np.linspace(0.4, 0, 5)]], -1)
+    rest, progress = remaining_plan(press, 0.0, np.array([0.0, 0.1]))
+    assert progress == pytest.approx(1.0) and np.allclose(rest[-1], 0.0)
+    assert rest[:, 1].max() > 0.4  # the rest still goes down to the button (resampled, so not exactly 0.5)
+
+
 def test_readme_pipeline_end_to_end(tmp_path, monkeypatch):
     """The README's three commands in miniature, through the same functions the CLI uses: collect 3 chains,
     train each stage a few steps, evaluate the DTP, the baseline and the expert on one chain."""

@@ -75,7 +75,7 @@ class DTMConfig:
     heads: int = 4  # attention heads (dim must be divisible by it)
     K: int = 100  # DDPM diffusion steps (Diffusion Policy: 100)
     dropout: float = 0.0  # dropout in the denoiser's MLPs
-    steps: int = 1200  # optimiser steps
+    steps: int = 4000  # optimiser steps (1200 left the DTM behind the task-mean baseline on FDE: README)
     batch_size: int = 64  # frames per optimiser step
     lr: float = 2e-3  # peak AdamW learning rate (linear warm-up, then cosine decay to 0)
     warmup: int = 100  # linear warm-up steps
@@ -83,7 +83,7 @@ class DTMConfig:
     ema: float = 0.995  # decay of the weights' moving average that is saved and evaluated (Diffusion Policy; 0: off)
     val_fraction: float = 0.15  # fraction of chains (the last ones by seg_chain) held out for validation
     log_every: int = 100  # steps between log lines
-    val_every: int = 400  # steps between validation passes (ADE of DDIM samples)
+    val_every: int = 1000  # steps between validation passes (ADE of DDIM samples)
     val_frames: int = 128  # held-out frames per validation pass
     eval_frames: int = 256  # held-out frames in the final ADE/FDE table (DDPM-K costs ~30 ms a frame on a CPU)
     ddim_steps: int = 10  # steps of the DDIM sampler in validation and in the table
@@ -363,7 +363,7 @@ def sample_windows(data, frames, config, generator, noise=True):
 
     The history never crosses a subtask segment: steps before the segment start are padding (valid False,
     filled with the first frame) at the start of the window, as GR-1 pads. The trajectory input is the
-    label of one frame t0 <= t, up to traj_stale steps old, for a DTM asked only every --replan steps;
+    label of one frame t0 <= t, up to traj_stale steps old (a plan fed as it was made, not tracked);
     traj_stale = 0 is the paper's current label p_{t:T}. Returns a dict of batch tensors (see train_policy)."""
     c = config
     B, H = c.batch_size, c.history

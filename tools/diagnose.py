@@ -9,7 +9,7 @@ would do in the policy's state, and prints the mean |policy - expert| of the xyz
 
     python tools/diagnose.py --trajectory oracle          # a perfect DTM: the policy's own limit
     python tools/diagnose.py --trajectory dtm             # the DTM's samples, as in evaluate.py
-    python tools/diagnose.py --trajectory dtm --runs runs --chains 20 --replan 1
+    python tools/diagnose.py --trajectory dtm --runs runs --chains 20 --replan 1   # a new DTM plan every step
 """
 import argparse
 import os
@@ -48,7 +48,9 @@ def main(argv=None):
     parser.add_argument("--trajectory", choices=["dtm", "oracle"], default="dtm")
     parser.add_argument("--runs", default="runs", help="folder with policy.pt and dtm.pt")
     parser.add_argument("--chains", type=int, default=20)
-    parser.add_argument("--replan", type=int, default=1, help="a new trajectory every K steps (0: once)")
+    parser.add_argument("--replan", type=int, default=0,
+                        help="DTM: a new plan every K steps (default 0: once per subtask, as evaluate.py); the oracle "
+                             "always gives the rest of the expert's path from the gripper")
     parser.add_argument("--scene", choices=sim.SCENES, default="A")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
@@ -76,9 +78,8 @@ def main(argv=None):
             if args.trajectory == "dtm":
                 action = agent.act(obs)
             else:
-                if t == 0 or (args.replan and t % args.replan == 0):
-                    ntraj = oracle_trajectory(env, path, config.n_points, config.image_size)
-                action = runner.act(obs["rgb"], obs["state"], traj=ntraj)
+                action = runner.act(obs["rgb"], obs["state"], traj=oracle_trajectory(env, path, config.n_points,
+                                                                                      config.image_size))
             errors.append(np.abs(action[:3] - expert.act(obs)[:3]).mean())
             obs, *_ = env.step(action)
             if sim.task_success(task, start, env.scene_state()):
