@@ -56,6 +56,7 @@ from dtm import ImageEncoder, TextEncoder, Vocabulary
 
 CHECKPOINT_FORMAT = 1  # bump when the checkpoint layout changes; load_policy refuses other versions
 STATE_FEATURES = 10  # xyz, sin and cos of the 3 Euler angles, gripper opening (see state_features)
+STD_FLOOR = 0.05  # smallest std the state normalisation divides by (StateEncoder.set_stats)
 
 
 @dataclasses.dataclass
@@ -73,7 +74,8 @@ class PolicyConfig:
     n_img_latents: int = 4  # M, perceiver-resampler latents per frame
     n_traj_latents: int = 4  # R, diffusion-trajectory-resampler latents and [TRAJ] queries per step
     n_obs_queries: int = 4  # Q, [OBS] queries; each predicts one square patch of the future frame
-    state_octaves: int = 6  # Fourier features sin/cos(2^k pi nstate), k < state_octaves, of the state (0: off)
+    state_octaves: int = 0  # Fourier features sin/cos(2^k pi nstate), k < state_octaves, of the state (0: off, as GR-1;
+    #                         6 made closed-loop success a lottery between training runs: README, "What we found")
     huber_beta: float = 0.05  # smooth-L1 beta of L_action (torch's default 1.0 averages the expert's sharp turns)
     video_size: int = 16  # V, side of the predicted future frame (GR-1 predicts a full frame; low-res here)
     video_ahead: int = 3  # the [OBS] queries predict the static frame this many steps ahead
@@ -210,9 +212,9 @@ class TrajectoryResampler(nn.Module):
 
 
 class StateEncoder(nn.Module):
-    """Robot state s_t (7: xyz, Euler, gripper) -> one token, after the dataset's normalisation.
-    Fourier features of the normalised state (NeRF's positional encoding) let a small MLP resolve the
-    centimetre-scale positions where the expert changes direction; GR-1 feeds the state to linear layers."""
+    """Robot state s_t (7: xyz, Euler, gripper) -> one token, after the dataset's normalisation; an MLP, as
+    GR-1 feeds the state to linear layers. Optional Fourier features of the normalised state (NeRF's
+    positional encoding, `octaves` > 0) resolve millimetres, which the policy then keys its actions on."""
 
     def __init__(self, dim, octaves):
         super().__init__()
@@ -225,7 +227,11 @@ class StateEncoder(nn.Module):
         """states (T, 7): the training frames; stored in the checkpoint with the weights."""
         features = state_features(torch.as_tensor(states, dtype=torch.float32))  # (T, 10)
         self.mean.copy_(features.mean(0))
-        self.std.copy_(features.std(0).clamp(min=1e-3))  # a constant feature (e.g. a fixed angle) stays finite
+        # The expert keeps the gripper pointing down, so the angles' sin and cos vary by less than 1e-3 in the
+        # data; dividing by that (the old floor) made a closed-loop wobble of 0.01 rad a 10-sigma input. The
+        # floor of 0.05 (for unit-range features) keeps such noise small; of the positions (std 4-20 cm in metres)
+        # only the height's 4 cm is raised to it, a plain rescaling.
+        self.std.copy_(features.std(0).clamp(min=STD_FLOOR))
 
     def forward(self, state):
         nstate = (state_features(state) - self.mean) / self.std  # (..., 10)

@@ -568,6 +568,24 @@ def test_policy_errors_are_clear(tmp_path):
         train.train_policy("tiny", [f"--data={tmp_path / 'no_demos.npz'}"], torch.device("cpu"), use_traj=True)
 
 
+def test_state_normalisation_keeps_a_small_wobble_small():
+    from policy import STD_FLOOR, StateEncoder, state_features
+    # Hand-made data: the gripper always points straight down (roll pi), xyz and the gripper vary.
+    rng = np.random.default_rng(0)
+    states = np.zeros((200, 7), np.float32)
+    states[:, :3] = rng.uniform([0.3, -0.2, 0.05], [0.6, 0.2, 0.3], (200, 3))  # stds 9, 11, 7 cm: above the floor
+    states[:, 3], states[:, 6] = np.pi, rng.uniform(0, 0.08, 200)
+    enc = StateEncoder(16, 0)
+    enc.set_stats(states)
+    assert torch.all(enc.std[3:9] == STD_FLOOR)  # the constant angle features get the floor, not ~0
+    assert torch.allclose(enc.std[:3], torch.as_tensor(states[:, :3].std(0, ddof=1)), rtol=1e-4)  # positions: their own std
+    # A 0.01 rad roll wobble in closed loop moves the normalised features by < 1 sigma.
+    wobbled = torch.as_tensor(states[:1]).clone()
+    wobbled[0, 3] -= 0.01
+    before, after = (state_features(torch.as_tensor(s)) for s in (states[:1], wobbled))
+    assert ((after - before) / enc.std).abs().max() < 1.0
+
+
 def test_policy_windows_stay_inside_one_segment():
     from policy import PolicyConfig
     from train import sample_windows
