@@ -39,7 +39,7 @@ def count_success(results):
 
 
 # 2. the agents -----------------------------------------------------------------------------------
-PLAN_WINDOW = 4.0  # plan points the gripper may advance along a plan in one step (measured: README, "Replanning")
+PLAN_WINDOW = 4.0  # plan points the gripper may advance along a plan in one step (2 and 4 measured alike: README, "What we found" 3)
 
 
 class PolicyAgent:
