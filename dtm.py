@@ -68,9 +68,14 @@ def make_labels(ee_xyz, seg_start, seg_end, intrinsics, extrinsics, image_size, 
         for t in range(start, end):
             path = uv[t:end]                                                     # (end - t, 2)
             index = np.linspace(0.0, len(path) - 1, n_points)                   # (N,) fractional frame index
-            resampled = np.stack([np.interp(index, np.arange(len(path)), path[:, c]) for c in (0, 1)], -1)  # (N, 2)
-            ntraj[t] = normalise_pixels(resampled, image_size)
+            ntraj[t] = normalise_pixels(interpolate_path(path, index), image_size)
     return ntraj
+
+
+def interpolate_path(path, index):
+    """Points of a polyline at fractional indices: path (P, 2), index (M,) in [0, P - 1] -> (M, 2), linear
+    between neighbouring points. Resamples the labels here and a DTM plan in evaluate.remaining_plan."""
+    return np.stack([np.interp(index, np.arange(len(path)), path[:, c]) for c in range(path.shape[1])], -1)
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -99,13 +99,13 @@ def remaining_plan(plan, progress, current, window=PLAN_WINDOW):
     not cut short. From there to the end, the plan is resampled to N points and the first one is
     `current`, as the label of a recorded path starts at the current pixel.
     Returns (ntraj (N, 2) float32, the new progress)."""
+    from dtm import interpolate_path
     plan = np.asarray(plan, dtype=np.float64)
     n = len(plan)
     hi = min(progress + window, n - 1.0)
     candidates = np.linspace(progress, hi, int(round((hi - progress) * 8)) + 1)  # 1/8-point steps
-    along = lambda s: np.stack([np.interp(s, np.arange(n), plan[:, c]) for c in (0, 1)], -1)  # (len(s), 2)
-    progress = float(candidates[np.argmin(np.linalg.norm(along(candidates) - current, axis=1))])
-    rest = along(np.linspace(progress, n - 1.0, n))  # (N, 2)
+    progress = float(candidates[np.argmin(np.linalg.norm(interpolate_path(plan, candidates) - current, axis=1))])
+    rest = interpolate_path(plan, np.linspace(progress, n - 1.0, n))  # (N, 2)
     rest[0] = current
     return rest.astype(np.float32), progress
 
