@@ -5,15 +5,15 @@
 
 In:  the static-camera image o_t, the instruction l.   Out: p_{t:T}, N future end-effector pixels (normalised).
   1. labels (III-C-1): end-effector world xyz --(intrinsics, extrinsics)--> pixels (u, v) --> p_{t:T} per frame, N points
-  2. encoders: image -> P patch tokens, instruction -> one language token
+  2. encoders: image -> P patch tokens, instruction -> one token per word
   3. DDPM (III-C-2, Eq. (4)-(6)): noise schedule, forward noising, reverse step, K-step and DDIM samplers
-  4. the denoiser eps_theta(o_t, l, p^k, k): a causal transformer decoder over the N noisy points
+  4. the denoiser eps_theta(o_t, l, p^k, k) (or x_theta, predicting p^0): a causal transformer decoder over the N noisy points
 
 Token layout of the denoiser (Diffusion Policy's TransformerForDiffusion, "causal diffusion decoding"):
 
-    memory (keys/values):  [step k] [lang] [img_1 ... img_P]          (1 + 1 + P tokens, all visible)
+    memory (keys/values):  [step k] [word_1 ... word_L] [img_1 ... img_P]   (1 + L + P tokens; padding words masked)
     queries (decoder):     [p^k_1] [p^k_2] ... [p^k_N]                (causal: point i sees points <= i)
-    output:                eps_1 ... eps_N                            (the noise in each point, (N, 2))
+    output:                eps_1 ... eps_N  or  p^0_1 ... p^0_N       (the noise in each point, or the clean point, (N, 2))
 
 Shape letters: B batch, T frames, S segments, N trajectory points, P image patch tokens, L instruction
 tokens, D model width, K diffusion steps, H x W image size (H = W = image_size).
@@ -124,8 +124,9 @@ class Vocabulary:
 
 
 class TextEncoder(nn.Module):
-    """Instruction tokens (B, L) -> one language token (B, D): word + position embeddings, one
-    self-attention layer, then the mean over the real (non-padding) words."""
+    """Instruction tokens (B, L) -> word + position embeddings, one self-attention layer: one token per word
+    (`words`, what the DTM attends to) or their mean over the real words (`forward`, the policy's one
+    language token, as GR-1's CLIP embedding)."""
 
     def __init__(self, *, vocab_size, dim, max_len, heads=4):
         super().__init__()
@@ -136,12 +137,16 @@ class TextEncoder(nn.Module):
         self.norm = nn.LayerNorm(dim)
 
     def forward(self, tokens):
-        """tokens (B, L) long, 0 = padding -> (B, D)."""
+        """tokens (B, L) long, 0 = padding -> (B, D): the mean of the word tokens of `words`."""
+        x, keep = self.words(tokens)                                             # (B, L, D), (B, L)
+        keep = keep.unsqueeze(-1).float()                                        # (B, L, 1)
+        return self.norm((x * keep).sum(1) / keep.sum(1).clamp(min=1.0))         # (B, D)
+
+    def words(self, tokens):
+        """tokens (B, L) long, 0 = padding -> one token per word (B, L, D) and the mask of real words (B, L)."""
         pad = tokens == 0                                                        # (B, L) True where padding
         x = self.word(tokens) + self.pos[:, : tokens.shape[1]]                   # (B, L, D)
-        x = self.layer(x, src_key_padding_mask=pad)                              # (B, L, D)
-        keep = (~pad).unsqueeze(-1).float()                                      # (B, L, 1)
-        return self.norm((x * keep).sum(1) / keep.sum(1).clamp(min=1.0))         # (B, D)
+        return self.layer(x, src_key_padding_mask=pad), ~pad                     # (B, L, D), (B, L)
 
 
 class ImageEncoder(nn.Module):
@@ -269,11 +274,13 @@ class Attention(nn.Module):
         self.heads = heads
         self.q, self.kv, self.out = nn.Linear(dim, dim), nn.Linear(dim, 2 * dim), nn.Linear(dim, dim)
 
-    def forward(self, x, c, causal=False):
+    def forward(self, x, c, causal=False, key_mask=None):
+        """key_mask (B, C) bool or None: False where a context token must not be attended to (padding)."""
         B, Q, D = x.shape
         q = self.q(x).view(B, Q, self.heads, D // self.heads).transpose(1, 2)             # (B, heads, Q, D/heads)
         k, v = self.kv(c).view(B, c.shape[1], 2, self.heads, D // self.heads).permute(2, 0, 3, 1, 4)  # 2 x (B, heads, C, D/heads)
-        y = F.scaled_dot_product_attention(q, k, v, is_causal=causal)                      # (B, heads, Q, D/heads)
+        mask = None if key_mask is None else key_mask[:, None, None, :]                    # (B, 1, 1, C)
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=causal)      # (B, heads, Q, D/heads)
         return self.out(y.transpose(1, 2).reshape(B, Q, D))                                # (B, Q, D)
 
 
@@ -287,16 +294,16 @@ class DecoderBlock(nn.Module):
         # SiLU rather than GELU: the same role, and half the cost per call on a CPU
         self.mlp = nn.Sequential(nn.Linear(dim, 4 * dim), nn.SiLU(), nn.Linear(4 * dim, dim), nn.Dropout(dropout))
 
-    def forward(self, x, memory):
+    def forward(self, x, memory, memory_mask=None):
         h = self.norm1(x)
         x = x + self.self_attn(h, h, causal=True)               # point i sees points 0..i
-        x = x + self.cross_attn(self.norm2(x), memory)          # every point sees the whole memory
+        x = x + self.cross_attn(self.norm2(x), memory, key_mask=memory_mask)  # every point sees the whole memory
         return x + self.mlp(self.norm3(x))                      # (B, N, D)
 
 
 class TrajectoryDenoiser(nn.Module):
     """eps_theta: a causal transformer decoder whose N queries are the noisy points p^k (Diffusion Policy's
-    TransformerForDiffusion). Memory = [step k, lang, img_1..P]; each point attends to itself, the points
+    TransformerForDiffusion). Memory = [step k, word_1..L, img_1..P]; each point attends to itself, the points
     before it, and the whole memory, so the trajectory is decoded in order from the current pixel on.
     The blocks are written out (instead of nn.TransformerDecoder) to show the mask and to halve the
     per-call overhead, which dominates at this size on a CPU."""
@@ -307,7 +314,7 @@ class TrajectoryDenoiser(nn.Module):
             raise ValueError(f"dim {dim} must be divisible by heads {heads}")
         self.point_in = nn.Linear(2, dim)
         self.point_pos = nn.Parameter(torch.zeros(1, n_points, dim))
-        self.memory_pos = nn.Parameter(torch.zeros(1, n_memory, dim))              # tells step, lang, image apart
+        self.memory_pos = nn.Parameter(torch.zeros(1, n_memory, dim))              # tells step, words, image apart
         self.register_buffer("step_table", sinusoidal_table(K, dim), persistent=False)  # (K, D)
         self.blocks = nn.ModuleList([DecoderBlock(dim, heads, dropout) for _ in range(layers)])
         self.norm = nn.LayerNorm(dim)
@@ -315,39 +322,68 @@ class TrajectoryDenoiser(nn.Module):
         for p in (self.point_pos, self.memory_pos):
             nn.init.normal_(p, std=0.02)
 
-    def forward(self, nx_k, k, cond):
-        """nx_k (B, N, 2) noisy normalised points; k (B,) long; cond (B, 1 + P, D) = [lang, img tokens].
-        Returns the predicted noise eps (B, N, 2)."""
-        memory = torch.cat([self.step_table[k][:, None], cond], 1) + self.memory_pos  # (B, 2 + P, D)
+    def forward(self, nx_k, k, cond, cond_mask):
+        """nx_k (B, N, 2) noisy normalised points; k (B,) long; cond (B, L + P, D) = [word tokens, img tokens]
+        and cond_mask (B, L + P) bool, False at padding words. Returns the predicted noise eps (B, N, 2)."""
+        memory = torch.cat([self.step_table[k][:, None], cond], 1) + self.memory_pos  # (B, 1 + L + P, D)
+        mask = torch.cat([cond_mask[:, :1], cond_mask], 1)                          # (B, 1 + L + P): the step is real
         x = self.point_in(nx_k) + self.point_pos                                    # (B, N, D)
         for block in self.blocks:
-            x = block(x, memory)                                                    # (B, N, D)
+            x = block(x, memory, mask)                                              # (B, N, D)
         return self.head(self.norm(x))                                              # (B, N, 2)
 
 
 class DiffusionTrajectoryModel(nn.Module):
-    """M_d(l, o_t) -> p_{t:T} (Eq. (3)): encoders + denoiser + the DDPM schedule."""
+    """M_d(l, o_t) -> p_{t:T} (Eq. (3)): encoders + denoiser + the DDPM schedule.
+    prediction: what the denoiser outputs, "epsilon" (the noise, Eq. (6), Diffusion Policy's default) or
+    "sample" (the clean trajectory p^0, as Diffuser; Diffusion Policy's prediction_type="sample"). The
+    samplers turn either into the eps of Eq. (4), so the reverse process is the same."""
 
-    def __init__(self, *, image_size, vocab_size, max_len, n_points, dim, layers, heads, K, dropout=0.0):
+    def __init__(self, *, image_size, vocab_size, max_len, n_points, dim, layers, heads, K, dropout=0.0,
+                 prediction="epsilon"):
         super().__init__()
-        self.image_size, self.n_points = image_size, n_points
+        if prediction not in ("epsilon", "sample"):
+            raise ValueError(f"prediction must be 'epsilon' or 'sample', got {prediction!r}")
+        self.image_size, self.n_points, self.prediction = image_size, n_points, prediction
         self.image_encoder = ImageEncoder(image_size=image_size, dim=dim)
         self.text_encoder = TextEncoder(vocab_size=vocab_size, dim=dim, max_len=max_len, heads=heads)
-        self.denoiser = TrajectoryDenoiser(n_points=n_points, n_memory=2 + self.image_encoder.n_patches, K=K, dim=dim,
+        self.denoiser = TrajectoryDenoiser(n_points=n_points, n_memory=1 + max_len + self.image_encoder.n_patches, K=K, dim=dim,
                                            layers=layers, heads=heads, dropout=dropout)
         self.scheduler = NoiseScheduler(K)
 
     def condition(self, rgb, tokens):
-        """rgb (B, 3, H, W) in [0, 1], tokens (B, L) -> cond (B, 1 + P, D) = [lang, img tokens]; computed once per sample."""
-        return torch.cat([self.text_encoder(tokens)[:, None], self.image_encoder(rgb)], 1)  # (B, 1 + P, D)
+        """rgb (B, 3, H, W) in [0, 1], tokens (B, L) -> cond (B, L + P, D) = [word tokens, img tokens] and its
+        mask (B, L + P), False at padding words; computed once per sample.
+        One token per word rather than the mean of the words (the policy's single language token): pooled,
+        "lift the red block" and "lift the blue block" came out at cosine 0.98, and the DTM sent the gripper
+        to a block of the wrong colour as often as to the right one (README, "What we found")."""
+        words, keep = self.text_encoder.words(tokens)                              # (B, L, D), (B, L)
+        img = self.image_encoder(rgb)                                               # (B, P, D)
+        return torch.cat([words, img], 1), torch.cat([keep, keep.new_ones(img.shape[:2])], 1)
 
     def loss(self, rgb, tokens, ntraj):
-        """Eq. (6): L_DTM = MSE(eps_k, eps_theta(o_t, l, p^k, k)) with p^k the label noised to a random step k.
+        """Eq. (6): L_DTM = MSE(eps_k, eps_theta(o_t, l, p^k, k)) with p^k the label noised to a random step k
+        (prediction "epsilon"); prediction "sample" (the default) regresses the clean label instead,
+        MSE(p^0, x_theta(o_t, l, p^k, k)), which is Eq. (6) weighted by the signal-to-noise ratio of step k.
+        Why (README, "What we found"): eps-prediction weights the noisiest steps, where the model must
+        decide from the image and the instruction where the path goes, least. Measured on the same data:
+        held-out ADE 2.15 against 2.35 px, the fixtures' end points at subtask starts 0.47 against 0.63 px;
+        the closed loop (100 chains) did not tell the two apart beyond the spread between training seeds.
         rgb (B, 3, H, W), tokens (B, L), ntraj (B, N, 2) labels in [-1, 1]. Returns a scalar."""
         k = torch.randint(0, self.scheduler.K, (len(ntraj),), device=ntraj.device)  # (B,)
         eps = torch.randn_like(ntraj)                                               # (B, N, 2)
         nx_k = self.scheduler.add_noise(ntraj, eps, k)                              # (B, N, 2)
-        return F.mse_loss(self.denoiser(nx_k, k, self.condition(rgb, tokens)), eps)
+        target = eps if self.prediction == "epsilon" else ntraj
+        return F.mse_loss(self.denoiser(nx_k, k, *self.condition(rgb, tokens)), target)
+
+    def predict_eps(self, nx_k, k, cond, cond_mask):
+        """eps_theta(o_t, l, p^k, k) for one reverse step at the int index k, clipped (NoiseScheduler.clip_eps).
+        With prediction "sample" the network's output is x^0_hat, turned into the eps of Eq. (4)."""
+        out = self.denoiser(nx_k, torch.full((len(nx_k),), k, device=nx_k.device), cond, cond_mask)
+        if self.prediction == "sample":
+            abar = self.scheduler.alphas_cumprod[k].item()
+            return (nx_k - math.sqrt(abar) * out.clamp(-1.0, 1.0)) / math.sqrt(1.0 - abar)
+        return self.scheduler.clip_eps(out, k, nx_k)
 
     def sample(self, rgb, tokens, method="ddim", steps=None, generator=None, start=None):
         """Generate p_{t:T}: rgb (B, 3, H, W) in [0, 1], tokens (B, L) -> (B, N, 2) normalised trajectories.
@@ -365,7 +401,7 @@ class DiffusionTrajectoryModel(nn.Module):
         return nx.clone()
 
     def _reverse_process(self, rgb, tokens, method, steps, generator, start=None):
-        cond = self.condition(rgb, tokens)                                          # (B, 1 + P, D)
+        cond, cond_mask = self.condition(rgb, tokens)                               # (B, L + P, D), (B, L + P)
         B, sched = len(rgb), self.scheduler
 
         def inpaint(nx, k):  # the first point := p_t at noise level k (-1: clean)
@@ -383,7 +419,7 @@ class DiffusionTrajectoryModel(nn.Module):
             nx = inpaint(nx, sched.K - 1)
             for k in reversed(range(sched.K)):
                 # 2. predict the noise in p^k, 3. remove it and add sigma z (Eq. (5))
-                eps = sched.clip_eps(self.denoiser(nx, torch.full((B,), k, device=rgb.device), cond), k, nx)
+                eps = self.predict_eps(nx, k, cond, cond_mask)
                 z = torch.randn(nx.shape, generator=generator, device=rgb.device)
                 nx = inpaint(sched.step(eps, k, nx, noise=z), k - 1)
         elif method == "ddim":
@@ -391,14 +427,14 @@ class DiffusionTrajectoryModel(nn.Module):
             nx = inpaint(nx, timesteps[0])
             for k, k_prev in zip(timesteps, timesteps[1:] + [-1]):
                 # 2. predict the noise in p^k, 3. jump deterministically to p^{k_prev}
-                eps = sched.clip_eps(self.denoiser(nx, torch.full((B,), k, device=rgb.device), cond), k, nx)
+                eps = self.predict_eps(nx, k, cond, cond_mask)
                 nx = inpaint(sched.ddim_step(eps, k, k_prev, nx), k_prev)
         else:
             raise ValueError(f"unknown sampling method {method!r}; use 'ddim' or 'ddpm'")
         return nx.clamp(-1.0, 1.0)                                                   # labels live in [-1, 1]
 
 
-CHECKPOINT_FORMAT = "dtp-dtm-1"  # bump when the model or the checkpoint layout changes
+CHECKPOINT_FORMAT = "dtp-dtm-2"  # bump when the model or the checkpoint layout changes
 
 
 def load_dtm(path, device="cpu"):

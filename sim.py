@@ -44,7 +44,7 @@ WORKSPACE_LOW = np.array([0.15, -0.45, 0.01])    # grasp-point targets are clamp
 WORKSPACE_HIGH = np.array([0.80, 0.45, 0.40])    # the fingertips, 9 mm below, stay off the table
 SCENES = ("A", "B", "C", "D")
 EVAL_SEED_OFFSET = 1_000_000        # evaluation chain i uses seed EVAL_SEED_OFFSET + i
-FORMAT_VERSION = 1                  # of the demonstration file; bump when its keys change
+FORMAT_VERSION = 2                  # of the demonstration file; bump when its keys or the expert change (2: GRASP_HOLD 8 -> 2)
 STEP_BUDGET = 160                   # control steps per subtask in evaluation: ~2x the expert's longest
 
 # Geometry (m). Fixtures sit at fixed places per scene; every one keeps its orientation.
@@ -525,6 +525,9 @@ FINGER_HALF_X = 0.0135   # the fingers' half thickness along x
 FINGER_TIP_BELOW = 0.009 # fingertips sit this far below the grasp point (measured on the button)
 BLOCK_REACH = BLOCK_HALF * (math.cos(BLOCK_YAW_RAD) + math.sin(BLOCK_YAW_RAD))  # a yawed cube's half extent
 PUSH_DISTANCE = 0.09     # how far the expert pushes a block (success at PUSH_SUCCESS)
+GRASP_HOLD = 2           # control steps the expert holds still after closing on (or letting go of) a block: the
+                         # fingers settle in one step, and a longer wait is a pause that a policy seeing 4 frames
+                         # of the same still state cannot time (README, "What we found")
 OPEN, CLOSE = 1.0, -1.0
 
 
@@ -569,7 +572,7 @@ class Expert:
         held = self.env.held_block() is not None
         if held:
             down = np.array([e[0], e[1], BLOCK_HALF + 0.004])
-            plan += [(down, CLOSE, 0), (down, OPEN, 8)]
+            plan += [(down, CLOSE, 0), (down, OPEN, GRASP_HOLD)]
         # Rise with the fingers open after a put-down, so they do not grab the block again.
         plan.append((np.array([e[0], e[1], TRAVEL_Z]), OPEN if held else self._grip(), 0))
         return plan
@@ -619,7 +622,7 @@ class Expert:
         bx, by, _ = s["blocks"][colour]["pos"]
         if name.startswith("lift"):
             grasp = np.array([bx, by, BLOCK_HALF + 0.003])
-            return grasp, [(grasp, CLOSE, 8), (np.array([bx, by, 0.13]), CLOSE, 0)]
+            return grasp, [(grasp, CLOSE, GRASP_HOLD), (np.array([bx, by, 0.13]), CLOSE, 0)]
         side = BLOCK_REACH + FINGER_HALF_Y
         sign = 1.0 if name.endswith("left") else -1.0   # left is -y: start on the +y side
         z = 0.022  # fingertips 13 mm above the table: push low, the cube must not tip

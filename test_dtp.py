@@ -253,7 +253,7 @@ class OracleDenoiser(torch.nn.Module):
         super().__init__()
         self.x0, self.abar = x0, sched.alphas_cumprod
 
-    def forward(self, nx_k, k, cond):
+    def forward(self, nx_k, k, cond, cond_mask):
         abar = self.abar[k][:, None, None]
         return (nx_k - abar.sqrt() * self.x0) / (1 - abar).sqrt()
 
@@ -263,11 +263,23 @@ def small_dtm(**kw):
     return dtm.DiffusionTrajectoryModel(**{**args, **kw})
 
 
-def test_oracle_eps_makes_both_samplers_return_x0():
+class OracleSample(torch.nn.Module):
+    """A denoiser of prediction "sample" that knows x^0."""
+
+    def __init__(self, x0):
+        super().__init__()
+        self.x0 = x0
+
+    def forward(self, nx_k, k, cond, cond_mask):
+        return self.x0
+
+
+@pytest.mark.parametrize("prediction", ["epsilon", "sample"])
+def test_oracle_eps_makes_both_samplers_return_x0(prediction):
     torch.manual_seed(0)
-    model = small_dtm().eval()
+    model = small_dtm(prediction=prediction).eval()
     x0 = torch.rand(3, 8, 2) * 1.8 - 0.9  # (B, N, 2) inside [-1, 1]
-    model.denoiser = OracleDenoiser(x0, model.scheduler)
+    model.denoiser = OracleDenoiser(x0, model.scheduler) if prediction == "epsilon" else OracleSample(x0)
     rgb, tokens = torch.rand(3, 3, 16, 16), torch.ones(3, 4, dtype=torch.long)
     np.testing.assert_allclose(model.sample(rgb, tokens, method="ddpm"), x0, atol=1e-4)  # K stochastic steps
     for steps in (1, 10, 50):
@@ -308,14 +320,21 @@ def test_inpainted_start_is_the_first_label_point():
 def test_denoiser_is_causal_over_points():
     torch.manual_seed(0)
     den = small_dtm().denoiser.eval()
-    nx, k, cond = torch.randn(2, 8, 2), torch.tensor([3, 40]), torch.randn(2, 1 + 4, 32)
+    nx, k, cond = torch.randn(2, 8, 2), torch.tensor([3, 40]), torch.randn(2, 4 + 4, 32)  # L = 4 words, P = 4 patches
+    mask = torch.ones(2, 8, dtype=torch.bool)
+    mask[:, 2:4] = False  # the last two words are padding
     j = 5
     perturbed = nx.clone()
     perturbed[:, j] += 1.0
     with torch.no_grad():
-        out, out_perturbed = den(nx, k, cond), den(perturbed, k, cond)
+        out, out_perturbed = den(nx, k, cond, mask), den(perturbed, k, cond, mask)
+        other_padding = cond.clone()
+        other_padding[:, 2:4] = torch.randn(2, 2, 32)
+        out_padding, out_word = den(nx, k, other_padding, mask), den(nx, k, other_padding, torch.ones_like(mask))
     np.testing.assert_allclose(out[:, :j], out_perturbed[:, :j], atol=1e-6)  # the past does not see point j
     assert (out[:, j:] - out_perturbed[:, j:]).abs().amin(-1).amin(0).gt(1e-4).all()  # point j and later do
+    np.testing.assert_allclose(out_padding, out, atol=1e-6)  # padding words are never attended to
+    assert (out_word - out).abs().max() > 1e-3  # ... and would change the output if they were
 
 
 def test_overfitting_one_batch():

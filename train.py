@@ -75,6 +75,7 @@ class DTMConfig:
     heads: int = 4  # attention heads (dim must be divisible by it)
     K: int = 100  # DDPM diffusion steps (Diffusion Policy: 100)
     dropout: float = 0.0  # dropout in the denoiser's MLPs
+    prediction: str = "sample"  # the denoiser's output: "sample" = x^0 (Diffuser's choice; README: better here), "epsilon" = Eq. (6)
     steps: int = 4000  # optimiser steps (1200 left the DTM behind the task-mean baseline on FDE: README)
     batch_size: int = 64  # frames per optimiser step
     lr: float = 2e-3  # peak AdamW learning rate (linear warm-up, then cosine decay to 0)
@@ -101,6 +102,8 @@ class DTMConfig:
             raise ValueError(f"DTMConfig.dim ({self.dim}) must be even and divisible by heads ({self.heads})")
         if self.image_size % 8:
             raise ValueError(f"DTMConfig.image_size must be a multiple of 8 (the image encoder), got {self.image_size}")
+        if self.prediction not in ("epsilon", "sample"):
+            raise ValueError(f"DTMConfig.prediction must be 'epsilon' or 'sample', got {self.prediction!r}")
         if self.ddim_steps > self.K:
             raise ValueError(f"DTMConfig.ddim_steps ({self.ddim_steps}) must be <= K ({self.K})")
         if not 0 < self.val_fraction < 1 or not 0 <= self.ema < 1 or self.lr <= 0 or min(self.warmup, self.dropout) < 0:
@@ -266,7 +269,7 @@ def train_dtm(preset, overrides, device):
     # 2. model
     model_kwargs = dict(image_size=config.image_size, vocab_size=len(vocab), max_len=vocab.max_len,
                         n_points=config.n_points, dim=config.dim, layers=config.layers, heads=config.heads,
-                        K=config.K, dropout=config.dropout)
+                        K=config.K, dropout=config.dropout, prediction=config.prediction)
     model = dtm.DiffusionTrajectoryModel(**model_kwargs).to(device)
     print(f"DTM: {sum(p.numel() for p in model.parameters()) / 1e6:.3f} M parameters")
     ema_model = copy.deepcopy(model).eval().requires_grad_(False)

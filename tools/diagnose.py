@@ -10,6 +10,13 @@ would do in the policy's state, and prints the mean |policy - expert| of the xyz
     python tools/diagnose.py --trajectory oracle          # a perfect DTM: the policy's own limit
     python tools/diagnose.py --trajectory dtm             # the DTM's samples, as in evaluate.py
     python tools/diagnose.py --trajectory dtm --runs runs --chains 20 --replan 1   # a new DTM plan every step
+    python tools/diagnose.py --grounding                  # the DTM alone: does it find the block it is told?
+
+--grounding needs only runs/dtm.pt: on 40 fresh chains (seeds 900000.., collected once into
+data/grounding_<scene>.npz) it samples the DTM at every subtask's first frame, as evaluate.py does,
+and prints the end-point error (FDE, pixels) per kind of task; then again for the block tasks with
+the colour word replaced by another colour's. A DTM that reads the colour word ends far from the
+true block when told the wrong colour; one that does not, ends as far from it either way.
 """
 import argparse
 import os
@@ -33,14 +40,52 @@ def expert_path(env, chain, seed, task, instruction):
     return np.array(record["ee_xyz"] + [env.ee_position()])
 
 
-def oracle_trajectory(env, path, n_points, image_size):
-    """The rest of the expert's path from the point nearest the gripper, as normalised p_{t:T} (N, 2)."""
+def oracle_trajectory(env, path, progress, n_points, image_size, window=8):
+    """The rest of the expert's path from the point nearest the gripper, as normalised p_{t:T} (N, 2), and the
+    new progress. As in evaluate.remaining_plan the search only moves forward (indices progress..progress +
+    window): a lift goes down and back up through the same points, and the nearest point of the whole path
+    would send a gripper that holds the block back to the descent."""
     e = env.ee_position()
-    k = int(np.argmin(np.linalg.norm(path - e, axis=1)))
+    k = progress + int(np.argmin(np.linalg.norm(path[progress:progress + window + 1] - e, axis=1)))
     rest = np.concatenate([[e], path[k + 1:]]) if k + 1 < len(path) else np.array([e, e])  # (R, 3)
     # the label of the first frame of a segment that is `rest`: projected, resampled to N points, normalised
     return D.make_labels(rest, np.array([0]), np.array([len(rest)]), env.camera.intrinsics, env.camera.extrinsics,
-                         image_size, n_points=n_points)[0]  # (N, 2)
+                         image_size, n_points=n_points)[0], k  # (N, 2), int
+
+
+def grounding(runs, scene, seeds=4):
+    """FDE (pixels) of the DTM's plans at subtask starts of fresh chains, per kind of task, with the right
+    and with a wrong colour word (README, "What we found")."""
+    path = os.path.join("data", f"grounding_{scene}.npz")
+    model, vocab, config = D.load_dtm(os.path.join(runs, "dtm.pt"))
+    if not os.path.exists(path):
+        sim.collect_demonstrations(path, n_chains=40, scenes=(scene,), image_size=config.image_size, seed=900_000)
+    d = sim.load_demonstrations(path)
+    labels = D.make_labels(d["ee_xyz"], d["seg_start"], d["seg_end"], d["intrinsics"], d["extrinsics"],
+                           config.image_size, config.n_points)[d["seg_start"]]  # (S, N, 2) at subtask starts
+    rgb = torch.from_numpy(d["rgb"][d["seg_start"]]).permute(0, 3, 1, 2).float() / 255  # (S, 3, H, W)
+    names = [str(d["task_names"][t]) for t in d["seg_task"]]
+    kinds = np.array([n.split("_")[0] if n.split("_")[0] in ("push", "lift") else "fixture" for n in names])
+
+    def fde(instructions):  # (S,) mean over `seeds` noise seeds of the end point's distance to the label's
+        tokens, start = torch.stack([vocab.encode(text) for text in instructions]), torch.from_numpy(labels[:, 0])
+        ends = [model.sample(rgb, tokens, method="ddim", steps=config.ddim_steps, start=start,
+                             generator=torch.Generator().manual_seed(seed))[:, -1] for seed in range(seeds)]
+        return np.mean([((e - torch.from_numpy(labels[:, -1])).norm(dim=-1) * config.image_size / 2).numpy()
+                        for e in ends], 0)
+
+    right = [str(text) for text in d["seg_instruction"]]
+    colours = list(sim.BLOCK_COLOURS)
+    wrong = [next((text.replace(c, colours[(i + 1) % 3]) for i, c in enumerate(colours) if f" {c} " in f" {text} "), text)
+             for text in right]
+    e_right, e_wrong = fde(right), fde(wrong)
+    for kind in ("push", "lift", "fixture"):
+        m = kinds == kind
+        print(f"{kind:8s} {m.sum():3d} subtasks: FDE {e_right[m].mean():5.2f} px (median {np.median(e_right[m]):.2f}), "
+              f"within 2 px {np.mean(e_right[m] < 2):.2f}")
+    m = kinds != "fixture"
+    print(f"block tasks told the wrong colour: FDE {e_wrong[m].mean():5.2f} px from the right block's end "
+          f"(told the right colour: {e_right[m].mean():.2f} px)")
 
 
 def main(argv=None):
@@ -52,8 +97,11 @@ def main(argv=None):
                         help="DTM: a new plan every K steps (default 0: once per subtask, as evaluate.py); the oracle "
                              "always gives the rest of the expert's path from the gripper")
     parser.add_argument("--scene", choices=sim.SCENES, default="A")
+    parser.add_argument("--grounding", action="store_true", help="check the DTM alone (see above)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
+    if args.grounding:
+        return grounding(args.runs, args.scene)
     policy, vocab, config = load_policy(os.path.join(args.runs, "policy.pt"))
     if not config.use_traj:
         raise SystemExit("error: runs/policy.pt has no trajectory input; this diagnoses the DTP")
@@ -73,13 +121,13 @@ def main(argv=None):
         agent.reset(task, instruction)
         expert = sim.Expert(env)
         expert.reset(task, instruction)
-        start, errors, ok = env.scene_state(), [], False
+        start, errors, ok, progress = env.scene_state(), [], False, 0
         for t in range(sim.STEP_BUDGET):
             if args.trajectory == "dtm":
                 action = agent.act(obs)
             else:
-                action = runner.act(obs["rgb"], obs["state"], traj=oracle_trajectory(env, path, config.n_points,
-                                                                                      config.image_size))
+                traj, progress = oracle_trajectory(env, path, progress, config.n_points, config.image_size)
+                action = runner.act(obs["rgb"], obs["state"], traj=traj)
             errors.append(np.abs(action[:3] - expert.act(obs)[:3]).mean())
             obs, *_ = env.step(action)
             if sim.task_success(task, start, env.scene_state()):
