@@ -10,6 +10,7 @@ would do in the policy's state, and prints the mean |policy - expert| of the xyz
     python tools/diagnose.py --trajectory oracle          # a perfect DTM: the policy's own limit
     python tools/diagnose.py --trajectory dtm             # the DTM's samples, as in evaluate.py
     python tools/diagnose.py --trajectory dtm --runs runs --chains 20 --replan 1   # a new DTM plan every step
+    python tools/diagnose.py --trajectory oracle --only lift   # the first 20 chains that start with a lift
     python tools/diagnose.py --grounding                  # the DTM alone: does it find the block it is told?
 
 --grounding needs only runs/dtm.pt: on 40 fresh chains (seeds 900000.., collected once into
@@ -98,6 +99,7 @@ def main(argv=None):
                              "always gives the rest of the expert's path from the gripper")
     parser.add_argument("--scene", choices=sim.SCENES, default="A")
     parser.add_argument("--grounding", action="store_true", help="check the DTM alone (see above)")
+    parser.add_argument("--only", default="", help="only chains whose first task starts with this, e.g. lift")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     if args.grounding:
@@ -111,7 +113,9 @@ def main(argv=None):
     # the DTM's trajectories exactly as evaluate.py makes them (p_t inpainted, one noise seed per subtask)
     agent = evaluate.PolicyAgent(runner, model, dtm_vocab, replan=args.replan, camera=env.camera)
     done = []
-    for i in range(args.chains):
+    # the first `chains` evaluation chains, or with --only, the first `chains` whose first task starts so
+    chains = [i for i in range(100 * args.chains) if sim.sample_chain(sim.EVAL_SEED_OFFSET + i).tasks[0].startswith(args.only)]
+    for i in chains[:args.chains]:
         seed = sim.EVAL_SEED_OFFSET + i
         chain = sim.sample_chain(seed)
         task = chain.tasks[0]
