@@ -324,9 +324,9 @@ class TrajectoryDenoiser(nn.Module):
 
     def forward(self, nx_k, k, cond, cond_mask):
         """nx_k (B, N, 2) noisy normalised points; k (B,) long; cond (B, L + P, D) = [word tokens, img tokens]
-        and cond_mask (B, L + P) bool, False at padding words. Returns the predicted noise eps (B, N, 2)."""
+        and cond_mask (B, L + P) bool, False at padding words. Returns eps (B, N, 2), or p^0 (prediction "sample")."""
         memory = torch.cat([self.step_table[k][:, None], cond], 1) + self.memory_pos  # (B, 1 + L + P, D)
-        mask = torch.cat([cond_mask[:, :1], cond_mask], 1)                          # (B, 1 + L + P): the step is real
+        mask = torch.cat([torch.ones_like(cond_mask[:, :1]), cond_mask], 1)         # (B, 1 + L + P): the step is real
         x = self.point_in(nx_k) + self.point_pos                                    # (B, N, D)
         for block in self.blocks:
             x = block(x, memory, mask)                                              # (B, N, D)
