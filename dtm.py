@@ -235,8 +235,13 @@ class NoiseScheduler:
         x^0_hat = (x^k - sqrt(1 - abar_k) eps) / sqrt(abar_k) is clipped to [-1, 1], where the labels live.
         Near k = K, abar_k ~ 0 and 1 / sqrt(abar_k) (2000 at index K-1) would blow any error in eps up."""
         abar = self._per_sample(self.alphas_cumprod, k, x_k)
-        x0_hat = ((x_k - (1.0 - abar).sqrt() * eps) / abar.sqrt()).clamp(-1.0, 1.0)
-        return (x_k - abar.sqrt() * x0_hat) / (1.0 - abar).sqrt()
+        return self.eps_from_x0((x_k - (1.0 - abar).sqrt() * eps) / abar.sqrt(), k, x_k)
+
+    def eps_from_x0(self, x0_hat, k, x_k):
+        """The eps of Eq. (4) that a predicted clean sample x^0_hat, clipped to [-1, 1], implies at step k:
+        eps = (x^k - sqrt(abar_k) x^0_hat) / sqrt(1 - abar_k), the forward noising solved for eps."""
+        abar = self._per_sample(self.alphas_cumprod, k, x_k)
+        return (x_k - abar.sqrt() * x0_hat.clamp(-1.0, 1.0)) / (1.0 - abar).sqrt()
 
     def ddim_timesteps(self, steps):
         """The `steps` indices a DDIM sampler visits, from K-1 down ("trailing" spacing, Lin et al. 2024:
@@ -333,6 +338,9 @@ class TrajectoryDenoiser(nn.Module):
         return self.head(self.norm(x))                                              # (B, N, 2)
 
 
+PREDICTIONS = ("epsilon", "sample")  # what the denoiser may output (DiffusionTrajectoryModel, DTMConfig.prediction)
+
+
 class DiffusionTrajectoryModel(nn.Module):
     """M_d(l, o_t) -> p_{t:T} (Eq. (3)): encoders + denoiser + the DDPM schedule.
     prediction: what the denoiser outputs, "epsilon" (the noise, Eq. (6), Diffusion Policy's default) or
@@ -342,7 +350,7 @@ class DiffusionTrajectoryModel(nn.Module):
     def __init__(self, *, image_size, vocab_size, max_len, n_points, dim, layers, heads, K, dropout=0.0,
                  prediction="epsilon"):
         super().__init__()
-        if prediction not in ("epsilon", "sample"):
+        if prediction not in PREDICTIONS:
             raise ValueError(f"prediction must be 'epsilon' or 'sample', got {prediction!r}")
         self.image_size, self.n_points, self.prediction = image_size, n_points, prediction
         self.image_encoder = ImageEncoder(image_size=image_size, dim=dim)
@@ -381,8 +389,7 @@ class DiffusionTrajectoryModel(nn.Module):
         With prediction "sample" the network's output is x^0_hat, turned into the eps of Eq. (4)."""
         out = self.denoiser(nx_k, torch.full((len(nx_k),), k, device=nx_k.device), cond, cond_mask)
         if self.prediction == "sample":
-            abar = self.scheduler.alphas_cumprod[k].item()
-            return (nx_k - math.sqrt(abar) * out.clamp(-1.0, 1.0)) / math.sqrt(1.0 - abar)
+            return self.scheduler.eps_from_x0(out, k, nx_k)
         return self.scheduler.clip_eps(out, k, nx_k)
 
     def sample(self, rgb, tokens, method="ddim", steps=None, generator=None, start=None):

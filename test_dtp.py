@@ -389,6 +389,8 @@ def test_train_dtm_end_to_end_and_reload(tmp_path, monkeypatch):
         vocab.encode("fly to the moon")
     with pytest.raises(SystemExit, match="unknown config key"):
         train.main(["--stage", "dtm", "--no_such_key=1"])
+    with pytest.raises(SystemExit, match=r"prediction must be one of \('epsilon', 'sample'\), got 'x0'"):
+        train.main(["--stage", "dtm", "--prediction=x0"])  # a refused value: a one-line error, before any data
 
 
 # ==== policy ====

@@ -59,7 +59,10 @@ def apply_overrides(config, overrides):
                 changes[key] = type(current)(value)
         except ValueError:
             raise SystemExit(f"error: --{key} expects a {type(current).__name__}, got {value!r}")
-    return dataclasses.replace(config, **changes)  # re-runs __post_init__ checks
+    try:
+        return dataclasses.replace(config, **changes)  # re-runs __post_init__ checks
+    except ValueError as err:  # a value of the right type that the config refuses: say which, no traceback
+        raise SystemExit(f"error: {err}") from None
 
 
 # ---- stage 1: dtm ----
@@ -102,8 +105,9 @@ class DTMConfig:
             raise ValueError(f"DTMConfig.dim ({self.dim}) must be even and divisible by heads ({self.heads})")
         if self.image_size % 8:
             raise ValueError(f"DTMConfig.image_size must be a multiple of 8 (the image encoder), got {self.image_size}")
-        if self.prediction not in ("epsilon", "sample"):
-            raise ValueError(f"DTMConfig.prediction must be 'epsilon' or 'sample', got {self.prediction!r}")
+        from dtm import PREDICTIONS  # checked here too, so a wrong flag fails before any data is collected
+        if self.prediction not in PREDICTIONS:
+            raise ValueError(f"DTMConfig.prediction must be one of {PREDICTIONS}, got {self.prediction!r}")
         if self.ddim_steps > self.K:
             raise ValueError(f"DTMConfig.ddim_steps ({self.ddim_steps}) must be <= K ({self.K})")
         if not 0 < self.val_fraction < 1 or not 0 <= self.ema < 1 or self.lr <= 0 or min(self.warmup, self.dropout) < 0:

@@ -20,6 +20,7 @@ the colour word replaced by another colour's. A DTM that reads the colour word e
 true block when told the wrong colour; one that does not, ends as far from it either way.
 """
 import argparse
+import itertools
 import os
 import sys
 
@@ -114,8 +115,8 @@ def main(argv=None):
     agent = evaluate.PolicyAgent(runner, model, dtm_vocab, replan=args.replan, camera=env.camera)
     done = []
     # the first `chains` evaluation chains, or with --only, the first `chains` whose first task starts so
-    chains = [i for i in range(100 * args.chains) if sim.sample_chain(sim.EVAL_SEED_OFFSET + i).tasks[0].startswith(args.only)]
-    for i in chains[:args.chains]:
+    chains = (i for i in itertools.count() if sim.sample_chain(sim.EVAL_SEED_OFFSET + i).tasks[0].startswith(args.only))
+    for i in itertools.islice(chains, args.chains):
         seed = sim.EVAL_SEED_OFFSET + i
         chain = sim.sample_chain(seed)
         task = chain.tasks[0]
