@@ -5,13 +5,14 @@
 
 In:  the static-camera image o_t, the instruction l.   Out: p_{t:T}, N future end-effector pixels (normalised).
   1. labels (III-C-1): end-effector world xyz --(intrinsics, extrinsics)--> pixels (u, v) --> p_{t:T} per frame, N points
-  2. encoders: image -> P patch tokens, instruction -> one token per word
+  2. encoders: image -> P patch tokens, instruction -> one token per word; both -> WordGrounding's keypoint g
+     of the thing the instruction names, and the predicted end of the path (not in the paper: README item 9)
   3. DDPM (III-C-2, Eq. (4)-(6)): noise schedule, forward noising, reverse step, K-step and DDIM samplers
   4. the denoiser eps_theta(o_t, l, p^k, k) (or x_theta, predicting p^0): a causal transformer decoder over the N noisy points
 
 Token layout of the denoiser (Diffusion Policy's TransformerForDiffusion, "causal diffusion decoding"):
 
-    memory (keys/values):  [step k] [word_1 ... word_L] [img_1 ... img_P]   (1 + L + P tokens; padding words masked)
+    memory (keys/values):  [step k] [word_1 ... word_L] [end] [img_1 ... img_P]  (1 + L + 1 + P; padding masked)
     queries (decoder):     [p^k_1] [p^k_2] ... [p^k_N]                (causal: point i sees points <= i)
     output:                eps_1 ... eps_N  or  p^0_1 ... p^0_N       (the noise in each point, or the clean point, (N, 2))
 
@@ -176,6 +177,45 @@ class ImageEncoder(nn.Module):
         return self.norm(x.flatten(2).transpose(1, 2) + self.pos)                # (B, P, D)
 
 
+class WordGrounding(nn.Module):
+    """Where the instruction points in the image: one keypoint g (B, 2), in the units of the labels.
+
+    Why it is here (README, "What we found", items 6 and 9): trained from scratch on 40 chains, a denoiser
+    that attends to word tokens and patch tokens memorised each scene's layout and never matched "red" to
+    the red block; its block plans ended as far from the named block as from the others. The paper's
+    frozen CLIP and MAE encoders bring that matching from pre-training. This module is a short path instead:
+      1. every real word scores how much it names the thing to find: pi = softmax_i(score(e_i)) (B, L);
+      2. the chosen word's filter f = sum_i pi_i W e_i (B, C) is dotted with every pixel's features
+         phi(o) (a 1 x 1-convolution MLP of its RGB, so W e_i works as a colour detector);
+      3. a spatial soft-argmax (Levine et al. 2016's keypoints): a = softmax over the H x W pixels of
+         exp(s) f . phi, and g = sum a (u_n, v_n) with (u_n, v_n) each pixel centre, normalised as the labels.
+    e_i are the raw word embeddings of the text encoder (not its contextual tokens): "red" is the same
+    filter in every sentence. Full resolution, because on 2 x 2 pixel means (4x cheaper) a stand-alone
+    model of this module never found the named block (5.0 px from its end against 1.5 px).
+    Returns g (B, 2) and the heat map a (B, H, W)."""
+
+    def __init__(self, *, word_embedding, image_size, channels=16):
+        super().__init__()
+        self.word = word_embedding                                               # shared with the TextEncoder
+        dim = word_embedding.embedding_dim
+        self.pixel = nn.Sequential(nn.Conv2d(3, channels, 1), nn.ReLU(), nn.Conv2d(channels, channels, 1))  # phi
+        self.score = nn.Linear(dim, 1)
+        self.filter = nn.Linear(dim, channels)
+        self.log_scale = nn.Parameter(torch.tensor(2.0))                        # sharpness of the heat map
+        centres = torch.from_numpy(normalise_pixels(np.arange(image_size) + 0.5, image_size)).float()  # (W,)
+        v, u = torch.meshgrid(centres, centres, indexing="ij")                  # (H, W) each
+        self.register_buffer("grid", torch.stack([u.flatten(), v.flatten()], -1), persistent=False)  # (H*W, 2)
+
+    def forward(self, rgb, tokens):
+        """rgb (B, 3, H, W) in [0, 1], tokens (B, L) long, 0 = padding -> g (B, 2), heat map (B, H, W)."""
+        e = self.word(tokens)                                                    # (B, L, D)
+        score = self.score(e).squeeze(-1).masked_fill(tokens == 0, float("-inf"))  # (B, L)
+        f = (score.softmax(-1).unsqueeze(-1) * self.filter(e)).sum(1)           # (B, C)
+        phi = self.pixel(rgb * 2.0 - 1.0).flatten(2)                             # (B, C, H*W)
+        heat = (self.log_scale.exp() * torch.einsum("bc,bcn->bn", f, phi)).softmax(-1)  # (B, H*W)
+        return heat @ self.grid, heat.view(len(rgb), *rgb.shape[-2:])            # (B, 2), (B, H, W)
+
+
 # ---------------------------------------------------------------------------------------------------
 # 3. the DDPM, by hand (Section III-C-2, Eq. (4)-(6); Ho et al. 2020; Diffusion Policy's settings)
 # ---------------------------------------------------------------------------------------------------
@@ -308,7 +348,7 @@ class DecoderBlock(nn.Module):
 
 class TrajectoryDenoiser(nn.Module):
     """eps_theta: a causal transformer decoder whose N queries are the noisy points p^k (Diffusion Policy's
-    TransformerForDiffusion). Memory = [step k, word_1..L, img_1..P]; each point attends to itself, the points
+    TransformerForDiffusion). Memory = [step k, word_1..L, end, img_1..P]; each point attends to itself, the points
     before it, and the whole memory, so the trajectory is decoded in order from the current pixel on.
     The blocks are written out (instead of nn.TransformerDecoder) to show the mask and to halve the
     per-call overhead, which dominates at this size on a CPU."""
@@ -319,7 +359,7 @@ class TrajectoryDenoiser(nn.Module):
             raise ValueError(f"dim {dim} must be divisible by heads {heads}")
         self.point_in = nn.Linear(2, dim)
         self.point_pos = nn.Parameter(torch.zeros(1, n_points, dim))
-        self.memory_pos = nn.Parameter(torch.zeros(1, n_memory, dim))              # tells step, words, image apart
+        self.memory_pos = nn.Parameter(torch.zeros(1, n_memory, dim))              # tells step, words, end, image apart
         self.register_buffer("step_table", sinusoidal_table(K, dim), persistent=False)  # (K, D)
         self.blocks = nn.ModuleList([DecoderBlock(dim, heads, dropout) for _ in range(layers)])
         self.norm = nn.LayerNorm(dim)
@@ -328,16 +368,20 @@ class TrajectoryDenoiser(nn.Module):
             nn.init.normal_(p, std=0.02)
 
     def forward(self, nx_k, k, cond, cond_mask):
-        """nx_k (B, N, 2) noisy normalised points; k (B,) long; cond (B, L + P, D) = [word tokens, img tokens]
-        and cond_mask (B, L + P) bool, False at padding words. Returns eps (B, N, 2), or p^0 (prediction "sample")."""
-        memory = torch.cat([self.step_table[k][:, None], cond], 1) + self.memory_pos  # (B, 1 + L + P, D)
-        mask = torch.cat([torch.ones_like(cond_mask[:, :1]), cond_mask], 1)         # (B, 1 + L + P): the step is real
+        """nx_k (B, N, 2) noisy normalised points; k (B,) long; cond (B, L + 1 + P, D) = [word tokens, end, img tokens]
+        and cond_mask (B, L + 1 + P) bool, False at padding words. Returns eps (B, N, 2), or p^0 (prediction "sample")."""
+        memory = torch.cat([self.step_table[k][:, None], cond], 1) + self.memory_pos  # (B, 1 + L + 1 + P, D)
+        mask = torch.cat([torch.ones_like(cond_mask[:, :1]), cond_mask], 1)         # (B, 1 + L + 1 + P): the step is real
         x = self.point_in(nx_k) + self.point_pos                                    # (B, N, D)
         for block in self.blocks:
             x = block(x, memory, mask)                                              # (B, N, D)
         return self.head(self.norm(x))                                              # (B, N, 2)
 
 
+# While training, the denoiser's end token is the label's last point p_T plus this much Gaussian noise
+# (normalised units: 0.03 = 1 px at 64 px), and WordGrounding learns to predict p_T beside it; at sampling
+# the token is that prediction. Fed its own prediction instead, the denoiser kept ignoring the token.
+END_NOISE = 0.03
 PREDICTIONS = ("epsilon", "sample")  # what the denoiser may output (DiffusionTrajectoryModel, DTMConfig.prediction)
 
 
@@ -355,19 +399,30 @@ class DiffusionTrajectoryModel(nn.Module):
         self.image_size, self.n_points, self.prediction = image_size, n_points, prediction
         self.image_encoder = ImageEncoder(image_size=image_size, dim=dim)
         self.text_encoder = TextEncoder(vocab_size=vocab_size, dim=dim, max_len=max_len, heads=heads)
-        self.denoiser = TrajectoryDenoiser(n_points=n_points, n_memory=1 + max_len + self.image_encoder.n_patches, K=K, dim=dim,
-                                           layers=layers, heads=heads, dropout=dropout)
+        self.grounding = WordGrounding(word_embedding=self.text_encoder.word, image_size=image_size)
+        self.end_offset = nn.Linear(dim, 2)                                         # g -> where the path ends
+        self.ground_in = nn.Linear(2, dim)                                          # that end -> its memory token
+        self.denoiser = TrajectoryDenoiser(n_points=n_points, n_memory=1 + max_len + 1 + self.image_encoder.n_patches,
+                                           K=K, dim=dim, layers=layers, heads=heads, dropout=dropout)
         self.scheduler = NoiseScheduler(K)
 
-    def condition(self, rgb, tokens):
-        """rgb (B, 3, H, W) in [0, 1], tokens (B, L) -> cond (B, L + P, D) = [word tokens, img tokens] and its
-        mask (B, L + P), False at padding words; computed once per sample.
+    def condition(self, rgb, tokens, end=None):
+        """rgb (B, 3, H, W) in [0, 1], tokens (B, L) -> cond (B, L + 1 + P, D) = [word tokens, end token,
+        img tokens], its mask (B, L + 1 + P), False at padding words, and the predicted end (B, 2).
         One token per word rather than the mean of the words (the policy's single language token): pooled,
-        "lift the red block" and "lift the blue block" came out at cosine 0.98, and the DTM sent the gripper
-        to a block of the wrong colour as often as to the right one (README, "What we found")."""
+        "lift the red block" and "lift the blue block" came out at cosine 0.98.
+        The predicted end is g + offset(instruction): WordGrounding's keypoint moved by what the task does
+        there (push it left, lift it). The end token carries `end` (B, 2) when given (training: the label's
+        last point) and the predicted end otherwise (sampling): the denoiser learns to draw the path to
+        wherever the token says, WordGrounding learns where that is (README, "What we found", item 9)."""
         words, keep = self.text_encoder.words(tokens)                              # (B, L, D), (B, L)
+        g, _ = self.grounding(rgb, tokens)                                          # (B, 2)
+        sentence = (words * keep.unsqueeze(-1)).sum(1) / keep.sum(1, keepdim=True).clamp(min=1)  # (B, D)
         img = self.image_encoder(rgb)                                               # (B, P, D)
-        return torch.cat([words, img], 1), torch.cat([keep, keep.new_ones(img.shape[:2])], 1)
+        predicted = g + self.end_offset(sentence)                                   # (B, 2)
+        token = predicted if end is None else end                                   # training: the label's end
+        cond = torch.cat([words, self.ground_in(token)[:, None], img], 1)           # (B, L + 1 + P, D)
+        return cond, torch.cat([keep, keep.new_ones(len(rgb), 1 + img.shape[1])], 1), predicted
 
     def loss(self, rgb, tokens, ntraj):
         """Eq. (6): L_DTM = MSE(eps_k, eps_theta(o_t, l, p^k, k)) with p^k the label noised to a random step k
@@ -377,12 +432,16 @@ class DiffusionTrajectoryModel(nn.Module):
         decide from the image and the instruction where the path goes, least. Measured on the same data:
         held-out ADE 2.15 against 2.35 px, the fixtures' end points at subtask starts 0.47 against 0.63 px;
         the closed loop (100 chains) did not tell the two apart beyond the spread between training seeds.
+        Not in the paper (README, "What we found", item 9): the denoiser's end token is the label's own last
+        point p_T (jittered by END_NOISE), and a second term, MSE(end_hat, p_T), trains the predicted end.
         rgb (B, 3, H, W), tokens (B, L), ntraj (B, N, 2) labels in [-1, 1]. Returns a scalar."""
         k = torch.randint(0, self.scheduler.K, (len(ntraj),), device=ntraj.device)  # (B,)
         eps = torch.randn_like(ntraj)                                               # (B, N, 2)
         nx_k = self.scheduler.add_noise(ntraj, eps, k)                              # (B, N, 2)
         target = eps if self.prediction == "epsilon" else ntraj
-        return F.mse_loss(self.denoiser(nx_k, k, *self.condition(rgb, tokens)), target)
+        end = ntraj[:, -1] + END_NOISE * torch.randn_like(ntraj[:, -1])           # (B, 2) the label's end, jittered
+        cond, cond_mask, predicted = self.condition(rgb, tokens, end=end)
+        return F.mse_loss(self.denoiser(nx_k, k, cond, cond_mask), target) + F.mse_loss(predicted, ntraj[:, -1])
 
     def predict_eps(self, nx_k, k, cond, cond_mask):
         """eps_theta(o_t, l, p^k, k) for one reverse step at the int index k, clipped (NoiseScheduler.clip_eps).
@@ -408,7 +467,7 @@ class DiffusionTrajectoryModel(nn.Module):
         return nx.clone()
 
     def _reverse_process(self, rgb, tokens, method, steps, generator, start=None):
-        cond, cond_mask = self.condition(rgb, tokens)                               # (B, L + P, D), (B, L + P)
+        cond, cond_mask, _ = self.condition(rgb, tokens)                            # (B, L + 1 + P, D), (B, L + 1 + P)
         B, sched = len(rgb), self.scheduler
 
         def inpaint(nx, k):  # the first point := p_t at noise level k (-1: clean)
@@ -441,7 +500,7 @@ class DiffusionTrajectoryModel(nn.Module):
         return nx.clamp(-1.0, 1.0)                                                   # labels live in [-1, 1]
 
 
-CHECKPOINT_FORMAT = "dtp-dtm-2"  # bump when the model or the checkpoint layout changes
+CHECKPOINT_FORMAT = "dtp-dtm-3"  # bump when the model or the checkpoint layout changes
 
 
 def load_dtm(path, device="cpu"):

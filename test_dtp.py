@@ -320,8 +320,8 @@ def test_inpainted_start_is_the_first_label_point():
 def test_denoiser_is_causal_over_points():
     torch.manual_seed(0)
     den = small_dtm().denoiser.eval()
-    nx, k, cond = torch.randn(2, 8, 2), torch.tensor([3, 40]), torch.randn(2, 4 + 4, 32)  # L = 4 words, P = 4 patches
-    mask = torch.ones(2, 8, dtype=torch.bool)
+    nx, k, cond = torch.randn(2, 8, 2), torch.tensor([3, 40]), torch.randn(2, 4 + 1 + 4, 32)  # L = 4 words, g, P = 4 patches
+    mask = torch.ones(2, 9, dtype=torch.bool)
     mask[:, 2:4] = False  # the last two words are padding
     j = 5
     perturbed = nx.clone()
@@ -335,6 +335,65 @@ def test_denoiser_is_causal_over_points():
     assert (out[:, j:] - out_perturbed[:, j:]).abs().amin(-1).amin(0).gt(1e-4).all()  # point j and later do
     np.testing.assert_allclose(out_padding, out, atol=1e-6)  # padding words are never attended to
     assert (out_word - out).abs().max() > 1e-3  # ... and would change the output if they were
+
+
+def test_word_grounding_is_a_soft_argmax_over_pixel_centres():
+    """Hand-made: a black image with one red 2 x 2 patch, the word "red" scoring high and filtering red.
+    The keypoint g must be the patch's centre (pixels i cover [i, i + 1), normalised as the labels), and
+    the padding words must never be chosen."""
+    torch.manual_seed(0)
+    size, row, col = 16, 6, 10                                              # the patch covers pixels 6..7 x 10..11
+    emb = torch.nn.Embedding(4, 8)
+    grounding = dtm.WordGrounding(word_embedding=emb, image_size=size, channels=3)
+    with torch.no_grad():
+        emb.weight.zero_()
+        emb.weight[2, 0] = 1.0                                              # word 2 ("red") = unit vector 0
+        for conv in (grounding.pixel[0], grounding.pixel[2]):              # phi = relu(2 rgb - 1 + 1) = 2 rgb
+            conv.weight.copy_(torch.eye(3).view(3, 3, 1, 1))
+            conv.bias.zero_()
+        grounding.pixel[0].bias.fill_(1.0)
+        grounding.filter.weight.zero_()
+        grounding.filter.bias.zero_()
+        grounding.filter.weight[0, 0] = 1.0                                 # "red" filters the red channel
+        grounding.score.weight.zero_()
+        grounding.score.bias.zero_()
+        grounding.score.weight[0, 0] = 50.0                                 # "red" is the word to find
+        grounding.log_scale.fill_(4.0)
+    rgb = torch.zeros(1, 3, size, size)
+    rgb[0, 0, row: row + 2, col: col + 2] = 1.0
+    g, heat = grounding(rgb, torch.tensor([[1, 2, 3, 0]]))
+    expected = dtm.normalise_pixels(np.array([col + 1.0, row + 1.0]), size)  # the centre of the 2 x 2 patch
+    np.testing.assert_allclose(g[0].detach().numpy(), expected, atol=1e-3)
+    assert heat.shape == (1, size, size) and heat[0, row: row + 2, col: col + 2].sum() > 0.99
+    # a padding id (0) may not be chosen, even when it would score highest and filter red
+    with torch.no_grad():
+        emb.weight[0, 0] = 10.0
+    g_pad, _ = grounding(rgb, torch.tensor([[1, 3, 0, 0]]))                 # no "red" word: nothing points at the patch
+    assert (g_pad - g).abs().max() > 0.1
+
+
+def test_recolouring_matches_pybullets_render_of_the_recoloured_scene():
+    """train.recolour_blocks on a rendered frame against PyBullet's own render after changeVisualShape
+    gives every block the permuted colour; the colour word is renamed alike."""
+    import train
+    env = sim.TabletopEnv("A")
+    obs, _ = env.reset(seed=3)
+    names = list(sim.BLOCK_COLOURS)
+    colours = torch.tensor([rgba[:3] for rgba in sim.BLOCK_COLOURS.values()])
+    perm = torch.tensor([[2, 0, 1]])                                        # red -> pink, blue -> red, pink -> blue
+    for i, name in enumerate(names):
+        pybullet.changeVisualShape(env.blocks[name], -1, rgbaColor=sim.BLOCK_COLOURS[names[perm[0, i]]],
+                                   physicsClientId=env.client)
+    truth = torch.from_numpy(env.render()).permute(2, 0, 1).float()        # (3, H, W) 0..255
+    env.close()
+    rgb = torch.from_numpy(obs["rgb"]).permute(2, 0, 1)[None].float() / 255
+    tokens = torch.tensor([[7, 1, 2, 3, 0]])                                # ids 1, 2, 3 = red, blue, pink
+    out, new_tokens = train.recolour_blocks(rgb, tokens, perm, colours, torch.tensor([1, 2, 3]))
+    changed = (truth - rgb[0] * 255).abs().amax(0) > 3                      # pixels PyBullet drew differently
+    assert changed.sum() >= 24                                              # three blocks of a few pixels each
+    assert torch.equal((out[0] - rgb[0]).abs().amax(0) > 0, changed)        # exactly those pixels repainted
+    assert (out[0] * 255 - truth).abs().max() <= 4.0                        # to 4 of 255 (train.recolour_blocks)
+    assert new_tokens.tolist() == [[7, 3, 1, 2, 0]]                          # red -> pink, blue -> red, pink -> blue
 
 
 def test_overfitting_one_batch():

@@ -84,6 +84,7 @@ class DTMConfig:
     lr: float = 2e-3  # peak AdamW learning rate (linear warm-up, then cosine decay to 0)
     warmup: int = 100  # linear warm-up steps
     weight_decay: float = 1e-4  # AdamW weight decay
+    recolour: bool = True  # repaint the blocks in a random permutation of their colours, words renamed (recolour_blocks)
     ema: float = 0.995  # decay of the weights' moving average that is saved and evaluated (Diffusion Policy; 0: off)
     val_fraction: float = 0.15  # fraction of chains (the last ones by seg_chain) held out for validation
     log_every: int = 100  # steps between log lines
@@ -157,13 +158,15 @@ def pixel_errors(uv, uv_true):
     return dist.mean().item(), dist[:, -1].mean().item()
 
 
-def save_trajectory_grid(path, rgb, titles, ntraj, samples, suptitle):
+def save_trajectory_grid(path, rgb, titles, ntraj, samples, suptitle, heat=None, ends=None):
     """Trajectories drawn over their frames: true p_{t:T} white dashed (dot: the current pixel) and, in colours,
     generated ones (Fig. 6 of the paper in miniature). rgb (F, H, W, 3) uint8; ntraj (F, N, 2) and
-    samples (F, S, N, 2) normalised, S >= 0 samples per frame."""
+    samples (F, S, N, 2) normalised, S >= 0 samples per frame. Optional: heat (F, h, w), the DTM's grounding
+    heat map, shaded over the frame, and ends (F, 2) normalised, its predicted end point, a red cross."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import numpy as np
     import dtm
     import sim
     size = rgb.shape[1]
@@ -172,8 +175,14 @@ def save_trajectory_grid(path, rgb, titles, ntraj, samples, suptitle):
     fig, axes = plt.subplots(rows, cols, figsize=(2.6 * cols, 2.9 * rows), squeeze=False)
     for ax in axes.flat:
         ax.axis("off")
-    for ax, image, text, true, gen in zip(axes.flat, rgb, titles, ntraj, samples):
+    for k, (ax, image, text, true, gen) in enumerate(zip(axes.flat, rgb, titles, ntraj, samples)):
         ax.imshow(image, extent=(0, size, size, 0))  # pixel (u, v) covers [u, u + 1) x [v, v + 1)
+        if heat is not None:
+            h = np.asarray(heat[k], np.float64)
+            ax.imshow(h / max(h.max(), 1e-12), extent=(0, size, size, 0), cmap="magma", alpha=0.45, vmin=0, vmax=1)
+        if ends is not None:
+            u, v = dtm.denormalise_pixels(np.asarray(ends[k]), size)
+            ax.plot(u, v, "x", color="red", ms=7, mew=2)
         for g, colour in zip(gen, ("yellow", "cyan", "magenta", "orange")):
             uv = dtm.denormalise_pixels(g, size)  # (N, 2)
             ax.plot(uv[:, 0], uv[:, 1], "-", color=colour, lw=1.2)
@@ -212,6 +221,30 @@ def dtm_table(model, rgb, tokens, ntraj, task_mean, *, ddim_steps, seed):
     return {name: {"ade_px": ade, "fde_px": fde} for name, ade, fde, _ in rows}
 
 
+def recolour_blocks(rgb, tokens, perm, colours, colour_tokens):
+    """The DTM's training augmentation: repaint the blocks of each frame in a permutation of their colours and
+    rename the instruction's colour word alike, so that only the word tells which block is meant.
+
+    rgb (B, 3, H, W) float in [0, 1]; tokens (B, L) long; perm (B, C) long: block colour i becomes colour
+    perm[b, i]; colours (C, 3) the blocks' rgb (sim.BLOCK_COLOURS); colour_tokens (C,) the ids of their words.
+    TinyRenderer shades a flat-coloured face by one factor s per pixel, so a pixel belongs to the block of
+    colour c when x / c is the same s in all three channels (to the uint8 rounding); it is repainted s c'.
+    Against PyBullet's own render of the recoloured scene (the test): the same pixels, colours within 4 of
+    255 (TinyRenderer's shading is not exactly a product, so s read from one colour is ~1 % off for another).
+    Why (README, "What we found", item 6): without it the DTM learned each training layout's block positions
+    instead of the colour words. Returns the new (rgb, tokens)."""
+    out, new_tokens = rgb.clone(), tokens.clone()
+    for i in range(len(colours)):
+        c = colours[i].view(1, 3, 1, 1)                                          # (1, 3, 1, 1)
+        ratio = rgb / c                                                          # (B, 3, H, W)
+        s = ratio[:, colours[i].argmax()].unsqueeze(1)                           # (B, 1, H, W) shading factor, read
+        #                                                                          where uint8 rounding matters least
+        is_block = ((ratio - s).abs() <= 0.03 * s + 1.0 / (255 * c.min())).all(1, keepdim=True) & (s > 0.2)
+        out = torch.where(is_block, (s * colours[perm[:, i]].view(-1, 3, 1, 1)).clamp(0.0, 1.0), out)
+        new_tokens = torch.where(tokens == colour_tokens[i], colour_tokens[perm[:, i]].unsqueeze(1), new_tokens)
+    return out, new_tokens
+
+
 def train_dtm(preset, overrides, device):
     """Stage 1: label the demonstrations, train the DTM with Eq. (6), evaluate it against baselines, save it."""
     import copy
@@ -244,6 +277,8 @@ def train_dtm(preset, overrides, device):
     # The vocabulary covers every phrasing sim.py can ask, not only those drawn in the demonstrations.
     vocab = dtm.Vocabulary.build([str(s) for s in demos["seg_instruction"]] +
                                  [text for task in sim.TASKS.values() for text in task.instructions])
+    colours = torch.tensor([rgba[:3] for rgba in sim.BLOCK_COLOURS.values()], device=device)  # (C, 3)
+    colour_tokens = torch.stack([vocab.encode(c)[0] for c in sim.BLOCK_COLOURS]).to(device)   # (C,) the words' ids
     rgb_all = torch.from_numpy(demos["rgb"]).permute(0, 3, 1, 2).to(device)  # (T, 3, H, W) uint8
     tokens_seg = torch.stack([vocab.encode(str(s)) for s in demos["seg_instruction"]]).to(device)  # (S, L)
     ntraj_t = torch.from_numpy(ntraj_all).to(device)  # (T, N, 2)
@@ -287,7 +322,11 @@ def train_dtm(preset, overrides, device):
     t0, losses = time.time(), []
     for step in range(1, config.steps + 1):
         rgb, tokens, ntraj = batch(train_idx[torch.randint(len(train_idx), (config.batch_size,), generator=generator)])
-        loss = model.loss(rgb.float() / 255.0, tokens, ntraj)
+        rgb = rgb.float() / 255.0
+        if config.recolour:
+            perm = torch.rand((len(rgb), len(colours)), generator=generator).argsort(1).to(device)  # (B, C)
+            rgb, tokens = recolour_blocks(rgb, tokens, perm, colours, colour_tokens)
+        loss = model.loss(rgb, tokens, ntraj)
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
@@ -329,9 +368,14 @@ def train_dtm(preset, overrides, device):
     samples = torch.stack([net.sample(rgb.float() / 255.0, tokens, method="ddim", steps=config.ddim_steps,
                                       generator=torch.Generator(device=device).manual_seed(seed))
                            for seed in range(3)], 1)  # (F, 3, N, 2): three noise seeds per frame
+    with torch.no_grad():
+        _, heat = net.grounding(rgb.float() / 255.0, tokens)                    # (F, H, W)
+        ends = net.condition(rgb.float() / 255.0, tokens)[2]                     # (F, 2) predicted end points
     save_trajectory_grid(os.path.join("runs", "dtm_samples.png"), demos["rgb"][show],
                          [str(demos["seg_instruction"][frame_seg[t]]) for t in show], ntraj.cpu(), samples.cpu(),
-                         "DTM: generated p_{t:T} (DDIM, one colour per noise seed) vs. true (white), held-out frames")
+                         "DTM: generated p_{t:T} (DDIM, one colour per noise seed) vs. true (white), held-out frames;\n"
+                         "shading: where the instruction's word points (WordGrounding), x: the predicted end",
+                         heat=heat.cpu(), ends=ends.cpu())
     print(f"saved runs/dtm.pt, runs/dtm_labels.png and runs/dtm_samples.png ({time.time() - t0:.0f} s since training started)")
     return metrics
 
