@@ -211,8 +211,12 @@ class WordGrounding(nn.Module):
         e = self.word(tokens)                                                    # (B, L, D)
         score = self.score(e).squeeze(-1).masked_fill(tokens == 0, float("-inf"))  # (B, L)
         f = (score.softmax(-1).unsqueeze(-1) * self.filter(e)).sum(1)           # (B, C)
-        phi = self.pixel(rgb * 2.0 - 1.0).flatten(2)                             # (B, C, H*W)
-        heat = (self.log_scale.exp() * torch.einsum("bc,bcn->bn", f, phi)).softmax(-1)  # (B, H*W)
+        # f . phi with phi = W2 relu(W1 x + b1) + b2, computed as (W2^T f) . relu(W1 x + b1): the same
+        # numbers (f . b2 is one constant per image, which the softmax ignores) without applying W2 to
+        # every pixel, a third of a tiny DTM training step.
+        hidden = self.pixel[1](self.pixel[0](rgb * 2.0 - 1.0)).flatten(2)          # (B, C, H*W) relu(W1 x + b1)
+        f = f @ self.pixel[2].weight.flatten(1)                                  # (B, C) W2^T f
+        heat = (self.log_scale.exp() * torch.einsum("bc,bcn->bn", f, hidden)).softmax(-1)  # (B, H*W)
         return heat @ self.grid, heat.view(len(rgb), *rgb.shape[-2:])            # (B, 2), (B, H, W)
 
 
