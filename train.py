@@ -177,9 +177,11 @@ def save_trajectory_grid(path, rgb, titles, ntraj, samples, suptitle, heat=None,
         ax.axis("off")
     for k, (ax, image, text, true, gen) in enumerate(zip(axes.flat, rgb, titles, ntraj, samples)):
         ax.imshow(image, extent=(0, size, size, 0))  # pixel (u, v) covers [u, u + 1) x [v, v + 1)
-        if heat is not None:
+        if heat is not None:  # cyan where a pixel holds >= 1 % of the heat map's mass, fading below
             h = np.asarray(heat[k], np.float64)
-            ax.imshow(h / max(h.max(), 1e-12), extent=(0, size, size, 0), cmap="magma", alpha=0.45, vmin=0, vmax=1)
+            overlay = np.zeros((*h.shape, 4))
+            overlay[..., 1:3], overlay[..., 3] = 1.0, 0.9 * np.clip(h / 0.01, 0.0, 1.0)
+            ax.imshow(overlay, extent=(0, size, size, 0))
         if ends is not None:
             u, v = dtm.denormalise_pixels(np.asarray(ends[k]), size)
             ax.plot(u, v, "x", color="red", ms=7, mew=2)
@@ -374,7 +376,7 @@ def train_dtm(preset, overrides, device):
     save_trajectory_grid(os.path.join("runs", "dtm_samples.png"), demos["rgb"][show],
                          [str(demos["seg_instruction"][frame_seg[t]]) for t in show], ntraj.cpu(), samples.cpu(),
                          "DTM: generated p_{t:T} (DDIM, one colour per noise seed) vs. true (white), held-out frames;\n"
-                         "shading: where the instruction's word points (WordGrounding), x: the predicted end",
+                         "cyan: where the instruction's word points (WordGrounding's heat map), x: the predicted end",
                          heat=heat.cpu(), ends=ends.cpu())
     print(f"saved runs/dtm.pt, runs/dtm_labels.png and runs/dtm_samples.png ({time.time() - t0:.0f} s since training started)")
     return metrics
