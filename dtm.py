@@ -139,9 +139,13 @@ class TextEncoder(nn.Module):
 
     def forward(self, tokens):
         """tokens (B, L) long, 0 = padding -> (B, D): the mean of the word tokens of `words`."""
-        x, keep = self.words(tokens)                                             # (B, L, D), (B, L)
+        return self.norm(self.mean(*self.words(tokens)))                         # (B, D)
+
+    @staticmethod
+    def mean(words, keep):
+        """words (B, L, D), keep (B, L) bool -> (B, D): the mean over the real words (the DTM's instruction summary)."""
         keep = keep.unsqueeze(-1).float()                                        # (B, L, 1)
-        return self.norm((x * keep).sum(1) / keep.sum(1).clamp(min=1.0))         # (B, D)
+        return (words * keep).sum(1) / keep.sum(1).clamp(min=1.0)                # (B, D)
 
     def words(self, tokens):
         """tokens (B, L) long, 0 = padding -> one token per word (B, L, D) and the mask of real words (B, L)."""
@@ -399,7 +403,7 @@ class DiffusionTrajectoryModel(nn.Module):
                  prediction="epsilon"):
         super().__init__()
         if prediction not in PREDICTIONS:
-            raise ValueError(f"prediction must be 'epsilon' or 'sample', got {prediction!r}")
+            raise ValueError(f"prediction must be one of {PREDICTIONS}, got {prediction!r}")
         self.image_size, self.n_points, self.prediction = image_size, n_points, prediction
         self.image_encoder = ImageEncoder(image_size=image_size, dim=dim)
         self.text_encoder = TextEncoder(vocab_size=vocab_size, dim=dim, max_len=max_len, heads=heads)
@@ -421,7 +425,7 @@ class DiffusionTrajectoryModel(nn.Module):
         wherever the token says, WordGrounding learns where that is (README, "What we found", item 9)."""
         words, keep = self.text_encoder.words(tokens)                              # (B, L, D), (B, L)
         g, _ = self.grounding(rgb, tokens)                                          # (B, 2)
-        sentence = (words * keep.unsqueeze(-1)).sum(1) / keep.sum(1, keepdim=True).clamp(min=1)  # (B, D)
+        sentence = self.text_encoder.mean(words, keep)                              # (B, D)
         img = self.image_encoder(rgb)                                               # (B, P, D)
         predicted = g + self.end_offset(sentence)                                   # (B, 2)
         token = predicted if end is None else end                                   # training: the label's end

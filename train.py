@@ -233,14 +233,13 @@ def recolour_blocks(rgb, tokens, perm, colours, colour_tokens):
     colour c when x / c is the same s in all three channels (to the uint8 rounding); it is repainted s c'.
     Against PyBullet's own render of the recoloured scene (the test): the same pixels, colours within 4 of
     255 (TinyRenderer's shading is not exactly a product, so s read from one colour is ~1 % off for another).
-    Why (README, "What we found", item 6): without it the DTM learned each training layout's block positions
+    Why (README, "What we found", item 9): without it the DTM learned each training layout's block positions
     instead of the colour words. Returns the new (rgb, tokens)."""
     out, new_tokens = rgb.clone(), tokens.clone()
     for i in range(len(colours)):
         c = colours[i].view(1, 3, 1, 1)                                          # (1, 3, 1, 1)
         ratio = rgb / c                                                          # (B, 3, H, W)
-        s = ratio[:, colours[i].argmax()].unsqueeze(1)                           # (B, 1, H, W) shading factor, read
-        #                                                                          where uint8 rounding matters least
+        s = ratio[:, colours[i].argmax()].unsqueeze(1)                           # (B, 1, H, W) shading, from c's brightest channel
         is_block = ((ratio - s).abs() <= 0.03 * s + 1.0 / (255 * c.min())).all(1, keepdim=True) & (s > 0.2)
         out = torch.where(is_block, (s * colours[perm[:, i]].view(-1, 3, 1, 1)).clamp(0.0, 1.0), out)
         new_tokens = torch.where(tokens == colour_tokens[i], colour_tokens[perm[:, i]].unsqueeze(1), new_tokens)
