@@ -1,12 +1,13 @@
 """Stage 1 of the Diffusion Trajectory-guided Policy: the Diffusion Trajectory Model (paper Section III-C).
+It owns the projection labels, the small encoders, the one attention block (policy.py uses it too), the DDPM,
+the DTM, its config `DTMConfig` and presets, and its checkpoint loader `load_dtm`.
 
     python train.py --stage dtm          # collect demos if needed, train, evaluate -> runs/dtm.pt, runs/dtm_samples.png
-    python dtm.py                        # batch-1 sampling latency of runs/dtm.pt (DDIM-10 and DDPM-K)
 
 In:  the static-camera image o_t, the instruction l.   Out: p_{t:T}, N future end-effector pixels (normalised).
   1. labels (III-C-1): end-effector world xyz --(intrinsics, extrinsics)--> pixels (u, v) --> p_{t:T} per frame, N points
   2. encoders: image -> P patch tokens, instruction -> one token per word; both -> WordGrounding's keypoint g
-     of the thing the instruction names, and the predicted end of the path (not in the paper: README item 9)
+     of the thing the instruction names, and the predicted end of the path (not in the paper)
   3. DDPM (III-C-2, Eq. (4)-(6)): noise schedule, forward noising, reverse step, K-step and DDIM samplers
   4. the denoiser eps_theta(o_t, l, p^k, k) (or x_theta, predicting p^0): a causal transformer decoder over the N noisy points
 
@@ -19,12 +20,16 @@ Token layout of the denoiser (Diffusion Policy's TransformerForDiffusion, "causa
 Shape letters: B batch, T frames, S segments, N trajectory points, P image patch tokens, L instruction
 tokens, D model width, K diffusion steps, H x W image size (H = W = image_size).
 """
+import dataclasses
 import math
+import os
 
 import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+
+from sim import FileError
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -158,9 +163,8 @@ class ImageEncoder(nn.Module):
     """RGB (B, 3, H, W) in [0, 1] -> patch tokens (B, P, D) on an H/8 x W/8 grid (8 x 8 = 64 tokens at 64 px).
 
     A 4 x 4 patchify convolution (a ViT's patch embedding) then one overlapping 3 x 3 stride-2 convolution,
-    so each token sees a 12 px neighbourhood, plus a learned positional embedding per grid cell.
-    Why not three 3 x 3 stride-2 convolutions with GroupNorm: on this CPU their forward + backward took
-    195 ms for 64 frames, this stack 30 ms, and the image encoder is most of a DTM training step."""
+    so each token sees a 12 px neighbourhood, plus a learned positional embedding per grid cell. Two
+    convolutions, not a deeper stack: the image encoder is most of a DTM training step on a CPU."""
 
     def __init__(self, *, image_size, dim):
         super().__init__()
@@ -184,18 +188,16 @@ class ImageEncoder(nn.Module):
 class WordGrounding(nn.Module):
     """Where the instruction points in the image: one keypoint g (B, 2), in the units of the labels.
 
-    Why it is here (README, "What we found", items 6 and 9): trained from scratch on 40 chains, a denoiser
-    that attends to word tokens and patch tokens memorised each scene's layout and never matched "red" to
-    the red block; its block plans ended as far from the named block as from the others. The paper's
-    frozen CLIP and MAE encoders bring that matching from pre-training. This module is a short path instead:
+    Why it is here: trained from scratch on a few dozen chains, a denoiser that attends to word tokens and
+    patch tokens memorised each scene's layout and never matched "red" to the red block. The paper's frozen
+    CLIP and MAE encoders bring that matching from pre-training. This module is a short path instead:
       1. every real word scores how much it names the thing to find: pi = softmax_i(score(e_i)) (B, L);
       2. the chosen word's filter f = sum_i pi_i W e_i (B, C) is dotted with every pixel's features
          phi(o) (a 1 x 1-convolution MLP of its RGB, so W e_i works as a colour detector);
       3. a spatial soft-argmax (Levine et al. 2016's keypoints): a = softmax over the H x W pixels of
          exp(s) f . phi, and g = sum a (u_n, v_n) with (u_n, v_n) each pixel centre, normalised as the labels.
     e_i are the raw word embeddings of the text encoder (not its contextual tokens): "red" is the same
-    filter in every sentence. Full resolution, because on 2 x 2 pixel means (4x cheaper) a stand-alone
-    model of this module never found the named block (5.0 px from its end against 1.5 px).
+    filter in every sentence. Full resolution: on 2 x 2 pixel means it did not find the named block.
     Returns g (B, 2) and the heat map a (B, H, W)."""
 
     def __init__(self, *, word_embedding, image_size, channels=16):
@@ -217,7 +219,7 @@ class WordGrounding(nn.Module):
         f = (score.softmax(-1).unsqueeze(-1) * self.filter(e)).sum(1)           # (B, C)
         # f . phi with phi = W2 relu(W1 x + b1) + b2, computed as (W2^T f) . relu(W1 x + b1): the same
         # numbers (f . b2 is one constant per image, which the softmax ignores) without applying W2 to
-        # every pixel, a third of a tiny DTM training step.
+        # every pixel.
         hidden = self.pixel[1](self.pixel[0](rgb * 2.0 - 1.0)).flatten(2)          # (B, C, H*W) relu(W1 x + b1)
         f = f @ self.pixel[2].weight.flatten(1)                                  # (B, C) W2^T f
         heat = (self.log_scale.exp() * torch.einsum("bc,bcn->bn", f, hidden)).softmax(-1)  # (B, H*W)
@@ -312,56 +314,58 @@ class NoiseScheduler:
 # ---------------------------------------------------------------------------------------------------
 def sinusoidal_table(K, dim):
     """Step embeddings (K, D): the Transformer's sinusoidal position features of the diffusion index k.
-    Used directly as the step token, as Diffusion Policy's TransformerForDiffusion does (no MLP: at batch 1
-    on a CPU every extra layer per denoising call shows in the latency)."""
+    Used directly as the step token, as Diffusion Policy's TransformerForDiffusion does (no MLP: every layer
+    per denoising call adds to the batch-1 latency)."""
     freqs = torch.exp(-math.log(10000.0) * torch.arange(dim // 2) / (dim // 2 - 1))  # (D/2,)
     angles = torch.arange(K).float()[:, None] * freqs[None]                         # (K, D/2)
     return torch.cat([angles.sin(), angles.cos()], -1)                              # (K, D)
 
 
 class Attention(nn.Module):
-    """Multi-head attention of queries x (B, Q, D) over context c (B, C, D) (c = x for self-attention)."""
+    """Multi-head attention of queries x (B, X, D) over a context (B, C, D) (the context is x for
+    self-attention). The one attention of the project: the denoiser here and the policy use it."""
 
     def __init__(self, dim, heads):
         super().__init__()
         self.heads = heads
         self.q, self.kv, self.out = nn.Linear(dim, dim), nn.Linear(dim, 2 * dim), nn.Linear(dim, dim)
 
-    def forward(self, x, c, causal=False, key_mask=None):
-        """key_mask (B, C) bool or None: False where a context token must not be attended to (padding)."""
-        B, Q, D = x.shape
-        q = self.q(x).view(B, Q, self.heads, D // self.heads).transpose(1, 2)             # (B, heads, Q, D/heads)
-        k, v = self.kv(c).view(B, c.shape[1], 2, self.heads, D // self.heads).permute(2, 0, 3, 1, 4)  # 2 x (B, heads, C, D/heads)
-        mask = None if key_mask is None else key_mask[:, None, None, :]                    # (B, 1, 1, C)
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=causal)      # (B, heads, Q, D/heads)
-        return self.out(y.transpose(1, 2).reshape(B, Q, D))                                # (B, Q, D)
+    def forward(self, x, context=None, mask=None, causal=False):
+        """mask: None, or bool (True = may attend) or float (added to the scores, -inf = may not attend),
+        broadcastable to (B, heads, X, C); causal: query i attends to context positions <= i."""
+        context = x if context is None else context
+        B, X, D = x.shape
+        q = self.q(x).view(B, X, self.heads, D // self.heads).transpose(1, 2)             # (B, heads, X, D/heads)
+        k, v = self.kv(context).view(B, context.shape[1], 2, self.heads, D // self.heads).permute(2, 0, 3, 1, 4)  # 2 x (B, heads, C, D/heads)
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=causal)      # (B, heads, X, D/heads)
+        return self.out(y.transpose(1, 2).reshape(B, X, D))                                # (B, X, D)
 
 
 class DecoderBlock(nn.Module):
     """Pre-norm transformer decoder block: causal self-attention over the points, cross-attention to the memory, MLP."""
 
-    def __init__(self, dim, heads, dropout=0.0):
+    def __init__(self, dim, heads):
         super().__init__()
         self.norm1, self.norm2, self.norm3 = nn.LayerNorm(dim), nn.LayerNorm(dim), nn.LayerNorm(dim)
         self.self_attn, self.cross_attn = Attention(dim, heads), Attention(dim, heads)
-        # SiLU rather than GELU: the same role, and half the cost per call on a CPU
-        self.mlp = nn.Sequential(nn.Linear(dim, 4 * dim), nn.SiLU(), nn.Linear(4 * dim, dim), nn.Dropout(dropout))
+        # SiLU rather than GELU: the same role, and cheaper on a CPU
+        self.mlp = nn.Sequential(nn.Linear(dim, 4 * dim), nn.SiLU(), nn.Linear(4 * dim, dim))
 
-    def forward(self, x, memory, memory_mask=None):
-        h = self.norm1(x)
-        x = x + self.self_attn(h, h, causal=True)               # point i sees points 0..i
-        x = x + self.cross_attn(self.norm2(x), memory, key_mask=memory_mask)  # every point sees the whole memory
-        return x + self.mlp(self.norm3(x))                      # (B, N, D)
+    def forward(self, x, memory, memory_mask):
+        """x (B, N, D), memory (B, M, D), memory_mask (B, M) bool, False at padding."""
+        x = x + self.self_attn(self.norm1(x), causal=True)                           # point i sees points 0..i
+        x = x + self.cross_attn(self.norm2(x), memory, mask=memory_mask[:, None, None, :])  # all of the memory
+        return x + self.mlp(self.norm3(x))                                           # (B, N, D)
 
 
 class TrajectoryDenoiser(nn.Module):
     """eps_theta: a causal transformer decoder whose N queries are the noisy points p^k (Diffusion Policy's
     TransformerForDiffusion). Memory = [step k, word_1..L, end, img_1..P]; each point attends to itself, the points
     before it, and the whole memory, so the trajectory is decoded in order from the current pixel on.
-    The blocks are written out (instead of nn.TransformerDecoder) to show the mask and to halve the
+    The blocks are written out (instead of nn.TransformerDecoder) to show the mask and to cut the
     per-call overhead, which dominates at this size on a CPU."""
 
-    def __init__(self, *, n_points, n_memory, K, dim, layers, heads, dropout=0.0):
+    def __init__(self, *, n_points, n_memory, K, dim, layers, heads):
         super().__init__()
         if dim % heads:
             raise ValueError(f"dim {dim} must be divisible by heads {heads}")
@@ -369,7 +373,7 @@ class TrajectoryDenoiser(nn.Module):
         self.point_pos = nn.Parameter(torch.zeros(1, n_points, dim))
         self.memory_pos = nn.Parameter(torch.zeros(1, n_memory, dim))              # tells step, words, end, image apart
         self.register_buffer("step_table", sinusoidal_table(K, dim), persistent=False)  # (K, D)
-        self.blocks = nn.ModuleList([DecoderBlock(dim, heads, dropout) for _ in range(layers)])
+        self.blocks = nn.ModuleList([DecoderBlock(dim, heads) for _ in range(layers)])
         self.norm = nn.LayerNorm(dim)
         self.head = nn.Linear(dim, 2)
         for p in (self.point_pos, self.memory_pos):
@@ -399,8 +403,7 @@ class DiffusionTrajectoryModel(nn.Module):
     "sample" (the clean trajectory p^0, as Diffuser; Diffusion Policy's prediction_type="sample"). The
     samplers turn either into the eps of Eq. (4), so the reverse process is the same."""
 
-    def __init__(self, *, image_size, vocab_size, max_len, n_points, dim, layers, heads, K, dropout=0.0,
-                 prediction="epsilon"):
+    def __init__(self, *, image_size, vocab_size, max_len, n_points, dim, layers, heads, K, prediction):
         super().__init__()
         if prediction not in PREDICTIONS:
             raise ValueError(f"prediction must be one of {PREDICTIONS}, got {prediction!r}")
@@ -411,18 +414,18 @@ class DiffusionTrajectoryModel(nn.Module):
         self.end_offset = nn.Linear(dim, 2)                                         # g -> where the path ends
         self.ground_in = nn.Linear(2, dim)                                          # that end -> its memory token
         self.denoiser = TrajectoryDenoiser(n_points=n_points, n_memory=1 + max_len + 1 + self.image_encoder.n_patches,
-                                           K=K, dim=dim, layers=layers, heads=heads, dropout=dropout)
+                                           K=K, dim=dim, layers=layers, heads=heads)
         self.scheduler = NoiseScheduler(K)
 
     def condition(self, rgb, tokens, end=None):
         """rgb (B, 3, H, W) in [0, 1], tokens (B, L) -> cond (B, L + 1 + P, D) = [word tokens, end token,
         img tokens], its mask (B, L + 1 + P), False at padding words, and the predicted end (B, 2).
         One token per word rather than the mean of the words (the policy's single language token): pooled,
-        "lift the red block" and "lift the blue block" came out at cosine 0.98.
+        "lift the red block" and "lift the blue block" came out nearly the same.
         The predicted end is g + offset(instruction): WordGrounding's keypoint moved by what the task does
         there (push it left, lift it). The end token carries `end` (B, 2) when given (training: the label's
         last point) and the predicted end otherwise (sampling): the denoiser learns to draw the path to
-        wherever the token says, WordGrounding learns where that is (README, "What we found", item 9)."""
+        wherever the token says, WordGrounding learns where that is."""
         words, keep = self.text_encoder.words(tokens)                              # (B, L, D), (B, L)
         g, _ = self.grounding(rgb, tokens)                                          # (B, 2)
         sentence = self.text_encoder.mean(words, keep)                              # (B, D)
@@ -436,12 +439,10 @@ class DiffusionTrajectoryModel(nn.Module):
         """Eq. (6): L_DTM = MSE(eps_k, eps_theta(o_t, l, p^k, k)) with p^k the label noised to a random step k
         (prediction "epsilon"); prediction "sample" (the default) regresses the clean label instead,
         MSE(p^0, x_theta(o_t, l, p^k, k)), which is Eq. (6) weighted by the signal-to-noise ratio of step k.
-        Why (README, "What we found"): eps-prediction weights the noisiest steps, where the model must
-        decide from the image and the instruction where the path goes, least. Measured on the same data:
-        held-out ADE 2.15 against 2.35 px, the fixtures' end points at subtask starts 0.47 against 0.63 px;
-        the closed loop (100 chains) did not tell the two apart beyond the spread between training seeds.
-        Not in the paper (README, "What we found", item 9): the denoiser's end token is the label's own last
-        point p_T (jittered by END_NOISE), and a second term, MSE(end_hat, p_T), trains the predicted end.
+        Why: eps-prediction weights least the noisiest steps, where the model must decide from the image and
+        the instruction where the path goes; x^0 prediction gave the lower held-out error.
+        Not in the paper: the denoiser's end token is the label's own last point p_T (jittered by END_NOISE),
+        and a second term, MSE(end_hat, p_T), trains the predicted end.
         rgb (B, 3, H, W), tokens (B, L), ntraj (B, N, 2) labels in [-1, 1]. Returns a scalar."""
         k = torch.randint(0, self.scheduler.K, (len(ntraj),), device=ntraj.device)  # (B,)
         eps = torch.randn_like(ntraj)                                               # (B, N, 2)
@@ -468,8 +469,8 @@ class DiffusionTrajectoryModel(nn.Module):
         the path from the true p_t instead of guessing where the gripper is from the image."""
         if start is not None and tuple(start.shape) != (len(rgb), 2):
             raise ValueError(f"start must be (B, 2) = ({len(rgb)}, 2) normalised pixels, got {tuple(start.shape)}")
-        # inference_mode skips all autograd bookkeeping: ~10% faster than no_grad at batch 1 on a CPU. The clone,
-        # outside it, hands back an ordinary tensor that callers may modify in place.
+        # inference_mode skips all autograd bookkeeping (faster than no_grad at batch 1); the clone, outside
+        # it, hands back an ordinary tensor that callers may modify in place.
         with torch.inference_mode():
             nx = self._reverse_process(rgb, tokens, method, steps, generator, start)  # (B, N, 2)
         return nx.clone()
@@ -508,47 +509,102 @@ class DiffusionTrajectoryModel(nn.Module):
         return nx.clamp(-1.0, 1.0)                                                   # labels live in [-1, 1]
 
 
-CHECKPOINT_FORMAT = "dtp-dtm-3"  # bump when the model or the checkpoint layout changes
+# ---------------------------------------------------------------------------------------------------
+# 5. config, presets, checkpoint
+# ---------------------------------------------------------------------------------------------------
+@dataclasses.dataclass
+class DTMConfig:
+    """Stage 1 (Sec. III-C): the data, the model and its training. Tiny CPU defaults; DTM_PRESETS holds bigger ones."""
+    n_chains: int = 40  # demonstration chains collected into data/demos_<preset>.npz when it is missing
+    scenes: tuple = ("A",)  # scenes the demonstrations are played in, cycled through
+    image_size: int = 64  # H = W, side of the static-camera frames (px); must match the demonstrations
+    n_points: int = 16  # N, points of each trajectory p_{t:T}
+    dim: int = 64  # D, token width of the encoders and the denoiser
+    layers: int = 2  # decoder blocks of the denoiser
+    heads: int = 4  # attention heads (dim must be divisible by it)
+    K: int = 100  # DDPM diffusion steps (Diffusion Policy: 100)
+    prediction: str = "sample"  # the denoiser's output: "sample" = x^0 (Diffuser's choice), "epsilon" = Eq. (6)
+    steps: int = 4000  # optimiser steps
+    batch_size: int = 64  # frames per optimiser step
+    lr: float = 2e-3  # peak AdamW learning rate (linear warm-up, then cosine decay to 0)
+    warmup: int = 100  # linear warm-up steps
+    weight_decay: float = 1e-4  # AdamW weight decay
+    recolour: bool = True  # repaint the blocks in a random permutation of their colours, words renamed (train.recolour_blocks)
+    ema: float = 0.995  # decay of the weights' moving average, which is validated and saved (Diffusion Policy)
+    val_fraction: float = 0.15  # fraction of chains (the last ones by seg_chain) held out for validation
+    log_every: int = 100  # steps between log lines
+    val_every: int = 1000  # steps between validation passes (ADE of DDIM samples)
+    val_frames: int = 128  # held-out frames per validation pass
+    eval_frames: int = 256  # held-out frames in the final ADE/FDE table
+    ddim_steps: int = 10  # steps of the DDIM sampler: in validation, in the table and at test time
+    data: str = ""  # demonstrations file; "" = data/demos_<preset>.npz
+    seed: int = 0  # seed of initialisation, batches, the validation frames and sampling
+
+    def __post_init__(self):
+        for name in ("n_chains", "image_size", "n_points", "dim", "layers", "heads", "K", "steps", "batch_size",
+                     "log_every", "val_every", "val_frames", "eval_frames", "ddim_steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"DTMConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.n_points < 2:
+            raise ValueError(f"DTMConfig.n_points must be >= 2 (a start and an end), got {self.n_points}")
+        if self.dim % self.heads or self.dim % 2:
+            raise ValueError(f"DTMConfig.dim ({self.dim}) must be even and divisible by heads ({self.heads})")
+        if self.image_size % 8:
+            raise ValueError(f"DTMConfig.image_size must be a multiple of 8 (the image encoder), got {self.image_size}")
+        if self.prediction not in PREDICTIONS:
+            raise ValueError(f"DTMConfig.prediction must be one of {PREDICTIONS}, got {self.prediction!r}")
+        if self.ddim_steps > self.K:
+            raise ValueError(f"DTMConfig.ddim_steps ({self.ddim_steps}) must be <= K ({self.K})")
+        if not 0 < self.val_fraction < 1 or not 0 < self.ema < 1 or self.lr <= 0 or self.warmup < 0:
+            raise ValueError("DTMConfig: need 0 < val_fraction < 1, 0 < ema < 1, lr > 0, warmup >= 0")
+        self.scenes = tuple(self.scenes)
 
 
-def load_dtm(path, device="cpu"):
-    """Rebuild the DTM from runs/dtm.pt alone -> (model in eval mode, Vocabulary, DTMConfig)."""
-    import os
-    from train import DTMConfig  # the config dataclass lives with the training script; imported late (train imports dtm)
+# Named presets override a few fields of the tiny defaults. "table2": the Table II rows on 2 CPU cores.
+DTM_PRESETS = {
+    "tiny": {},
+    "table2": dict(n_chains=120, dim=96, layers=3, steps=8000, lr=1e-3, warmup=200, val_every=1000, log_every=200,
+                   eval_frames=512),
+}
+CHECKPOINT_FORMAT = "dtp-dtm-4"  # bump when the model or the checkpoint layout changes
+
+
+def pick_device(name="auto"):
+    """cuda, then mps, then cpu, unless `name` forces one."""
+    if name != "auto":
+        return torch.device(name)
+    if torch.cuda.is_available():
+        return torch.device("cuda")
+    if getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available():
+        return torch.device("mps")
+    return torch.device("cpu")
+
+
+def read_checkpoint(path, kind, retrain):
+    """The dict of a torch checkpoint whose "format" is `kind`; any other file is a one-line FileError
+    that names it and says how to make a new one (`retrain`, a command)."""
     if not os.path.exists(path):
-        raise FileNotFoundError(f"no DTM checkpoint at {path}; train one with: python train.py --stage dtm")
+        raise FileError(f"no checkpoint at {path}; train one with: {retrain}")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as err:  # a truncated or foreign file: pickle, zip and torch errors alike
-        raise ValueError(f"{path} is not a readable checkpoint ({err}); retrain with: python train.py --stage dtm") from err
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-        found = ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__
-        raise ValueError(f"{path} is not a DTM checkpoint of format {CHECKPOINT_FORMAT!r} (found {found!r}); "
-                         f"retrain with: python train.py --stage dtm")
+        raise FileError(f"{path} is not a readable checkpoint ({type(err).__name__}); retrain with: {retrain}") from None
+    found = ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__
+    if found != kind:
+        raise FileError(f"{path} is not a checkpoint of format {kind!r} (found {found!r}); retrain with: {retrain}")
+    return ckpt
+
+
+def load_dtm(path, device="cpu"):
+    """Rebuild the DTM from runs/dtm.pt alone -> (model in eval mode, Vocabulary, DTMConfig, demonstrations path)."""
+    retrain = "python train.py --stage dtm"
+    ckpt = read_checkpoint(path, CHECKPOINT_FORMAT, retrain)
     try:
         config = DTMConfig(**ckpt["config"])
         model = DiffusionTrajectoryModel(**ckpt["model_kwargs"])
         model.load_state_dict(ckpt["model"])
+        vocab, data = Vocabulary.from_dict(ckpt["vocab"]), ckpt["data"]
     except (TypeError, ValueError, RuntimeError, KeyError) as err:
-        raise ValueError(f"{path} was written by another configuration of dtm.py ({err}); "
-                         f"retrain with: python train.py --stage dtm") from err
-    return model.to(device).eval(), Vocabulary.from_dict(ckpt["vocab"]), config
-
-
-if __name__ == "__main__":
-    # python dtm.py [runs/dtm.pt]: batch-1 sampling latency of a trained DTM (what evaluate.py pays per query).
-    # Median and minimum of many runs: on a shared machine the minimum is the cost without preemption.
-    import sys
-    import time
-    model, vocab, config = load_dtm(sys.argv[1] if len(sys.argv) > 1 else "runs/dtm.pt")
-    rgb = torch.rand(1, 3, config.image_size, config.image_size)               # (1, 3, H, W)
-    tokens = vocab.encode(" ".join(vocab.words[1:3]))[None]                   # (1, L)
-    for method, steps, repeats in (("ddim", config.ddim_steps, 50), ("ddpm", None, 5)):
-        model.sample(rgb, tokens, method=method, steps=steps)                 # warm-up
-        times = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            model.sample(rgb, tokens, method=method, steps=steps)
-            times.append((time.perf_counter() - t0) * 1000)
-        name = f"DDIM-{steps}" if method == "ddim" else f"DDPM-{config.K}"
-        print(f"{name}, batch 1, {torch.get_num_threads()} threads: median {np.median(times):.1f} ms, min {min(times):.1f} ms")
+        raise FileError(f"{path} was written by another configuration of dtm.py ({type(err).__name__}); "
+                        f"retrain with: {retrain}") from None
+    return model.to(device).eval(), vocab, config, data

@@ -1,15 +1,16 @@
 """CALVIN-style long-horizon evaluation of the DTP, its GR-1 baseline and the scripted expert
-(paper Section IV-A; CALVIN's protocol, Mees et al. 2022).
+(paper Section IV-A; CALVIN's protocol, Mees et al. 2022). It owns the metric, the agent that turns the
+DTM's plan into the policy's p_{t:T} at test time, and the results table, JSON and pictures.
 
     python evaluate.py --chains 20                      # the DTP: runs/dtm.pt + runs/policy.pt
     python evaluate.py --chains 20 --policy baseline    # GR-1 without trajectories: runs/policy_baseline.pt
     python evaluate.py --chains 20 --policy expert      # the scripted expert, the upper bound
 
-The protocol, as CALVIN's `evaluate_policy`: each chain of 5 subtasks starts with one reset into
-its sampled initial state; there is no reset between subtasks (the robot carries on from where the
-last subtask left it); each subtask gets a budget of control steps, the task oracle is checked
-after every step, and the chain stops at the first failure.  SR@i is the fraction of chains with at
-least i subtasks done, Avg. Len. the mean number done (`count_success`).
+The protocol, as CALVIN's `evaluate_policy` (sim.run_chain): each chain of 5 subtasks starts with one
+reset into its sampled initial state; there is no reset between subtasks (the robot carries on from
+where the last subtask left it); each subtask gets a budget of control steps, the task oracle is
+checked after every step, and the chain stops at the first failure.  SR@i is the fraction of chains
+with at least i subtasks done, Avg. Len. the mean number done (`count_success`).
 
 Writes runs/eval_<policy>.json (the numbers), runs/eval_success.png (SR@1..5 of every policy
 evaluated so far), runs/eval_<policy>_trajectories.png (the DTM's trajectories drawn on the frames
@@ -21,9 +22,17 @@ import os
 import sys
 import time
 
-import numpy as np
+import matplotlib
 
-import sim
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from PIL import Image  # noqa: E402
+
+import dtm  # noqa: E402
+import sim  # noqa: E402
+from policy import PolicyRunner, load_policy  # noqa: E402
 
 RUNS = "runs"
 
@@ -39,7 +48,7 @@ def count_success(results):
 
 
 # 2. the agents -----------------------------------------------------------------------------------
-PLAN_WINDOW = 4.0  # plan points the gripper may advance along a plan in one step (2 and 4 measured alike: README, "What we found" 3)
+PLAN_WINDOW = 4.0  # plan points the gripper may advance along a plan in one step
 
 
 class PolicyAgent:
@@ -50,12 +59,11 @@ class PolicyAgent:
     from where the gripper is now (`remaining_plan`), as it was trained on the rest of the recorded path.
     With a camera, each sample starts from the known end-effector pixel p_t (the robot state projected
     as the labels are, see DiffusionTrajectoryModel.sample), and every sample of one subtask starts from
-    the same noise, so runs are repeatable."""
+    the same noise, so runs are repeatable. Without a DTM (the baseline) it only runs the policy."""
 
-    def __init__(self, runner, dtm=None, dtm_vocab=None, *, replan=0, sampler="ddim", sampler_steps=10, camera=None):
-        self.runner, self.dtm, self.dtm_vocab = runner, dtm, dtm_vocab
-        self.replan, self.sampler, self.sampler_steps = replan, sampler, sampler_steps
-        self.camera = camera  # sim.Camera (intrinsics, extrinsics) or None: no inpainting, the plan is fed as made
+    def __init__(self, runner, camera, dtm_model=None, dtm_vocab=None, *, ddim_steps=10, replan=0):
+        self.runner, self.camera, self.dtm, self.dtm_vocab = runner, camera, dtm_model, dtm_vocab
+        self.ddim_steps, self.replan = ddim_steps, replan
         self.generated = []  # (rgb, instruction, trajectory in pixels) for the overlay picture
         self.n_subtasks = 0  # seeds the DTM's noise of each subtask
 
@@ -67,24 +75,19 @@ class PolicyAgent:
 
     def gripper_pixel(self, obs):
         """p_t: the grasp point obs["state"][:3] seen by the static camera, normalised as the labels (2,)."""
-        from dtm import normalise_pixels, project_points
-        uv = project_points(obs["state"][:3].astype(np.float64), self.camera.intrinsics, self.camera.extrinsics)
-        return normalise_pixels(uv, obs["rgb"].shape[0])
+        uv = dtm.project_points(obs["state"][:3].astype(np.float64), self.camera.intrinsics, self.camera.extrinsics)
+        return dtm.normalise_pixels(uv, obs["rgb"].shape[0])
 
     def act(self, obs):
         if self.dtm is not None:
-            current = None if self.camera is None else self.gripper_pixel(obs)
+            current = self.gripper_pixel(obs)
             if self.t == 0 or (self.replan > 0 and self.t % self.replan == 0):
                 self.plan = generate_trajectory(self.dtm, self.dtm_vocab, obs["rgb"], self.instruction,
-                                                method=self.sampler, steps=self.sampler_steps, start=current,
-                                                seed=self.n_subtasks)  # (N, 2) in [-1, 1]
+                                                steps=self.ddim_steps, start=current, seed=self.n_subtasks)  # (N, 2)
                 self.progress = 0.0
                 if self.t == 0 and len(self.generated) < 16:  # the picture: the plan of each subtask
                     self.generated.append((obs["rgb"], self.instruction, self.plan))
-            if current is None:
-                self.ntraj = self.plan
-            else:
-                self.ntraj, self.progress = remaining_plan(self.plan, self.progress, current)
+            self.ntraj, self.progress = remaining_plan(self.plan, self.progress, current)
         self.t += 1
         return self.runner.act(obs["rgb"], obs["state"], traj=self.ntraj)
 
@@ -99,57 +102,29 @@ def remaining_plan(plan, progress, current, window=PLAN_WINDOW):
     not cut short. From there to the end, the plan is resampled to N points and the first one is
     `current`, as the label of a recorded path starts at the current pixel.
     Returns (ntraj (N, 2) float32, the new progress)."""
-    from dtm import interpolate_path
     plan = np.asarray(plan, dtype=np.float64)
     n = len(plan)
     hi = min(progress + window, n - 1.0)
     candidates = np.linspace(progress, hi, int(round((hi - progress) * 8)) + 1)  # 1/8-point steps
-    progress = float(candidates[np.argmin(np.linalg.norm(interpolate_path(plan, candidates) - current, axis=1))])
-    rest = interpolate_path(plan, np.linspace(progress, n - 1.0, n))  # (N, 2)
+    progress = float(candidates[np.argmin(np.linalg.norm(dtm.interpolate_path(plan, candidates) - current, axis=1))])
+    rest = dtm.interpolate_path(plan, np.linspace(progress, n - 1.0, n))  # (N, 2)
     rest[0] = current
     return rest.astype(np.float32), progress
 
 
-def generate_trajectory(dtm, vocab, rgb, instruction, *, method="ddim", steps=10, start=None, seed=None):
-    """One DTM sample p_{t:T} for one frame: (H, W, 3) uint8 -> (N, 2) normalised pixels.
-    start: (2,) the known first point in normalised pixels, inpainted (or None); seed: of the initial noise."""
-    import torch
-    device = next(dtm.parameters()).device
+def generate_trajectory(model, vocab, rgb, instruction, *, steps, start, seed):
+    """One DDIM sample of the DTM p_{t:T} for one frame: (H, W, 3) uint8 -> (N, 2) normalised pixels.
+    start: (2,) the known first point in normalised pixels, inpainted; seed: of the initial noise."""
+    device = next(model.parameters()).device
     x = torch.from_numpy(rgb).to(device).permute(2, 0, 1)[None].float() / 255.0  # (1, 3, H, W)
     tokens = vocab.encode(instruction)[None].to(device)  # (1, L)
-    generator = None if seed is None else torch.Generator(device=device).manual_seed(seed)
-    if start is not None:
-        start = torch.as_tensor(np.asarray(start, dtype=np.float32), device=device).reshape(1, 2)  # (1, 2)
-    with torch.no_grad():
-        ntraj = dtm.sample(x, tokens, method=method, steps=steps, generator=generator, start=start)  # (1, N, 2)
+    generator = torch.Generator(device=device).manual_seed(seed)
+    start = torch.as_tensor(np.asarray(start, dtype=np.float32), device=device).reshape(1, 2)  # (1, 2)
+    ntraj = model.sample(x, tokens, method="ddim", steps=steps, generator=generator, start=start)  # (1, N, 2)
     return ntraj[0].cpu().numpy()
 
 
-# 3. the protocol -------------------------------------------------------------------------------
-def run_chain(env, chain, agent, *, chain_seed, step_budget, frames=None):
-    """Run one chain of subtasks with CALVIN's protocol. Returns {"n_done", "tasks", "success"}.
-    frames: a list to append every observed rgb frame to (for a GIF), or None."""
-    obs, _ = env.reset(seed=chain_seed, options={"initial_state": chain.initial_state})
-    rng = np.random.default_rng(chain_seed)  # the instruction phrasings of this chain
-    success = []
-    for task in chain.tasks:
-        instruction = sim.instruction_for(task, rng)
-        agent.reset(task, instruction)  # a new subtask: the policy's history is cleared, the scene is not
-        start_state = env.scene_state()
-        done = False
-        for _ in range(step_budget):
-            obs, *_ = env.step(agent.act(obs))
-            if frames is not None:
-                frames.append(obs["rgb"])
-            if sim.task_success(task, start_state, env.scene_state()):
-                done = True
-                break
-        success.append(done)
-        if not done:
-            break  # CALVIN: the chain stops at the first failure
-    return {"n_done": int(sum(success)), "tasks": list(chain.tasks), "success": success}
-
-
+# 3. the protocol (the loop itself is sim.run_chain, which the demonstrations use too) -------------
 def evaluate_chains(env, agent, *, n_chains, step_budget=None, seed_offset=sim.EVAL_SEED_OFFSET,
                     gif_path=None, progress=True):
     """Evaluate `agent` in `env` on chains seed_offset + 0 .. n_chains-1 (disjoint from the demonstration
@@ -158,11 +133,14 @@ def evaluate_chains(env, agent, *, n_chains, step_budget=None, seed_offset=sim.E
         raise ValueError(f"--chains must be >= 1, got {n_chains}")
     step_budget = step_budget or sim.STEP_BUDGET
     chains, t0 = [], time.time()
-    frames = [] if gif_path else None
+    frames = {"rgb": []}
     for i in range(n_chains):
         seed = seed_offset + i
-        result = run_chain(env, sim.sample_chain(seed), agent, chain_seed=seed, step_budget=step_budget,
-                           frames=frames if i == 0 else None)
+        chain = sim.sample_chain(seed)
+        subtasks = sim.run_chain(env, chain, agent, seed=seed, step_budget=step_budget,
+                                 record=frames if gif_path and i == 0 else None)
+        result = {"n_done": sum(s["success"] for s in subtasks), "tasks": list(chain.tasks),
+                  "success": [s["success"] for s in subtasks]}
         chains.append(result)
         if progress:
             avg = np.mean([c["n_done"] for c in chains])
@@ -170,7 +148,7 @@ def evaluate_chains(env, agent, *, n_chains, step_budget=None, seed_offset=sim.E
             print(f"chain {i + 1}/{n_chains}: {result['n_done']}/5 done  "
                   f"(running Avg. Len. {avg:.2f}, ETA {eta:.0f} s)", flush=True)
     if gif_path:
-        save_gif(frames, gif_path)
+        save_gif(frames["rgb"], gif_path)
     return summarise(chains, seconds=time.time() - t0, scene=env.scene, step_budget=step_budget)
 
 
@@ -208,19 +186,18 @@ def print_results(results, name="policy"):
 
 
 def write_json(results, path):
-    """Atomically write the numbers (everything but the agent object)."""
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(results, f, indent=1)
-    os.replace(tmp, path)
+    """Atomically write the numbers."""
+    text = json.dumps(results, indent=1)
+    sim.atomic_write(path, lambda tmp: open(tmp, "w").write(text))
+
+
+def save_figure(fig, path):
+    sim.atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110))
+    plt.close(fig)
 
 
 def plot_success(runs_dir=RUNS, path=None):
     """SR@1..5 of every runs/eval_*.json present, in one plot (the DTP, the baseline, the expert)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     path = path or os.path.join(runs_dir, "eval_success.png")
     fig, ax = plt.subplots(figsize=(5, 3.5))
     for name in ("expert", "dtp", "baseline"):
@@ -234,16 +211,12 @@ def plot_success(runs_dir=RUNS, path=None):
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    sim.save_figure(fig, path)
+    save_figure(fig, path)
     return path
 
 
 def plot_generated(generated, path):
     """The DTM's trajectories drawn on the frames where they were generated (start: green, end: red)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from dtm import denormalise_pixels
     n = len(generated)
     cols = min(n, 4)
     rows = (n + cols - 1) // cols
@@ -251,25 +224,21 @@ def plot_generated(generated, path):
     for ax in axes.flat:
         ax.axis("off")
     for ax, (rgb, instruction, ntraj) in zip(axes.flat, generated):
-        uv = denormalise_pixels(ntraj, rgb.shape[0])  # (N, 2) pixels
+        uv = dtm.denormalise_pixels(ntraj, rgb.shape[0])  # (N, 2) pixels
         ax.imshow(rgb, extent=(0, rgb.shape[1], rgb.shape[0], 0))  # pixel (u, v) sits at u+0.5, v+0.5
         ax.plot(uv[:, 0], uv[:, 1], "-", color="yellow", lw=1.5)
         ax.scatter(uv[:, 0], uv[:, 1], c=np.linspace(0, 1, len(uv)), cmap="RdYlGn_r", s=9, zorder=3)
         ax.set_title(instruction, fontsize=7)
     fig.tight_layout()
-    sim.save_figure(fig, path)
+    save_figure(fig, path)
 
 
 def save_gif(frames, path, scale=4):
     """A rollout GIF at 20 fps, frames upscaled `scale` times (nearest neighbour) for viewing."""
-    from PIL import Image
     if not frames:
         return
     images = [Image.fromarray(f).resize((f.shape[1] * scale, f.shape[0] * scale), Image.NEAREST) for f in frames]
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    tmp = f"{path}.tmp{os.getpid()}.gif"
-    images[0].save(tmp, save_all=True, append_images=images[1:], duration=50, loop=0)
-    os.replace(tmp, path)
+    sim.atomic_write(path, lambda tmp: images[0].save(tmp, save_all=True, append_images=images[1:], duration=50, loop=0))
 
 
 # 5. command line ---------------------------------------------------------------------------------
@@ -278,20 +247,20 @@ def make_agent(policy, *, scene, runs_dir, device, replan):
     if policy == "expert":
         env = sim.TabletopEnv(scene=scene)
         return env, sim.Expert(env)
-    from policy import PolicyRunner, load_policy
     ckpt = os.path.join(runs_dir, "policy.pt" if policy == "dtp" else "policy_baseline.pt")
     model, vocab, config = load_policy(ckpt, device)
-    dtm = dtm_vocab = None
-    if config.use_traj:
-        from dtm import load_dtm
-        dtm, dtm_vocab, dtm_config = load_dtm(os.path.join(runs_dir, "dtm.pt"), device)
-        if dtm_config.image_size != config.image_size:
-            raise SystemExit(f"error: runs/dtm.pt was trained at {dtm_config.image_size} px but the policy at "
-                             f"{config.image_size} px; retrain one of them with the same image size")
-    elif policy == "dtp":
-        raise SystemExit(f"error: {ckpt} is a baseline checkpoint (use_traj=False); use --policy baseline")
+    if config.use_traj != (policy == "dtp"):
+        raise SystemExit(f"error: {ckpt} is a {'DTP' if config.use_traj else 'baseline'} checkpoint; "
+                         f"use --policy {'dtp' if config.use_traj else 'baseline'}")
     env = sim.TabletopEnv(scene=scene, image_size=config.image_size)
-    return env, PolicyAgent(PolicyRunner(model, vocab, device=device), dtm, dtm_vocab, replan=replan, camera=env.camera)
+    runner = PolicyRunner(model, vocab, device=device)
+    if not config.use_traj:
+        return env, PolicyAgent(runner, env.camera, replan=replan)
+    dtm_model, dtm_vocab, dtm_config, _ = dtm.load_dtm(os.path.join(runs_dir, "dtm.pt"), device)
+    if dtm_config.image_size != config.image_size:
+        raise SystemExit(f"error: {runs_dir}/dtm.pt was trained at {dtm_config.image_size} px but the policy at "
+                         f"{config.image_size} px; retrain one of them with the same image size")
+    return env, PolicyAgent(runner, env.camera, dtm_model, dtm_vocab, ddim_steps=dtm_config.ddim_steps, replan=replan)
 
 
 def main(argv=None):
@@ -305,20 +274,21 @@ def main(argv=None):
     parser.add_argument("--runs", default=RUNS, help="folder with the checkpoints; results are written there too")
     parser.add_argument("--json", default=None, help="where to write the numbers (default runs/eval_<policy>.json)")
     parser.add_argument("--gif", default=None, help="save a rollout GIF of the first chain here")
-    parser.add_argument("--device", default="cpu", help="torch device for the networks (default cpu)")
+    parser.add_argument("--device", default="auto", help="auto (cuda, mps, cpu), or force one")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1: fastest at batch 1)")
     args = parser.parse_args(argv)
     if args.chains < 1:
         parser.error("--chains must be >= 1")
     if args.replan < 0:
         parser.error("--replan must be >= 0")
-
-    import torch
-    # Batch-1 inference of a small network: one thread is faster than two (thread hand-off costs more
-    # than the matrix products), and much faster when the other core is busy.
+    # Batch-1 inference of a small network: one thread is faster than two (the hand-off costs more than the
+    # matrix products), and much faster when the other core is busy.
     torch.set_num_threads(args.threads)
-    env, agent = make_agent(args.policy, scene=args.scene, runs_dir=args.runs, device=torch.device(args.device),
-                            replan=args.replan)
+    try:
+        env, agent = make_agent(args.policy, scene=args.scene, runs_dir=args.runs, device=dtm.pick_device(args.device),
+                                replan=args.replan)
+    except sim.FileError as err:  # a missing, stale or corrupt checkpoint: one line that says what to do
+        raise SystemExit(f"error: {err}") from None
     results = evaluate_chains(env, agent, n_chains=args.chains, gif_path=args.gif)
     results.update(policy=args.policy, replan=args.replan)
     print_results(results, name=args.policy)

@@ -1,4 +1,6 @@
 r"""Stage 2 (paper Section III-D): the Diffusion Trajectory-guided Policy, a GR-1-style causal transformer.
+It owns the policy network, its loss (Eq. 7), its config `PolicyConfig` and presets, its checkpoint loader
+`load_policy` and the closed-loop runner `PolicyRunner`.
 
     pi(l, o_{t-h:t}, s_{t-h:t}, p_{t:T}) -> a_t                                        (Eq. 1)
 
@@ -10,10 +12,9 @@ With `use_traj=False` the same network without trajectory tokens is the GR-1 bas
 pre-training). As in the paper the vision encoder is frozen; here it carries the DTM's trained weights.
 Training feeds the current label p_{t:T} of every step (Sec. III-D): the rest of the recorded path from the
 gripper's pixel. At test time the DTM plans once per subtask and evaluate.py feeds the rest of that plan from
-the gripper's pixel at every step (evaluate.remaining_plan); traj_stale > 0 trains for stale inputs instead.
+the gripper's pixel at every step (evaluate.remaining_plan).
 
     python train.py --stage policy            # train the DTP -> runs/policy.pt  (--no-traj: the baseline)
-    python policy.py --benchmark              # time one control step of PolicyRunner.act on this CPU
 
 Token layout of one timestep (GR-1's, ../shared/DESIGN.md), S tokens; h timesteps are flattened in order:
 
@@ -40,11 +41,8 @@ Shape letters: B batch, H history steps (the paper's h), S tokens per step, P im
 M image latents, N trajectory points, R trajectory latents, Q [OBS] queries, L instruction tokens,
 D width, I image side (pixels), V side of the predicted video frame.
 """
-import argparse
 import dataclasses
 import math
-import os
-import time
 from collections import deque
 
 import numpy as np
@@ -52,9 +50,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from dtm import ImageEncoder, TextEncoder, Vocabulary
+from dtm import Attention, ImageEncoder, TextEncoder, Vocabulary, read_checkpoint
+from sim import FileError
 
-CHECKPOINT_FORMAT = 1  # bump when the checkpoint layout changes; load_policy refuses other versions
+CHECKPOINT_FORMAT = "dtp-policy-2"  # bump when the checkpoint layout changes; load_policy refuses other versions
 STATE_FEATURES = 10  # xyz, sin and cos of the 3 Euler angles, gripper opening (see state_features)
 STD_FLOOR = 0.05  # smallest std the state normalisation divides by (StateEncoder.set_stats)
 
@@ -74,22 +73,14 @@ class PolicyConfig:
     n_img_latents: int = 4  # M, perceiver-resampler latents per frame
     n_traj_latents: int = 4  # R, diffusion-trajectory-resampler latents and [TRAJ] queries per step
     n_obs_queries: int = 4  # Q, [OBS] queries; each predicts one square patch of the future frame
-    state_octaves: int = 0  # Fourier features sin/cos(2^k pi nstate), k < state_octaves, of the state (0: off, as GR-1;
-    #                         6 made closed-loop success a lottery between training runs: README, "What we found")
     huber_beta: float = 0.05  # smooth-L1 beta of L_action (torch's default 1.0 averages the expert's sharp turns)
     video_size: int = 16  # V, side of the predicted future frame (GR-1 predicts a full frame; low-res here)
     video_ahead: int = 3  # the [OBS] queries predict the static frame this many steps ahead
-    dropout: float = 0.0  # dropout in attention and MLPs (0: off; measured runs all used 0)
     w_traj: float = 1.0  # weight of L_traj in Eq. (7)
     w_action: float = 1.0  # weight of L_action in Eq. (7)
     w_video: float = 1.0  # weight of L_video in Eq. (7)
-    # The paper feeds the clean labels (Sec. III-D). Measured (README): noise of 0.04 on the trajectory input
-    # taught the policy to ignore it, since the per-point noise (1.3 px) hides the ~1 px step between points.
-    traj_noise: float = 0.0  # std of the Gaussian shift and of the per-point noise on the labelled trajectory input
-    traj_stale: int = 0  # the trajectory input of step t is the label of a random step in [t - traj_stale, t]
-    state_noise: float = 0.0  # std (m) of a Gaussian offset on the xyz of a window's state input (0: off, as the paper)
     batch_size: int = 32  # windows per optimiser step
-    steps: int = 1500  # optimiser steps (~5 min on 2 CPU cores)
+    steps: int = 1500  # optimiser steps
     lr: float = 1e-3  # peak AdamW learning rate (cosine decay after a linear warm-up)
     warmup: int = 100  # linear warm-up steps
     weight_decay: float = 0.01  # AdamW weight decay
@@ -97,7 +88,6 @@ class PolicyConfig:
     log_every: int = 100  # steps between log lines
     val_every: int = 500  # steps between validation passes
     seed: int = 0  # seed of initialisation and batch sampling (the same for DTP and baseline)
-    data: str = ""  # demonstrations file; "" = stage 1's data/demos_<preset>.npz (e.g. DART data from sim.py --collect)
 
     def __post_init__(self):
         for name in ("image_size", "image_dim", "vocab_size", "max_len", "history", "n_points", "dim", "n_layers", "n_heads",
@@ -118,16 +108,16 @@ class PolicyConfig:
             raise ValueError(f"PolicyConfig.video_size ({self.video_size}) must divide image_size ({self.image_size})")
         if not 0 < self.val_fraction < 1:
             raise ValueError(f"PolicyConfig.val_fraction must be in (0, 1), got {self.val_fraction}")
-        if min(self.video_ahead, self.traj_stale, self.warmup, self.state_octaves) < 0 or min(self.traj_noise, self.state_noise, self.dropout) < 0:
-            raise ValueError("PolicyConfig: video_ahead, traj_stale, warmup, state_octaves, traj_noise, state_noise, dropout must be >= 0")
+        if min(self.video_ahead, self.warmup) < 0:
+            raise ValueError(f"PolicyConfig: video_ahead ({self.video_ahead}) and warmup ({self.warmup}) must be >= 0")
         if self.huber_beta <= 0 or self.lr <= 0:
             raise ValueError(f"PolicyConfig: huber_beta ({self.huber_beta}) and lr ({self.lr}) must be > 0")
 
 
-# The bigger named preset overrides a few fields of the tiny defaults (README: its measured time).
+# Named presets override a few fields of the tiny defaults, as dtm.DTM_PRESETS of the same names.
 PRESETS = {
     "tiny": {},
-    "preset": dict(dim=96, n_layers=3, n_img_latents=6, steps=5000),
+    "table2": dict(dim=96, n_layers=3, n_img_latents=6, steps=5000),
 }
 
 
@@ -138,38 +128,18 @@ def state_features(state):
     return torch.cat([state[..., :3], torch.sin(euler), torch.cos(euler), state[..., 6:]], -1)  # (..., 10)
 
 
-# ---- building blocks ----
-class Attention(nn.Module):
-    """Multi-head attention of x (B, X, D) over context (B, C, D) (self-attention when context is None)."""
-
-    def __init__(self, dim, n_heads, dropout):
-        super().__init__()
-        self.n_heads, self.dropout = n_heads, dropout
-        self.q = nn.Linear(dim, dim)
-        self.kv = nn.Linear(dim, 2 * dim)
-        self.out = nn.Linear(dim, dim)
-
-    def forward(self, x, context=None, mask=None):
-        """mask: float, broadcastable to (B, heads, X, C), added to the scores (-inf = may not attend)."""
-        context = x if context is None else context
-        B, X, D = x.shape
-        q = self.q(x).view(B, X, self.n_heads, -1).transpose(1, 2)  # (B, heads, X, D/heads)
-        k, v = self.kv(context).view(B, context.shape[1], 2, self.n_heads, -1).permute(2, 0, 3, 1, 4)  # (B, heads, C, D/heads) each
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0)
-        return self.out(y.transpose(1, 2).reshape(B, X, D))  # (B, X, D)
-
-
-def mlp(dim, dropout):
-    return nn.Sequential(nn.Linear(dim, 4 * dim), nn.GELU(), nn.Linear(4 * dim, dim), nn.Dropout(dropout))
+# ---- building blocks (the attention itself is dtm.Attention) ----
+def mlp(dim):
+    return nn.Sequential(nn.Linear(dim, 4 * dim), nn.GELU(), nn.Linear(4 * dim, dim))
 
 
 class Block(nn.Module):
     """Pre-LN transformer block (GPT-2 / nanoGPT)."""
 
-    def __init__(self, dim, n_heads, dropout):
+    def __init__(self, dim, n_heads):
         super().__init__()
-        self.ln1, self.attn = nn.LayerNorm(dim), Attention(dim, n_heads, dropout)
-        self.ln2, self.mlp = nn.LayerNorm(dim), mlp(dim, dropout)
+        self.ln1, self.attn = nn.LayerNorm(dim), Attention(dim, n_heads)
+        self.ln2, self.mlp = nn.LayerNorm(dim), mlp(dim)
 
     def forward(self, x, mask):
         x = x + self.attn(self.ln1(x), mask=mask)
@@ -180,12 +150,12 @@ class PerceiverResampler(nn.Module):
     """n_latents learned latents cross-attend to a variable set of tokens (B, X, D) -> (B, n_latents, D).
     As in Flamingo, the keys are the tokens and the latents themselves."""
 
-    def __init__(self, *, dim, n_latents, n_heads, dropout):
+    def __init__(self, *, dim, n_latents, n_heads):
         super().__init__()
         self.latents = nn.Parameter(0.02 * torch.randn(n_latents, dim))
         self.ln_x, self.ln_latents = nn.LayerNorm(dim), nn.LayerNorm(dim)
-        self.attn = Attention(dim, n_heads, dropout)
-        self.ln2, self.mlp = nn.LayerNorm(dim), mlp(dim, dropout)
+        self.attn = Attention(dim, n_heads)
+        self.ln2, self.mlp = nn.LayerNorm(dim), mlp(dim)
 
     def forward(self, x):
         latents = self.latents.expand(x.shape[0], -1, -1)  # (B, n_latents, D)
@@ -199,11 +169,11 @@ class TrajectoryResampler(nn.Module):
     Each point token also sees its displacement from the first point (the current end-effector pixel), so
     "where to move next" is one linear map away; the paper does not say how points are embedded."""
 
-    def __init__(self, *, dim, n_points, n_latents, n_heads, dropout):
+    def __init__(self, *, dim, n_points, n_latents, n_heads):
         super().__init__()
         self.point = nn.Linear(4, dim)
         self.pos = nn.Parameter(0.02 * torch.randn(n_points, dim))  # which of the N points (time along the path)
-        self.resampler = PerceiverResampler(dim=dim, n_latents=n_latents, n_heads=n_heads, dropout=dropout)
+        self.resampler = PerceiverResampler(dim=dim, n_latents=n_latents, n_heads=n_heads)
 
     def forward(self, ntraj):
         """ntraj (B, N, 2) normalised pixels -> (B, R, D)."""
@@ -213,30 +183,26 @@ class TrajectoryResampler(nn.Module):
 
 class StateEncoder(nn.Module):
     """Robot state s_t (7: xyz, Euler, gripper) -> one token, after the dataset's normalisation; an MLP, as
-    GR-1 feeds the state to linear layers. Optional Fourier features of the normalised state (NeRF's
-    positional encoding, `octaves` > 0) resolve millimetres, which the policy then keys its actions on."""
+    GR-1 feeds the state to linear layers."""
 
-    def __init__(self, dim, octaves):
+    def __init__(self, dim):
         super().__init__()
         self.register_buffer("mean", torch.zeros(STATE_FEATURES))  # set by set_stats from the training frames
         self.register_buffer("std", torch.ones(STATE_FEATURES))
-        self.register_buffer("freqs", math.pi * 2.0 ** torch.arange(octaves))  # (octaves,)
-        self.net = nn.Sequential(nn.Linear(STATE_FEATURES * (1 + 2 * octaves), dim), nn.GELU(), nn.Linear(dim, dim))
+        self.net = nn.Sequential(nn.Linear(STATE_FEATURES, dim), nn.GELU(), nn.Linear(dim, dim))
 
     def set_stats(self, states):
         """states (T, 7): the training frames; stored in the checkpoint with the weights."""
         features = state_features(torch.as_tensor(states, dtype=torch.float32))  # (T, 10)
         self.mean.copy_(features.mean(0))
-        # The expert keeps the gripper pointing down, so the angles' sin and cos vary by less than 1e-3 in the
-        # data; dividing by that (the old floor) made a closed-loop wobble of 0.01 rad a 10-sigma input. The
-        # floor of 0.05 (for unit-range features) keeps such noise small; of the positions (std 4-20 cm in metres)
-        # only the height's 4 cm is raised to it, a plain rescaling.
+        # The expert keeps the gripper pointing down, so the angles' sin and cos hardly vary in the data, and
+        # dividing by their std would make a closed-loop wobble of 0.01 rad a 10-sigma input. The floor keeps
+        # such noise small; of the positions (std 4-20 cm) only the height is raised to it, a plain rescaling.
         self.std.copy_(features.std(0).clamp(min=STD_FLOOR))
 
     def forward(self, state):
         nstate = (state_features(state) - self.mean) / self.std  # (..., 10)
-        angles = (nstate[..., None] * self.freqs).flatten(-2)  # (..., 10 * octaves)
-        return self.net(torch.cat([nstate, angles.sin(), angles.cos()], -1))  # (..., D)
+        return self.net(nstate)  # (..., D)
 
 
 # ---- the policy ----
@@ -249,18 +215,18 @@ class DTPPolicy(nn.Module):
         D = c.dim
         # The paper's frozen MAE and CLIP cannot be downloaded here. The vision encoder stays frozen as in
         # the paper, with the weights of the DTM's image encoder (stage 1, the same demonstrations; train.py
-        # copies them in): frozen features can be computed once per frame, which makes training ~3x faster
+        # copies them in): frozen features can be computed once per frame, which makes training faster
         # on a CPU. The text encoder is dtm's, trained from scratch with the policy.
         self.image_encoder = ImageEncoder(image_size=c.image_size, dim=c.image_dim).requires_grad_(False)
         self.image_proj = nn.Linear(c.image_dim, D)
-        self.image_resampler = PerceiverResampler(dim=D, n_latents=c.n_img_latents, n_heads=c.n_heads, dropout=c.dropout)
+        self.image_resampler = PerceiverResampler(dim=D, n_latents=c.n_img_latents, n_heads=c.n_heads)
         self.text_encoder = TextEncoder(vocab_size=c.vocab_size, dim=D, max_len=c.max_len)
-        self.state_encoder = StateEncoder(D, c.state_octaves)
+        self.state_encoder = StateEncoder(D)
         self.act_query = nn.Parameter(0.02 * torch.randn(1, D))
         self.obs_queries = nn.Parameter(0.02 * torch.randn(c.n_obs_queries, D))
         R = c.n_traj_latents if c.use_traj else 0
         if c.use_traj:
-            self.traj_resampler = TrajectoryResampler(dim=D, n_points=c.n_points, n_latents=R, n_heads=c.n_heads, dropout=c.dropout)
+            self.traj_resampler = TrajectoryResampler(dim=D, n_points=c.n_points, n_latents=R, n_heads=c.n_heads)
             self.traj_queries = nn.Parameter(0.02 * torch.randn(R, D))
             self.traj_head = nn.Linear(D, 2 * c.n_points // R)  # each [TRAJ] query -> N / R points
         # Slots of one timestep: [lang] [state] [img x M] [traj x R] | [TRAJ x R] [ACT] [OBS x Q].
@@ -271,7 +237,7 @@ class DTPPolicy(nn.Module):
         self.S = self.act_slot + 1 + c.n_obs_queries
         self.step_pos = nn.Parameter(0.02 * torch.randn(c.history, D))  # which timestep of the history
         self.slot_pos = nn.Parameter(0.02 * torch.randn(self.S, D))  # which token of a timestep (its type)
-        self.blocks = nn.ModuleList(Block(D, c.n_heads, c.dropout) for _ in range(c.n_layers))
+        self.blocks = nn.ModuleList(Block(D, c.n_heads) for _ in range(c.n_layers))
         self.ln_f = nn.LayerNorm(D)
         self.action_head = nn.Sequential(nn.Linear(D, D), nn.GELU(), nn.Linear(D, 7))  # 6 arm dims + gripper logit
         self.patch = c.video_size // math.isqrt(c.n_obs_queries)
@@ -378,29 +344,23 @@ def policy_loss(out, action, video, ntraj, valid, config):
 # ---- checkpoints ----
 def make_checkpoint(policy, vocab):
     """What train.py saves: weights (with the state normalisation buffers), config and vocabulary."""
-    return {"format": CHECKPOINT_FORMAT, "kind": "dtp_policy", "config": dataclasses.asdict(policy.config),
+    return {"format": CHECKPOINT_FORMAT, "config": dataclasses.asdict(policy.config),
             "vocab": vocab.to_dict(), "model": policy.state_dict()}
 
 
 def load_policy(path, device="cpu"):
     """Rebuild a policy from its checkpoint alone -> (policy in eval mode, vocab, config)."""
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"no policy checkpoint at {path}; train one: python train.py --stage policy [--no-traj]")
-    ckpt = torch.load(path, map_location=device, weights_only=False)
-    if not isinstance(ckpt, dict) or ckpt.get("kind") != "dtp_policy":
-        raise ValueError(f"{path} is not a policy checkpoint (written by python train.py --stage policy)")
-    if ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path} has checkpoint format {ckpt.get('format')}, this code reads {CHECKPOINT_FORMAT}; retrain")
+    retrain = "python train.py --stage policy [--no-traj]"
+    ckpt = read_checkpoint(path, CHECKPOINT_FORMAT, retrain)
     try:
         config = PolicyConfig(**ckpt["config"])
-    except (TypeError, ValueError) as err:  # fields renamed or removed since it was written
-        raise ValueError(f"{path} was written by another version of policy.py ({err}); retrain") from None
-    policy = DTPPolicy(config).to(device)
-    try:
+        policy = DTPPolicy(config)
         policy.load_state_dict(ckpt["model"])
-    except RuntimeError as err:
-        raise ValueError(f"{path}: weights do not match DTPPolicy({config}):\n{err}") from None
-    return policy.eval(), Vocabulary.from_dict(ckpt["vocab"]), config
+        vocab = Vocabulary.from_dict(ckpt["vocab"])
+    except (TypeError, ValueError, RuntimeError, KeyError) as err:  # fields or weights of another version
+        raise FileError(f"{path} was written by another configuration of policy.py ({type(err).__name__}: "
+                        f"{str(err).splitlines()[0][:120]}); retrain with: {retrain}") from None
+    return policy.to(device).eval(), vocab, config
 
 
 # ---- inference ----
@@ -446,36 +406,3 @@ class PolicyRunner:
         arm = out["arm"][0, -1].cpu().numpy()  # (6,)
         gripper = 1.0 if out["gripper_logit"][0, -1].item() > 0 else -1.0
         return np.append(arm, gripper).astype(np.float32)  # (7,)
-
-
-def benchmark(n_steps=200):
-    """Mean ms per PolicyRunner.act of the tiny-default DTP with a full history (random weights: the time
-    does not depend on them)."""
-    vocab = Vocabulary.build(["open the drawer"])
-    config = PolicyConfig(vocab_size=len(vocab), max_len=vocab.max_len)
-    runner = PolicyRunner(DTPPolicy(config), vocab)
-    runner.reset("open the drawer")
-    rng = np.random.default_rng(0)
-    rgb = rng.integers(0, 256, (config.image_size, config.image_size, 3), dtype=np.uint8)
-    state, traj = rng.normal(size=7).astype(np.float32), rng.uniform(-1, 1, (config.n_points, 2))
-    for _ in range(2 * config.history):  # warm-up, and fill the history
-        runner.act(rgb, state, traj)
-    t0, cpu0 = time.perf_counter(), time.process_time()
-    for _ in range(n_steps):
-        runner.act(rgb, state, traj)
-    ms, cpu_ms = (1000 * (time.perf_counter() - t0) / n_steps, 1000 * (time.process_time() - cpu0) / n_steps)
-    n_params = sum(p.numel() for p in runner.policy.parameters())
-    # CPU time too: on a machine shared with other jobs the wall time also counts the time spent waiting.
-    print(f"PolicyRunner.act: {ms:.2f} ms/step wall, {cpu_ms:.2f} ms/step CPU, over {n_steps} steps (DTP, "
-          f"history={config.history}, dim={config.dim}, {n_params / 1e6:.2f} M parameters, "
-          f"torch threads={torch.get_num_threads()})")
-    return ms
-
-
-if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--benchmark", action="store_true", help="time one control step of PolicyRunner.act")
-    args = parser.parse_args()
-    if not args.benchmark:
-        parser.error("nothing to do: pass --benchmark (training is python train.py --stage policy)")
-    benchmark()

@@ -1,10 +1,10 @@
-"""sim.py: a small PyBullet Franka tabletop in the spirit of CALVIN (paper Section IV-A), with
-instruction chains, a scripted expert and demonstration collection for both training stages.
+"""sim.py: the tabletop of the paper's benchmark in miniature (Section IV-A, CALVIN). It owns the PyBullet
+Franka scene, the tasks and their oracle, instruction chains, the scripted expert, the one subtask loop
+(`run_subtask`, `run_chain`) that collection, evaluation and diagnosis share, demonstrations, and the one
+atomic file writer (`atomic_write`) every file that writes uses. It imports no other file of the project.
 
-    python sim.py --chains 20                        # the scripted expert on 20 evaluation chains (scene A)
-    python sim.py --collect data/demos.npz --chains 20 --scenes A,B,C
-    python sim.py --scenes-png runs/scenes.png       # a picture of the four scenes
-    taskset -c 0 python sim.py --speed --chains 20   # the expert's control steps/s on one core
+    python sim.py --collect data/demos.npz --chains 20 --scenes A,B,C   # the expert's demonstrations
+    python evaluate.py --policy expert --chains 20                      # the expert's CALVIN table
 
 World frame: the robot base is at the origin on the table top (z = 0), x points away from the robot,
 y to the robot's left. The static camera faces the robot from across the table, so "left" and "right"
@@ -71,6 +71,27 @@ SCENE_LAYOUTS = {
     "D": dict(table=(0.42, 0.45, 0.52, 1), drawer=(0.50, 0.40), slider=(0.80, -0.06), button=(0.60, -0.37), switch=(0.38, -0.37)),
 }
 BLOCK_COLOURS = {"red": (0.85, 0.15, 0.15, 1), "blue": (0.15, 0.3, 0.85, 1), "pink": (0.95, 0.5, 0.75, 1)}
+
+class FileError(ValueError):
+    """A data or checkpoint file that is missing, truncated, corrupt, stale or of the wrong kind. Its message
+    is one line that names the file and what to do; the command-line tools print it without a traceback."""
+
+
+def atomic_write(path, write):
+    """Write `path` atomically: write(tmp) fills a temporary file beside it, which is then renamed over `path`,
+    so a crash never leaves a truncated file. The temporary name keeps the extension (savefig, PIL and
+    np.savez choose the format by it). The one writer of checkpoints, data, JSON and pictures."""
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    root, ext = os.path.splitext(path)
+    tmp = f"{root}.tmp{os.getpid()}{ext}"
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+    return path
+
 
 # ---------------------------------------------------------------------------------------------
 # 2. tasks and chains (CALVIN's symbolic conditions and effects)
@@ -199,18 +220,15 @@ def symbolic_state(s):
 # 3. the scene
 # ---------------------------------------------------------------------------------------------
 def low_poly_panda_urdf():
-    """The Panda URDF with its visual meshes pointed at the collision meshes: ~100k triangles less to render
-    (18 ms -> 3 ms per 64 px frame with TinyRenderer). Written once into the temp folder."""
+    """The Panda URDF with its visual meshes pointed at the collision meshes: ~100k triangles fewer for
+    TinyRenderer to draw every step. Written once into the temp folder."""
     root = os.path.join(pybullet_data.getDataPath(), "franka_panda")
     path = os.path.join(tempfile.gettempdir(), f"dtp_panda_low_poly_{zlib.crc32(root.encode()):08x}.urdf")
     if not os.path.exists(path):
         text = open(os.path.join(root, "panda.urdf")).read()
         text = text.replace("package://meshes/visual/", f"{root}/meshes/collision/")
         text = text.replace("package://meshes/collision/", f"{root}/meshes/collision/")
-        tmp = f"{path}.tmp{os.getpid()}"
-        with open(tmp, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
+        atomic_write(path, lambda tmp: open(tmp, "w").write(text))
     return path
 
 
@@ -632,41 +650,54 @@ class Expert:
 
 
 # ---------------------------------------------------------------------------------------------
-# 6. demonstrations
+# 6. the subtask loop, demonstrations
 # ---------------------------------------------------------------------------------------------
 DEMO_KEYS = ("format_version", "image_size", "task_names", "rgb", "state", "action", "ee_xyz", "seg_start",
              "seg_end", "seg_task", "seg_instruction", "seg_scene", "seg_chain", "intrinsics", "extrinsics")
 
 
-def run_subtask(env, agent, task, instruction, obs, record=None, step_budget=STEP_BUDGET, noise=None):
-    """Play one subtask until the oracle says success or the budget runs out. Returns (success, obs).
-    With `record` (a dict of lists), appends each frame's rgb, state, ee xyz and the action taken from it.
-    With `noise` = (rng, sigma), the arm part of each executed action gets N(0, sigma^2) added while the
-    clean action is recorded (DART, Laskey et al. 2017): the expert corrects the perturbation, so the data
-    shows how to come back to its path, the states a learned policy drifts into."""
+def run_subtask(env, agent, task, instruction, obs, *, step_budget=STEP_BUDGET, record=None):
+    """Play one subtask: `agent` (reset(task, instruction), act(obs) -> action) acts until the oracle says
+    success or the budget runs out. record: None, or a dict of lists to which every step appends the keys it
+    holds of the frame acted on: "rgb", "state", "action", "ee_xyz" (the grasp point's world xyz).
+    Returns (success, steps taken, the last observation)."""
     start = env.scene_state()
     agent.reset(task, instruction)
-    for _ in range(step_budget):
+    for step in range(1, step_budget + 1):
         action = agent.act(obs)
         if record is not None:
-            for key, value in (("rgb", obs["rgb"]), ("state", obs["state"]), ("action", action),
-                               ("ee_xyz", env.ee_position())):
-                record[key].append(value)
-        if noise is not None:
-            rng, sigma = noise
-            action = action.copy()
-            action[:3] = np.clip(action[:3] + sigma * rng.standard_normal(3), -1, 1)  # xyz only: yaw stays down
+            frame = {"rgb": obs["rgb"], "state": obs["state"], "action": action,
+                     "ee_xyz": env.ee_position() if "ee_xyz" in record else None}
+            for key, values in record.items():
+                values.append(frame[key])
         obs, *_ = env.step(action)
         if task_success(task, start, env.scene_state()):
-            return True, obs
-    return False, obs
+            return True, step, obs
+    return False, step_budget, obs
 
 
-def collect_demonstrations(path, *, n_chains, scenes=("A",), image_size=64, seed=0, action_noise=0.0, progress=True):
+def run_chain(env, chain, agent, *, seed, step_budget=STEP_BUDGET, record=None):
+    """One chain with CALVIN's protocol: one reset into the chain's initial state, then its subtasks in order
+    with no reset in between (the robot carries on from where the last one left it), the oracle checked
+    after every step, and the chain stops at the first failure. The phrasings are drawn from `seed`, so the
+    expert's demonstrations and the evaluation ask alike. Returns one dict per subtask attempted:
+    {"task", "instruction", "success", "steps"}."""
+    obs, _ = env.reset(seed=seed, options={"initial_state": chain.initial_state})
+    rng = np.random.default_rng(seed)
+    subtasks = []
+    for task in chain.tasks:
+        instruction = instruction_for(task, rng)
+        ok, steps, obs = run_subtask(env, agent, task, instruction, obs, step_budget=step_budget, record=record)
+        subtasks.append({"task": task, "instruction": instruction, "success": ok, "steps": steps})
+        if not ok:
+            break
+    return subtasks
+
+
+def collect_demonstrations(path, *, n_chains, scenes=("A",), image_size=64, seed=0, progress=True):
     """The expert plays n_chains random chains (seeds seed..seed+n_chains-1, all < EVAL_SEED_OFFSET), cycling
-    through `scenes`, with no reset between subtasks (CALVIN's play data). Only successful subtasks are kept:
-    if the expert fails, the rest of that chain is dropped. action_noise: sigma of the DART perturbation of
-    the executed xyz actions (in action units; run_subtask). Writes one .npz atomically; returns path."""
+    through `scenes` (CALVIN's play data: no reset between subtasks). Only successful subtasks are kept: where
+    the expert fails, the rest of that chain is dropped. Writes one .npz atomically; returns path."""
     if seed + n_chains > EVAL_SEED_OFFSET:
         raise ValueError("demonstration seeds must stay below EVAL_SEED_OFFSET (those are the evaluation chains)")
     frames = {k: [] for k in ("rgb", "state", "action", "ee_xyz")}
@@ -674,21 +705,16 @@ def collect_demonstrations(path, *, n_chains, scenes=("A",), image_size=64, seed
     envs = {s: TabletopEnv(s, image_size) for s in scenes}
     t0 = time.perf_counter()
     for i in range(n_chains):
-        scene = scenes[i % len(scenes)]
-        env, expert, rng = envs[scene], Expert(envs[scene]), np.random.default_rng(seed + i)
-        chain = sample_chain(seed + i)
-        obs, _ = env.reset(seed=seed + i, options={"initial_state": chain.initial_state})
-        for task in chain.tasks:
-            instruction, start = instruction_for(task, rng), len(frames["rgb"])
-            ok, obs = run_subtask(env, expert, task, instruction, obs, record=frames,
-                                  noise=(rng, action_noise) if action_noise > 0 else None)
-            if not ok:  # drop the failed segment's frames and the rest of the chain
+        env, start = envs[scenes[i % len(scenes)]], len(frames["rgb"])
+        for sub in run_chain(env, sample_chain(seed + i), Expert(env), seed=seed + i, record=frames):
+            if not sub["success"]:  # drop the failed subtask's frames; the chain stopped there
                 for values in frames.values():
                     del values[start:]
                 break
-            for key, value in (("start", start), ("end", len(frames["rgb"])), ("task", TASK_NAMES.index(task)),
-                               ("instruction", instruction), ("scene", scene), ("chain", seed + i)):
+            for key, value in (("start", start), ("end", start + sub["steps"]), ("task", TASK_NAMES.index(sub["task"])),
+                               ("instruction", sub["instruction"]), ("scene", env.scene), ("chain", seed + i)):
                 segs[key].append(value)
+            start += sub["steps"]
         if progress and ((i + 1) % 10 == 0 or i + 1 == n_chains):
             dt = time.perf_counter() - t0
             print(f"collect: chain {i + 1}/{n_chains}, {len(segs['start'])} segments, {len(frames['rgb'])} frames, "
@@ -706,123 +732,51 @@ def collect_demonstrations(path, *, n_chains, scenes=("A",), image_size=64, seed
                 seg_task=np.array(segs["task"], np.int64), seg_instruction=np.array(segs["instruction"], dtype=str),
                 seg_scene=np.array(segs["scene"], dtype=str), seg_chain=np.array(segs["chain"], np.int64),
                 intrinsics=camera.intrinsics, extrinsics=camera.extrinsics)
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "wb") as f:  # a file object: np.savez would append ".npz" to a name
-        np.savez_compressed(f, **data)
-    os.replace(tmp, path)
-    return path
+    return atomic_write(path, lambda tmp: np.savez_compressed(tmp, **data))
 
 
 def load_demonstrations(path):
-    """The arrays of a file written by collect_demonstrations, checked; a clear error if missing, stale, truncated."""
+    """The arrays of a file written by collect_demonstrations, checked; a FileError if missing, stale, truncated."""
+    again = f"delete it and collect again (python sim.py --collect {path} --chains N)"
     if not os.path.exists(path):
-        raise FileNotFoundError(f"{path} does not exist: collect it with sim.collect_demonstrations "
-                                f"(python sim.py --collect {path} --chains N)")
+        raise FileError(f"{path} does not exist: collect it with python sim.py --collect {path} --chains N")
     try:
         with np.load(path, allow_pickle=False) as f:
             data = {k: f[k] for k in f.files}
     except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError) as e:
-        raise ValueError(f"{path} is truncated or corrupt ({e}); delete it and collect again") from e
+        raise FileError(f"{path} is truncated or corrupt ({e}); {again}") from None
+    if "format_version" not in data or data["format_version"].shape != () or int(data["format_version"]) != FORMAT_VERSION:
+        found = data["format_version"] if "format_version" in data else "none"
+        raise FileError(f"{path} has format version {found}, this sim.py writes {FORMAT_VERSION}: it is stale, {again}")
     missing = [k for k in DEMO_KEYS if k not in data]
-    if "format_version" not in data or int(data["format_version"]) != FORMAT_VERSION:
-        found = int(data["format_version"]) if "format_version" in data else "none"
-        raise ValueError(f"{path} has format version {found}, this sim.py writes {FORMAT_VERSION}: "
-                         f"it is stale, delete it and collect again")
     if missing:
-        raise ValueError(f"{path} lacks keys {missing}; delete it and collect again")
+        raise FileError(f"{path} lacks keys {missing}; {again}")
     T = len(data["rgb"])
     if not (len(data["state"]) == len(data["action"]) == len(data["ee_xyz"]) == T) or \
             (len(data["seg_end"]) and data["seg_end"][-1] != T):
-        raise ValueError(f"{path} is inconsistent (frames and segments disagree); delete it and collect again")
+        raise FileError(f"{path} is inconsistent (frames and segments disagree); {again}")
     return data
 
 
 # ---------------------------------------------------------------------------------------------
-# 7. pictures and command line
+# 7. command line
 # ---------------------------------------------------------------------------------------------
-def save_scenes_png(path, image_size=200, seed=0):
-    """The four scenes side by side, from the static camera, in one initial state."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, len(SCENES), figsize=(3 * len(SCENES), 3.2))
-    for ax, scene in zip(axes, SCENES):
-        env = TabletopEnv(scene, image_size)
-        env.reset(seed=seed)
-        ax.imshow(env.render())
-        ax.set_title(f"scene {scene}")
-        ax.axis("off")
-        env.close()
-    fig.tight_layout()
-    save_figure(fig, path, dpi=100)
-    return path
-
-
-def save_figure(fig, path, dpi=110):
-    """Write a matplotlib figure atomically (temporary file, then rename) and close it; every picture uses this."""
-    import matplotlib.pyplot as plt
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    tmp = f"{path}.tmp{os.getpid()}.png"
-    fig.savefig(tmp, dpi=dpi)
-    plt.close(fig)
-    os.replace(tmp, path)
-
-
-def measure_speed(scene="A", n_chains=20, image_size=64):
-    """Control steps per second of the expert on evaluation chains: env.step (physics, IK, rendering), the
-    expert and the oracle, as in evaluation. Wall clock and CPU time (the latter ignores other processes)."""
-    env = TabletopEnv(scene, image_size)
-    expert, frames = Expert(env), {k: [] for k in ("rgb", "state", "action", "ee_xyz")}
-    wall, cpu = time.perf_counter(), time.process_time()
-    for i in range(n_chains):
-        chain = sample_chain(EVAL_SEED_OFFSET + i)
-        obs, _ = env.reset(seed=EVAL_SEED_OFFSET + i, options={"initial_state": chain.initial_state})
-        for task in chain.tasks:
-            ok, obs = run_subtask(env, expert, task, "", obs, record=frames)
-            if not ok:
-                break
-    wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
-    n = len(frames["rgb"])
-    print(f"{n} control steps at {image_size} px in scene {scene}: {n / wall:.0f} steps/s wall clock, "
-          f"{n / cpu:.0f} per CPU second")
-    env.close()
-
-
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--chains", type=int, default=20, help="number of chains to evaluate or collect")
-    parser.add_argument("--scene", choices=SCENES, default="A", help="evaluation scene")
+    parser.add_argument("--collect", metavar="PATH", required=True, help="collect the expert's demonstrations into this .npz")
+    parser.add_argument("--chains", type=int, default=20, help="number of chains to collect")
+    parser.add_argument("--scenes", default="A", help="comma-separated scenes to cycle through (default A)")
+    parser.add_argument("--seed", type=int, default=0, help="first chain seed")
     parser.add_argument("--image-size", type=int, default=64)
-    parser.add_argument("--json", help="write the evaluation numbers here")
-    parser.add_argument("--gif", help="write a rollout of the first evaluation chain here")
-    parser.add_argument("--collect", metavar="PATH", help="collect demonstrations into this .npz instead")
-    parser.add_argument("--scenes", default="A", help="comma-separated scenes to collect in (default A)")
-    parser.add_argument("--seed", type=int, default=0, help="first demonstration chain seed")
-    parser.add_argument("--action-noise", type=float, default=0.0, help="DART noise on the executed xyz actions")
-    parser.add_argument("--scenes-png", metavar="PATH", help="write a picture of the four scenes instead")
-    parser.add_argument("--speed", action="store_true", help="measure the expert's control steps/s instead")
     args = parser.parse_args(argv)
-    if args.speed:
-        return measure_speed(args.scene, args.chains, args.image_size)
-    if args.scenes_png:
-        print(save_scenes_png(args.scenes_png))
-        return
-    if args.collect:
-        scenes = tuple(args.scenes.split(","))
-        bad = [s for s in scenes if s not in SCENES]
-        if bad:
-            parser.error(f"unknown scenes {bad}; choose from {SCENES}")
-        collect_demonstrations(args.collect, n_chains=args.chains, scenes=scenes, image_size=args.image_size,
-                               seed=args.seed, action_noise=args.action_noise)
-        print(f"wrote {args.collect}")
-        return
-    import evaluate  # here, not at the top: evaluate.py imports sim
-    env = TabletopEnv(args.scene, args.image_size)
-    results = evaluate.evaluate_chains(env, Expert(env), n_chains=args.chains, gif_path=args.gif)
-    evaluate.print_results(results, name="expert")
-    if args.json:
-        evaluate.write_json(results, args.json)
+    scenes = tuple(args.scenes.split(","))
+    bad = [s for s in scenes if s not in SCENES]
+    if bad:
+        parser.error(f"unknown scenes {bad}; choose from {SCENES}")
+    if args.chains < 1 or not 0 <= args.seed <= EVAL_SEED_OFFSET - args.chains:
+        parser.error(f"need --chains >= 1 and 0 <= --seed, --seed + --chains <= {EVAL_SEED_OFFSET} (the evaluation seeds)")
+    collect_demonstrations(args.collect, n_chains=args.chains, scenes=scenes, image_size=args.image_size, seed=args.seed)
+    print(f"wrote {args.collect}")
 
 
 if __name__ == "__main__":

@@ -32,10 +32,10 @@ def expert_runs():
             if trial == 1:  # carry on from another task's end, as in a chain (no reset)
                 before = "turn_on_led" if sim.TASKS[task].category != "led" else "open_drawer"
                 env.reset(seed=200 + k, options={"initial_state": {**_state_for(task, k), **sim.TASKS[before].condition}})
-                ok, obs = sim.run_subtask(env, expert, before, "", env._obs())
+                ok, _, obs = sim.run_subtask(env, expert, before, "", env._obs())
                 assert ok, f"expert failed {before}"
             start = env.scene_state()
-            ok, obs = sim.run_subtask(env, expert, task, "", obs)
+            ok, _, obs = sim.run_subtask(env, expert, task, "", obs)
             runs.append((task, ok, start, env.scene_state()))
         env.close()
     return runs
@@ -147,7 +147,7 @@ def test_demonstrations_replay_and_bad_files_are_reported(tmp_path):
         np.testing.assert_array_equal(obs["rgb"], d["rgb"][t])
         obs = env.step(d["action"][t])[0]
     env.close()
-    with pytest.raises(FileNotFoundError):
+    with pytest.raises(sim.FileError, match="does not exist"):
         sim.load_demonstrations(str(tmp_path / "missing.npz"))
     raw = open(path, "rb").read()
     open(tmp_path / "cut.npz", "wb").write(raw[: len(raw) // 2])
@@ -259,7 +259,7 @@ class OracleDenoiser(torch.nn.Module):
 
 
 def small_dtm(**kw):
-    args = dict(image_size=16, vocab_size=10, max_len=4, n_points=8, dim=32, layers=2, heads=2, K=50)
+    args = dict(image_size=16, vocab_size=10, max_len=4, n_points=8, dim=32, layers=2, heads=2, K=50, prediction="epsilon")
     return dtm.DiffusionTrajectoryModel(**{**args, **kw})
 
 
@@ -416,7 +416,7 @@ def test_overfitting_one_batch():
 
 
 def test_load_dtm_rejects_missing_and_foreign_checkpoints(tmp_path):
-    with pytest.raises(FileNotFoundError, match="train.py --stage dtm"):
+    with pytest.raises(sim.FileError, match="train.py --stage dtm"):
         dtm.load_dtm(str(tmp_path / "none.pt"))
     (tmp_path / "truncated.pt").write_bytes(b"PK\x03\x04 not a whole file")
     with pytest.raises(ValueError, match="not a readable checkpoint"):
@@ -439,7 +439,8 @@ def test_train_dtm_end_to_end_and_reload(tmp_path, monkeypatch):
                 "--val_frames=8", "--eval_frames=8", "--K=20", "--dim=32", "--heads=2"])
     for name in ("data/demos_tiny.npz", "runs/dtm_labels.png", "runs/dtm_samples.png"):
         assert (tmp_path / name).exists(), name
-    model, vocab, config = dtm.load_dtm(str(tmp_path / "runs" / "dtm.pt"), "cpu")
+    model, vocab, config, data = dtm.load_dtm(str(tmp_path / "runs" / "dtm.pt"), "cpu")
+    assert data == "data/demos_tiny.npz"  # the policy stage trains on the DTM's own demonstrations
     assert (config.K, config.dim, model.n_points) == (20, 32, 16)
     instruction = sim.TASKS[sim.TASK_NAMES[0]].instructions[0]  # every phrasing sim.py can ask is in the vocabulary
     ntraj = model.sample(torch.rand(2, 3, 64, 64), torch.stack([vocab.encode(instruction)] * 2), steps=4)
@@ -628,24 +629,21 @@ def test_policy_errors_are_clear(tmp_path):
     video = torch.zeros(2, c.history, 3, c.video_size, c.video_size)
     with pytest.raises(ValueError, match="action must be"):
         policy_loss(out, torch.zeros(2, c.history, 6), video, ntraj, torch.ones(2, c.history, dtype=torch.bool), c)
-    with pytest.raises(FileNotFoundError, match="train.py --stage policy"):
+    with pytest.raises(sim.FileError, match="train.py --stage policy"):
         load_policy(str(tmp_path / "missing.pt"))
     ckpt = make_checkpoint(policy, vocab)
     ckpt["config"]["dim"] = 48  # weights of a 32-wide model under a 48-wide config
     torch.save(ckpt, tmp_path / "mismatch.pt")
-    with pytest.raises(ValueError, match="do not match"):
+    with pytest.raises(sim.FileError, match="another configuration"):
         load_policy(str(tmp_path / "mismatch.pt"))
     ckpt = make_checkpoint(policy, vocab)
     ckpt["config"]["no_such_field"] = 1  # a checkpoint of another version of PolicyConfig
     torch.save(ckpt, tmp_path / "old.pt")
-    with pytest.raises(ValueError, match="another version"):
+    with pytest.raises(sim.FileError, match="another configuration"):
         load_policy(str(tmp_path / "old.pt"))
     torch.save({"model": {}}, tmp_path / "other.pt")
-    with pytest.raises(ValueError, match="not a policy checkpoint"):
+    with pytest.raises(sim.FileError, match="not a checkpoint of format 'dtp-policy"):
         load_policy(str(tmp_path / "other.pt"))
-    import train
-    with pytest.raises(SystemExit, match="not found; collect it first"):
-        train.train_policy("tiny", [f"--data={tmp_path / 'no_demos.npz'}"], torch.device("cpu"), use_traj=True)
 
 
 def test_state_normalisation_keeps_a_small_wobble_small():
@@ -655,7 +653,7 @@ def test_state_normalisation_keeps_a_small_wobble_small():
     states = np.zeros((200, 7), np.float32)
     states[:, :3] = rng.uniform([0.3, -0.2, 0.05], [0.6, 0.2, 0.3], (200, 3))  # stds 9, 11, 7 cm: above the floor
     states[:, 3], states[:, 6] = np.pi, rng.uniform(0, 0.08, 200)
-    enc = StateEncoder(16, 0)
+    enc = StateEncoder(16)
     enc.set_stats(states)
     assert torch.all(enc.std[3:9] == STD_FLOOR)  # the constant angle features get the floor, not ~0
     assert torch.allclose(enc.std[:3], torch.as_tensor(states[:, :3].std(0, ddof=1)), rtol=1e-4)  # positions: their own std
@@ -677,20 +675,19 @@ def test_policy_windows_stay_inside_one_segment():
             "action": frame[:, None].expand(8, 7), "ntraj": frame[:, None, None].expand(8, 4, 2),
             "video": frame[:, None, None, None].expand(8, 3, 2, 2).to(torch.uint8), "tokens": torch.zeros(8, 3, dtype=torch.long),
             "start": start, "end": end}
-    config = PolicyConfig(history=4, n_points=4, n_traj_latents=2, batch_size=64, traj_stale=2, video_ahead=3)
-    b = sample_windows(data, torch.arange(8), config, torch.Generator().manual_seed(0), noise=False)
+    config = PolicyConfig(history=4, n_points=4, n_traj_latents=2, batch_size=64, video_ahead=3)
+    b = sample_windows(data, torch.arange(8), config, torch.Generator().manual_seed(0))
     t = b["state"][:, -1, 0].long()  # (B,) the window's last frame
     steps = b["state"][..., 0]  # (B, H) frame of each step
+    assert len(set(t.tolist())) == 8  # 64 windows end at every one of the 8 frames
     for i in range(len(t)):
         s, e = start[t[i]].item(), end[t[i]].item()
         n_valid = min(4, t[i].item() - s + 1)
         assert b["valid"][i].tolist() == [False] * (4 - n_valid) + [True] * n_valid  # padding at the start
         assert steps[i, -n_valid:].tolist() == list(range(t[i].item() - n_valid + 1, t[i].item() + 1))
-        # the trajectory input: the label of one frame t0 of the segment, at most traj_stale = 2 steps old
-        src = b["ntraj_in"][i, :, 0, 0]  # (H,) the frame whose label each step gets
-        t0 = src[-1].item()
-        assert s <= t0 <= t[i] and t[i] - t0 <= 2 and torch.equal(src, torch.clamp(steps[i], max=t0))
-        assert torch.equal(b["ntraj"][i, :, 0, 0], steps[i])  # the L_traj target is the current p_{t:T}
+        assert torch.equal(steps[i, :4 - n_valid], torch.full((4 - n_valid,), float(s)))  # padded with the first frame
+        # every step is fed its own label p_{t:T} (Sec. III-D), which is also the L_traj target
+        assert torch.equal(b["ntraj_in"][i, :, 0, 0], steps[i]) and torch.equal(b["ntraj"][i, :, 0, 0], steps[i])
         assert torch.equal((b["video"][i, :, 0, 0, 0] * 255).round(), torch.clamp(steps[i] + 3, max=e - 1))
 
 
@@ -729,8 +726,6 @@ class _CountingEnv:
 
 
 def test_run_chain_follows_calvin_protocol(monkeypatch):
-    import evaluate
-    import sim
 
     class Chain:
         initial_state = {}
@@ -748,9 +743,9 @@ def test_run_chain_follows_calvin_protocol(monkeypatch):
         def act(self, obs):
             return np.zeros(7, np.float32)
 
-    result = evaluate.run_chain(env, Chain(), Agent(), chain_seed=0, step_budget=20)
+    subtasks = sim.run_chain(env, Chain(), Agent(), seed=0, step_budget=20)
     # a (3 steps) and b (2 steps) succeed; c exhausts its 20-step budget; the chain stops there.
-    assert result["n_done"] == 2 and result["success"] == [True, True, False]
+    assert [(s["task"], s["success"], s["steps"]) for s in subtasks] == [("a", True, 3), ("b", True, 2), ("c", False, 20)]
     assert seen == ["do a", "do b", "do c"]
     assert env.resets == 1 and env.steps == 3 + 2 + 20  # one reset per chain, none between subtasks
 
@@ -797,7 +792,7 @@ def test_readme_pipeline_end_to_end(tmp_path, monkeypatch):
     assert saved["avg_len"] == 5  # the expert completes its chain
     assert (tmp_path / "runs" / "eval_success.png").exists()
     assert (tmp_path / "runs" / "eval_dtp_trajectories.png").exists()  # the DTM's trajectories were drawn
-    with pytest.raises(FileNotFoundError, match="train"):  # a missing checkpoint says how to make one
+    with pytest.raises(SystemExit, match="train.py --stage policy"):  # a missing checkpoint says how to make one
         evaluate.main(["--chains", "1", "--runs", "no_such_dir"])
     with pytest.raises(SystemExit, match="baseline"):  # a baseline checkpoint in the DTP's place is refused
         evaluate.main(["--chains", "1", "--runs", str(_baseline_as_dtp(tmp_path))])

@@ -1,39 +1,49 @@
-"""Training for both stages of the Diffusion Trajectory-guided Policy (paper Section III).
+"""Training for both stages of the Diffusion Trajectory-guided Policy (paper Section III). It owns the two
+training loops, the DTM's colour augmentation, the policy's training windows and the command line that
+maps onto the stages' config dataclasses (dtm.DTMConfig, policy.PolicyConfig).
 
     python train.py --stage dtm                  # stage 1 (Sec. III-C): the Diffusion Trajectory Model -> runs/dtm.pt
     python train.py --stage policy               # stage 2 (Sec. III-D): the DTP policy                -> runs/policy.pt
     python train.py --stage policy --no-traj     # the GR-1 baseline (no trajectory tokens)          -> runs/policy_baseline.pt
 
 Tiny CPU settings are the defaults; `--preset NAME` selects a bigger named preset and `--key=value`
-overrides any field of the stage's config dataclass (unknown keys are rejected).
-Demonstrations are collected through sim.py when data/demos_<preset>.npz does not exist yet.
+overrides any field of the stage's config dataclass (unknown keys are rejected). Stage 1 collects the
+demonstrations through sim.py when data/demos_<preset>.npz does not exist yet; stage 2 trains on the
+demonstrations the DTM in runs/dtm.pt was trained on.
 """
 import argparse
+import copy
 import dataclasses
+import math
 import os
 import sys
+import time
 
-import torch
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+import dtm  # noqa: E402
+import sim  # noqa: E402
+from policy import PRESETS, DTPPolicy, PolicyConfig, make_checkpoint, policy_loss  # noqa: E402
 
 
 # ---- shared helpers ----
-def pick_device(name="auto"):
-    """cuda, then mps, then cpu, unless `name` forces one."""
-    if name != "auto":
-        return torch.device(name)
-    if torch.cuda.is_available():
-        return torch.device("cuda")
-    if getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available():
-        return torch.device("mps")
-    return torch.device("cpu")
+def save_checkpoint(obj, path):
+    """torch.save through the one atomic writer: a crash never leaves a truncated checkpoint."""
+    return sim.atomic_write(path, lambda tmp: torch.save(obj, tmp))
 
 
-def atomic_save(obj, path):
-    """torch.save to a temporary file, then rename: a crash never leaves a truncated checkpoint."""
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    tmp = f"{path}.tmp{os.getpid()}"
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+def check_finite(step, terms):
+    """Stop at once, before the optimiser step, when a loss is not finite; earlier checkpoints stay as they are."""
+    values = {k: float(v.detach()) for k, v in terms.items()}
+    if not all(math.isfinite(v) for v in values.values()):
+        losses = ", ".join(f"{k} {v:.4g}" for k, v in values.items())
+        raise SystemExit(f"error: non-finite loss at step {step} ({losses}); nothing was saved by this run: "
+                         f"check the data, or lower --lr")
 
 
 def apply_overrides(config, overrides):
@@ -66,67 +76,8 @@ def apply_overrides(config, overrides):
 
 
 # ---- stage 1: dtm ----
-@dataclasses.dataclass
-class DTMConfig:
-    """Stage 1 (Sec. III-C), the Diffusion Trajectory Model. Tiny CPU defaults; DTM_PRESETS holds bigger ones."""
-    n_chains: int = 40  # demonstration chains collected into data/demos_<preset>.npz when it is missing
-    scenes: tuple = ("A",)  # scenes the demonstrations are played in
-    image_size: int = 64  # H = W, side of the static-camera frames (px); must match the demonstrations
-    n_points: int = 16  # N, points of each trajectory p_{t:T}
-    dim: int = 64  # D, token width of the encoders and the denoiser
-    layers: int = 2  # decoder blocks of the denoiser
-    heads: int = 4  # attention heads (dim must be divisible by it)
-    K: int = 100  # DDPM diffusion steps (Diffusion Policy: 100)
-    dropout: float = 0.0  # dropout in the denoiser's MLPs
-    prediction: str = "sample"  # the denoiser's output: "sample" = x^0 (Diffuser's choice; README: better here), "epsilon" = Eq. (6)
-    steps: int = 4000  # optimiser steps (1200 left the DTM behind the task-mean baseline on FDE: README)
-    batch_size: int = 64  # frames per optimiser step
-    lr: float = 2e-3  # peak AdamW learning rate (linear warm-up, then cosine decay to 0)
-    warmup: int = 100  # linear warm-up steps
-    weight_decay: float = 1e-4  # AdamW weight decay
-    recolour: bool = True  # repaint the blocks in a random permutation of their colours, words renamed (recolour_blocks)
-    ema: float = 0.995  # decay of the weights' moving average that is saved and evaluated (Diffusion Policy; 0: off)
-    val_fraction: float = 0.15  # fraction of chains (the last ones by seg_chain) held out for validation
-    log_every: int = 100  # steps between log lines
-    val_every: int = 1000  # steps between validation passes (ADE of DDIM samples)
-    val_frames: int = 128  # held-out frames per validation pass
-    eval_frames: int = 256  # held-out frames in the final ADE/FDE table (DDPM-K costs ~30 ms a frame on a CPU)
-    ddim_steps: int = 10  # steps of the DDIM sampler in validation and in the table
-    data: str = ""  # demonstrations file; "" = data/demos_<preset>.npz
-    seed: int = 0  # seed of initialisation, batches, the validation frames and sampling
-
-    def __post_init__(self):
-        for name in ("n_chains", "image_size", "n_points", "dim", "layers", "heads", "K", "steps", "batch_size",
-                     "log_every", "val_every", "val_frames", "eval_frames", "ddim_steps"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"DTMConfig.{name} must be >= 1, got {getattr(self, name)}")
-        if self.n_points < 2:
-            raise ValueError(f"DTMConfig.n_points must be >= 2 (a start and an end), got {self.n_points}")
-        if self.dim % self.heads or self.dim % 2:
-            raise ValueError(f"DTMConfig.dim ({self.dim}) must be even and divisible by heads ({self.heads})")
-        if self.image_size % 8:
-            raise ValueError(f"DTMConfig.image_size must be a multiple of 8 (the image encoder), got {self.image_size}")
-        from dtm import PREDICTIONS  # checked here too, so a wrong flag fails before any data is collected
-        if self.prediction not in PREDICTIONS:
-            raise ValueError(f"DTMConfig.prediction must be one of {PREDICTIONS}, got {self.prediction!r}")
-        if self.ddim_steps > self.K:
-            raise ValueError(f"DTMConfig.ddim_steps ({self.ddim_steps}) must be <= K ({self.K})")
-        if not 0 < self.val_fraction < 1 or not 0 <= self.ema < 1 or self.lr <= 0 or min(self.warmup, self.dropout) < 0:
-            raise ValueError("DTMConfig: need 0 < val_fraction < 1, 0 <= ema < 1, lr > 0, warmup >= 0, dropout >= 0")
-        self.scenes = tuple(self.scenes)
-
-
-# The bigger preset overrides a few fields (README: its measured time).
-DTM_PRESETS = {
-    "tiny": {},
-    "preset": dict(n_chains=120, dim=96, layers=3, steps=8000, lr=1e-3, warmup=200, val_every=1000, log_every=200,
-                   eval_frames=512),
-}
-
-
 def load_or_collect_demos(path, *, n_chains, scenes, image_size):
     """The demonstrations at `path`, collected with sim.py's expert first when the file does not exist."""
-    import sim
     if not os.path.exists(path):
         print(f"{path} not found: collecting {n_chains} chains in scene(s) {','.join(scenes)} at {image_size} px")
         sim.collect_demonstrations(path, n_chains=n_chains, scenes=scenes, image_size=image_size, progress=True)
@@ -134,8 +85,8 @@ def load_or_collect_demos(path, *, n_chains, scenes, image_size):
         print(f"using the existing {path} (delete it to collect again with other n_chains / scenes)")
     demos = sim.load_demonstrations(path)  # a stale or truncated file raises a clear error here
     if int(demos["image_size"]) != image_size:
-        raise SystemExit(f"error: {path} holds {int(demos['image_size'])} px frames but image_size={image_size}; "
-                         f"delete it or pass --image_size={int(demos['image_size'])}")
+        raise sim.FileError(f"{path} holds {int(demos['image_size'])} px frames but image_size={image_size}; "
+                            f"delete it or pass --image_size={int(demos['image_size'])}")
     return demos
 
 
@@ -143,7 +94,6 @@ def dtm_errors(model, rgb, tokens, ntraj, *, method, steps, seed, chunk=256, inp
     """ADE and FDE in pixels of the DTM's samples against the labels: rgb (F, 3, H, W) uint8, tokens (F, L),
     ntraj (F, N, 2). ADE = mean distance over the N points, FDE = distance of the last point; both averaged.
     inpaint: give the sampler the true first point p_t (known from the robot state at test time)."""
-    import dtm
     generator = torch.Generator(device=rgb.device).manual_seed(seed)
     samples = torch.cat([model.sample(rgb[i:i + chunk].float() / 255.0, tokens[i:i + chunk], method=method,
                                       steps=steps, generator=generator, start=ntraj[i:i + chunk, 0] if inpaint else None)
@@ -163,12 +113,6 @@ def save_trajectory_grid(path, rgb, titles, ntraj, samples, suptitle, heat=None,
     generated ones (Fig. 6 of the paper in miniature). rgb (F, H, W, 3) uint8; ntraj (F, N, 2) and
     samples (F, S, N, 2) normalised, S >= 0 samples per frame. Optional: heat (F, h, w), the DTM's grounding
     heat map, shaded over the frame, and ends (F, 2) normalised, its predicted end point, a red cross."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-    import dtm
-    import sim
     size = rgb.shape[1]
     cols = 4
     rows = (len(rgb) + cols - 1) // cols
@@ -194,7 +138,8 @@ def save_trajectory_grid(path, rgb, titles, ntraj, samples, suptitle, heat=None,
         ax.set_title(text, fontsize=7)
     fig.suptitle(suptitle, fontsize=8)
     fig.tight_layout()
-    sim.save_figure(fig, path)
+    sim.atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110))
+    plt.close(fig)
 
 
 def dtm_table(model, rgb, tokens, ntraj, task_mean, *, ddim_steps, seed):
@@ -202,8 +147,6 @@ def dtm_table(model, rgb, tokens, ntraj, task_mean, *, ddim_steps, seed):
     rgb (F, 3, H, W) uint8, tokens (F, L), ntraj (F, N, 2) labels, task_mean (F, N, 2) the mean training
     trajectory of each frame's task. Baseline 2: a straight line from the current pixel (the label's first
     point, which a policy knows from the robot state) to the task's mean end point."""
-    import time
-    import dtm
     size, N = model.image_size, ntraj.shape[1]
     line = torch.linspace(0.0, 1.0, N, device=ntraj.device)[None, :, None]  # (1, N, 1)
     start, end = ntraj[:, :1], task_mean[:, -1:]  # (F, 1, 2) each
@@ -233,8 +176,8 @@ def recolour_blocks(rgb, tokens, perm, colours, colour_tokens):
     colour c when x / c is the same s in all three channels (to the uint8 rounding); it is repainted s c'.
     Against PyBullet's own render of the recoloured scene (the test): the same pixels, colours within 4 of
     255 (TinyRenderer's shading is not exactly a product, so s read from one colour is ~1 % off for another).
-    Why (README, "What we found", item 9): without it the DTM learned each training layout's block positions
-    instead of the colour words. Returns the new (rgb, tokens)."""
+    Why: without it the DTM learned each training layout's block positions instead of the colour words.
+    Returns the new (rgb, tokens)."""
     out, new_tokens = rgb.clone(), tokens.clone()
     for i in range(len(colours)):
         c = colours[i].view(1, 3, 1, 1)                                          # (1, 3, 1, 1)
@@ -248,15 +191,9 @@ def recolour_blocks(rgb, tokens, perm, colours, colour_tokens):
 
 def train_dtm(preset, overrides, device):
     """Stage 1: label the demonstrations, train the DTM with Eq. (6), evaluate it against baselines, save it."""
-    import copy
-    import math
-    import time
-    import numpy as np
-    import dtm
-    import sim
-    if preset not in DTM_PRESETS:
-        raise SystemExit(f"error: unknown preset {preset!r}; choose one of {', '.join(DTM_PRESETS)}")
-    config = apply_overrides(DTMConfig(**DTM_PRESETS[preset]), overrides)
+    if preset not in dtm.DTM_PRESETS:
+        raise SystemExit(f"error: unknown preset {preset!r}; choose one of {', '.join(dtm.DTM_PRESETS)}")
+    config = apply_overrides(dtm.DTMConfig(**dtm.DTM_PRESETS[preset]), overrides)
     print(f"stage 1 (DTM), preset {preset!r}, device {device}: {config}")
     torch.manual_seed(config.seed)
 
@@ -309,14 +246,13 @@ def train_dtm(preset, overrides, device):
     # 2. model
     model_kwargs = dict(image_size=config.image_size, vocab_size=len(vocab), max_len=vocab.max_len,
                         n_points=config.n_points, dim=config.dim, layers=config.layers, heads=config.heads,
-                        K=config.K, dropout=config.dropout, prediction=config.prediction)
+                        K=config.K, prediction=config.prediction)
     model = dtm.DiffusionTrajectoryModel(**model_kwargs).to(device)
     print(f"DTM: {sum(p.numel() for p in model.parameters()) / 1e6:.3f} M parameters")
     ema_model = copy.deepcopy(model).eval().requires_grad_(False)
     optimiser = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     schedule = torch.optim.lr_scheduler.LambdaLR(optimiser, lambda step: min(1.0, (step + 1) / (config.warmup + 1)) *
                                                  0.5 * (1.0 + math.cos(math.pi * step / config.steps)))
-    net = ema_model if config.ema > 0 else model  # the weights that are validated and saved
 
     # 3. train: Eq. (6) on random training frames
     generator = torch.Generator().manual_seed(config.seed)
@@ -328,24 +264,25 @@ def train_dtm(preset, overrides, device):
             perm = torch.rand((len(rgb), len(colours)), generator=generator).argsort(1).to(device)  # (B, C)
             rgb, tokens = recolour_blocks(rgb, tokens, perm, colours, colour_tokens)
         loss = model.loss(rgb, tokens, ntraj)
+        check_finite(step, {"loss": loss})
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         optimiser.step()
         schedule.step()
         losses.append(loss.item())
-        if config.ema > 0:
-            # Warm-up of the decay (Diffusion Policy's EMAModel does the same): early averages forget the init.
-            decay = min(config.ema, (1 + step) / (10 + step))
-            with torch.no_grad():
-                for p_ema, p in zip(ema_model.parameters(), model.parameters()):
-                    p_ema.lerp_(p, 1.0 - decay)
+        # The weights' moving average, with a warm-up of the decay (Diffusion Policy's EMAModel): early
+        # averages forget the initialisation.
+        decay = min(config.ema, (1 + step) / (10 + step))
+        with torch.no_grad():
+            for p_ema, p in zip(ema_model.parameters(), model.parameters()):
+                p_ema.lerp_(p, 1.0 - decay)
         if step % config.log_every == 0 or step == config.steps:
             ms = (time.time() - t0) / step * 1000
             print(f"step {step:5d}/{config.steps}  loss {np.mean(losses[-config.log_every:]):.4f}  "
                   f"{ms:.0f} ms/step  ETA {ms * (config.steps - step) / 1000:.0f} s", flush=True)
         if step % config.val_every == 0 or step == config.steps:
-            (ade, fde), _ = dtm_errors(net, *batch(val_pick), method="ddim", steps=config.ddim_steps, seed=config.seed)
+            (ade, fde), _ = dtm_errors(ema_model, *batch(val_pick), method="ddim", steps=config.ddim_steps, seed=config.seed)
             print(f"  validation ({len(val_pick)} held-out frames, DDIM-{config.ddim_steps}): "
                   f"ADE {ade:.2f} px  FDE {fde:.2f} px", flush=True)
 
@@ -357,21 +294,20 @@ def train_dtm(preset, overrides, device):
     metrics = {}
     if len(eval_pick):
         task_mean = torch.from_numpy(np.stack([mean_traj[t] for t in frame_task[eval_pick]])).to(device)  # (F, N, 2)
-        metrics = dtm_table(net, *batch(eval_pick), task_mean, ddim_steps=config.ddim_steps, seed=config.seed)
+        metrics = dtm_table(ema_model, *batch(eval_pick), task_mean, ddim_steps=config.ddim_steps, seed=config.seed)
 
     # 5. save the checkpoint (everything load_dtm needs) and the picture
-    atomic_save({"format": dtm.CHECKPOINT_FORMAT, "config": dataclasses.asdict(config), "model_kwargs": model_kwargs,
-                 "model": net.state_dict(), "vocab": vocab.to_dict(), "image_size": config.image_size,
-                 "n_points": config.n_points, "task_names": [str(t) for t in demos["task_names"]], "metrics": metrics},
-                os.path.join("runs", "dtm.pt"))
+    save_checkpoint({"format": dtm.CHECKPOINT_FORMAT, "config": dataclasses.asdict(config), "model_kwargs": model_kwargs,
+                     "model": ema_model.state_dict(), "vocab": vocab.to_dict(), "data": path, "metrics": metrics},
+                    os.path.join("runs", "dtm.pt"))
     show = [int(seg_start[s]) for s in np.flatnonzero(np.isin(demos["seg_chain"], val_chains))[:8]]  # subtask starts
     rgb, tokens, ntraj = batch(show)
-    samples = torch.stack([net.sample(rgb.float() / 255.0, tokens, method="ddim", steps=config.ddim_steps,
+    samples = torch.stack([ema_model.sample(rgb.float() / 255.0, tokens, method="ddim", steps=config.ddim_steps,
                                       generator=torch.Generator(device=device).manual_seed(seed))
                            for seed in range(3)], 1)  # (F, 3, N, 2): three noise seeds per frame
     with torch.no_grad():
-        _, heat = net.grounding(rgb.float() / 255.0, tokens)                    # (F, H, W)
-        ends = net.condition(rgb.float() / 255.0, tokens)[2]                     # (F, 2) predicted end points
+        _, heat = ema_model.grounding(rgb.float() / 255.0, tokens)                    # (F, H, W)
+        ends = ema_model.condition(rgb.float() / 255.0, tokens)[2]                     # (F, 2) predicted end points
     save_trajectory_grid(os.path.join("runs", "dtm_samples.png"), demos["rgb"][show],
                          [str(demos["seg_instruction"][frame_seg[t]]) for t in show], ntraj.cpu(), samples.cpu(),
                          "DTM: generated p_{t:T} (DDIM, one colour per noise seed) vs. true (white), held-out frames;\n"
@@ -391,10 +327,8 @@ def prepare_policy_data(demos, policy, vocab, device):
     state, action (T, 7); ntraj (T, N, 2) the labels p_{t:T} of dtm.make_labels; video (T, 3, V, V) uint8
     (the frame downsampled by area averaging); per frame the start and end of its segment, its chain, and
     its instruction's tokens (T, L)."""
-    import numpy as np
-    from dtm import make_labels
     config = policy.config
-    ntraj = make_labels(demos["ee_xyz"], demos["seg_start"], demos["seg_end"], demos["intrinsics"],
+    ntraj = dtm.make_labels(demos["ee_xyz"], demos["seg_start"], demos["seg_end"], demos["intrinsics"],
                         demos["extrinsics"], int(demos["image_size"]), n_points=config.n_points)  # (T, N, 2)
     rgb = torch.from_numpy(demos["rgb"]).permute(0, 3, 1, 2)  # (T, 3, I, I) uint8
     patches = torch.cat([policy.encode_images(chunk.to(device).float() / 255).half().cpu()
@@ -410,13 +344,13 @@ def prepare_policy_data(demos, policy, vocab, device):
             "chain": torch.from_numpy(demos["seg_chain"])[segment]}
 
 
-def sample_windows(data, frames, config, generator, noise=True):
+def sample_windows(data, frames, config, generator, noise=True):  # TEMPORARY noise
     """B windows of H frames that end at random frames of `frames` (LongTensor of allowed window ends).
 
     The history never crosses a subtask segment: steps before the segment start are padding (valid False,
-    filled with the first frame) at the start of the window, as GR-1 pads. The trajectory input is the
-    label of one frame t0 <= t, up to traj_stale steps old (a plan fed as it was made, not tracked);
-    traj_stale = 0 is the paper's current label p_{t:T}. Returns a dict of batch tensors (see train_policy)."""
+    filled with the first frame) at the start of the window, as GR-1 pads. The trajectory input of each
+    step is its label p_{t:T}, the rest of the recorded path from that frame (Sec. III-D), which is also the
+    L_traj target. Returns a dict of batch tensors (see train_policy)."""
     c = config
     B, H = c.batch_size, c.history
     t = frames[torch.randint(len(frames), (B,), generator=generator)]  # (B,) last frame of each window
@@ -424,20 +358,12 @@ def sample_windows(data, frames, config, generator, noise=True):
     idx = t[:, None] - H + 1 + torch.arange(H)  # (B, H) frame of each step
     valid = idx >= start  # (B, H)
     idx = torch.maximum(idx, start)  # (B, H)
-    age = torch.randint(c.traj_stale + 1, (B, 1), generator=generator)  # (B, 1)
-    t0 = torch.maximum(t[:, None] - age, start)  # (B, 1) when "the DTM was asked"
-    ntraj_in = data["ntraj"][torch.minimum(idx, t0)]  # (B, H, N, 2)
-    ntraj = data["ntraj"][idx]  # (B, H, N, 2) the L_traj target: the current p_{t:T}
+    ntraj = data["ntraj"][idx]  # (B, H, N, 2) p_{t:T} of each step
+    torch.randint(1, (B, 1), generator=generator)  # TEMPORARY: the draws of the removed switches
+    if noise: torch.randn(B, H, 1, 2, generator=generator); torch.randn(ntraj.shape, generator=generator); torch.randn(B, 1, 3, generator=generator)  # TEMPORARY
     future = torch.minimum(idx + c.video_ahead, end - 1)  # (B, H) the frame L_video predicts
-    state = data["state"][idx]  # (B, H, 7)
-    if noise:  # the policy learns to tolerate the DTM's errors, and to act from slightly off the expert's path
-        # The DTM's errors are mostly a shift of the whole path (measured: ~2/3 of the mean error), plus a wiggle.
-        shift = torch.randn(B, H, 1, 2, generator=generator)  # (B, H, 1, 2)
-        ntraj_in = ntraj_in + c.traj_noise * (shift + torch.randn(ntraj_in.shape, generator=generator))  # (B, H, N, 2)
-        offset = c.state_noise * torch.randn(B, 1, 3, generator=generator)  # (B, 1, 3) one offset per window
-        state = torch.cat([state[..., :3] + offset, state[..., 3:]], -1)  # (B, H, 7)
-    return {"patches": data["patches"][idx].float(), "state": state, "tokens": data["tokens"][t], "ntraj_in": ntraj_in,
-            "valid": valid, "action": data["action"][idx], "ntraj": ntraj,
+    return {"patches": data["patches"][idx].float(), "state": data["state"][idx], "tokens": data["tokens"][t],
+            "ntraj_in": ntraj, "valid": valid, "action": data["action"][idx], "ntraj": ntraj,
             "video": data["video"][future].float() / 255}  # video (B, H, 3, V, V)
 
 
@@ -458,33 +384,19 @@ def validate_policy(policy, data, frames, config, device, n_batches=8):
 
 
 def train_policy(preset, overrides, device, use_traj):
-    """Stage 2: train the DTP (use_traj) or the GR-1 baseline on data/demos_<preset>.npz (Eq. 7)."""
-    import math
-    import time
-    from dtm import Vocabulary, load_dtm
-    from policy import PRESETS, DTPPolicy, PolicyConfig, make_checkpoint, policy_loss
-    import sim
+    """Stage 2: train the DTP (use_traj) or the GR-1 baseline (Eq. 7) on the demonstrations of runs/dtm.pt."""
     t_start = time.time()
 
-    # 1. data: the demonstrations of stage 1 (collected with stage 1's settings when missing) or --data, the
-    # frozen image encoder of the trained DTM, the labels p_{t:T}, a split by chain
-    if preset not in PRESETS or preset not in DTM_PRESETS:
+    # 1. data: the demonstrations the DTM was trained on, its frozen image encoder, the labels p_{t:T},
+    # a split by chain
+    if preset not in PRESETS:
         raise SystemExit(f"error: unknown policy preset {preset!r}; choose from {', '.join(PRESETS)}")
     config = apply_overrides(PolicyConfig(**PRESETS[preset]), overrides)
-    data_config = DTMConfig(**DTM_PRESETS[preset])
-    if config.data and not os.path.exists(config.data):
-        raise SystemExit(f"error: --data={config.data} not found; collect it first, e.g. "
-                         f"python sim.py --collect {config.data} --chains 40 --action-noise 0.3")
-    demos = load_or_collect_demos(config.data or os.path.join("data", f"demos_{preset}.npz"), n_chains=data_config.n_chains,
-                                  scenes=data_config.scenes, image_size=data_config.image_size)
-    dtm_path = os.path.join("runs", "dtm.pt")
-    if not os.path.exists(dtm_path):
-        raise SystemExit(f"error: {dtm_path} not found; the policy's frozen image encoder is the DTM's: "
-                         f"run python train.py --stage dtm --preset {preset} first")
-    dtm_model, _, dtm_config = load_dtm(dtm_path)
+    dtm_model, _, dtm_config, data_path = dtm.load_dtm(os.path.join("runs", "dtm.pt"))
+    demos = sim.load_demonstrations(data_path)
     # Every phrasing of every task, so any instruction the evaluation draws is in the vocabulary.
-    vocab = Vocabulary.build([text for task in sim.TASKS.values() for text in task.instructions]
-                             + [str(text) for text in demos["seg_instruction"]])
+    vocab = dtm.Vocabulary.build([text for task in sim.TASKS.values() for text in task.instructions]
+                                 + [str(text) for text in demos["seg_instruction"]])
     config = dataclasses.replace(config, use_traj=use_traj, image_size=int(demos["image_size"]),
                                  image_dim=dtm_config.dim, vocab_size=len(vocab), max_len=vocab.max_len)
     torch.manual_seed(config.seed)  # the same initial weights and batches for the DTP and the baseline
@@ -499,7 +411,7 @@ def train_policy(preset, overrides, device, use_traj):
         raise SystemExit(f"error: {len(chains)} chains in the data: too few to hold {n_val} out for validation")
     is_val = torch.isin(data["chain"], chains[-n_val:])  # (T,) the last chains are held out
     train_frames, val_frames = torch.nonzero(~is_val)[:, 0], torch.nonzero(is_val)[:, 0]
-    print(f"policy data: {len(train_frames)} training frames, {len(val_frames)} validation frames "
+    print(f"policy data: {data_path}: {len(train_frames)} training frames, {len(val_frames)} validation frames "
           f"({len(chains) - n_val} + {n_val} chains), prepared in {time.time() - t0:.1f} s")
 
     # 2. model: state normalisation from the training frames; only the unfrozen weights are optimised
@@ -522,6 +434,7 @@ def train_policy(preset, overrides, device, use_traj):
         batch = {k: v.to(device) for k, v in sample_windows(data, train_frames, config, generator).items()}
         out = policy(batch["patches"], batch["state"], batch["tokens"], batch["ntraj_in"], batch["valid"])
         terms = policy_loss(out, batch["action"], batch["video"], batch["ntraj"], batch["valid"], config)
+        check_finite(step, terms)
         optimizer.zero_grad(set_to_none=True)
         terms["loss"].backward()
         torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
@@ -543,7 +456,7 @@ def train_policy(preset, overrides, device, use_traj):
 
     # 4. save: weights with the state normalisation, config and vocabulary (load_policy rebuilds from it)
     path = os.path.join("runs", "policy.pt" if use_traj else "policy_baseline.pt")
-    atomic_save(make_checkpoint(policy.cpu(), vocab), path)
+    save_checkpoint(make_checkpoint(policy.cpu(), vocab), path)
     print(f"wrote {path} ({time.time() - t0:.0f} s of training, {time.time() - t_start:.0f} s in all)")
     return path
 
@@ -556,12 +469,14 @@ def main(argv=None):
     parser.add_argument("--no-traj", action="store_true", help="stage policy: train the GR-1 baseline without trajectory tokens")
     parser.add_argument("--device", default="auto", help="auto (cuda, mps, cpu), or force one")
     args, overrides = parser.parse_known_args(argv)
-    if args.stage == "dtm":
-        if args.no_traj:
-            parser.error("--no-traj only applies to --stage policy")
-        train_dtm(args.preset, overrides, pick_device(args.device))
-    else:
-        train_policy(args.preset, overrides, pick_device(args.device), use_traj=not args.no_traj)
+    if args.stage == "dtm" and args.no_traj:
+        parser.error("--no-traj only applies to --stage policy")
+    try:
+        if args.stage == "dtm":
+            return train_dtm(args.preset, overrides, dtm.pick_device(args.device))
+        return train_policy(args.preset, overrides, dtm.pick_device(args.device), use_traj=not args.no_traj)
+    except sim.FileError as err:  # a missing, stale or corrupt file: one line that says what to do
+        raise SystemExit(f"error: {err}") from None
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""Where does the closed loop fail: the DTM's trajectories, or the policy? (README, "What we found")
+"""Where does the closed loop fail: the DTM's trajectories, or the policy?
 
 Plays the first subtask of evaluation chains (what SR@1 measures) with the DTP, feeding it either
 the DTM's trajectories (as evaluate.py does) or an oracle's: the scripted expert's own path from the
@@ -37,9 +37,42 @@ from policy import PolicyRunner, load_policy  # noqa: E402
 def expert_path(env, chain, seed, task, instruction):
     """The expert's grasp-point path (T+1, 3) for the chain's first subtask, from the chain's reset."""
     obs, _ = env.reset(seed=seed, options={"initial_state": chain.initial_state})
-    record = {key: [] for key in ("rgb", "state", "action", "ee_xyz")}
+    record = {"ee_xyz": []}
     sim.run_subtask(env, sim.Expert(env), task, instruction, obs, record=record)
     return np.array(record["ee_xyz"] + [env.ee_position()])
+
+
+class OracleAgent:
+    """The DTP fed the rest of the expert's recorded path (oracle_trajectory) instead of a DTM plan."""
+
+    def __init__(self, runner, env, path):
+        self.runner, self.env, self.path = runner, env, path
+
+    def reset(self, task, instruction):
+        self.runner.reset(instruction)
+        self.progress = 0
+
+    def act(self, obs):
+        c = self.runner.config
+        traj, self.progress = oracle_trajectory(self.env, self.path, self.progress, c.n_points, c.image_size)
+        return self.runner.act(obs["rgb"], obs["state"], traj=traj)
+
+
+class ComparedAgent:
+    """An agent that also asks the expert what it would do in the same state: |agent - expert| per step."""
+
+    def __init__(self, agent, env):
+        self.agent, self.expert = agent, sim.Expert(env)
+
+    def reset(self, task, instruction):
+        self.agent.reset(task, instruction)
+        self.expert.reset(task, instruction)
+        self.errors = []
+
+    def act(self, obs):
+        action = self.agent.act(obs)
+        self.errors.append(np.abs(action[:3] - self.expert.act(obs)[:3]).mean())
+        return action
 
 
 def oracle_trajectory(env, path, progress, n_points, image_size, window=8):
@@ -57,9 +90,9 @@ def oracle_trajectory(env, path, progress, n_points, image_size, window=8):
 
 def grounding(runs, scene, seeds=4):
     """FDE (pixels) of the DTM's plans at subtask starts of fresh chains, per kind of task, with the right
-    and with a wrong colour word (README, "What we found")."""
+    and with a wrong colour word."""
     path = os.path.join("data", f"grounding_{scene}.npz")
-    model, vocab, config = D.load_dtm(os.path.join(runs, "dtm.pt"))
+    model, vocab, config, _ = D.load_dtm(os.path.join(runs, "dtm.pt"))
     if not os.path.exists(path):
         sim.collect_demonstrations(path, n_chains=40, scenes=(scene,), image_size=config.image_size, seed=900_000)
     d = sim.load_demonstrations(path)
@@ -90,6 +123,12 @@ def grounding(runs, scene, seeds=4):
           f"(told the right colour: {e_right[m].mean():.2f} px)")
 
 
+def first_tasks(prefix, n):
+    """The indices i of the first n evaluation chains (seed EVAL_SEED_OFFSET + i) whose first task starts with prefix."""
+    chains = (i for i in itertools.count() if sim.sample_chain(sim.EVAL_SEED_OFFSET + i).tasks[0].startswith(prefix))
+    return list(itertools.islice(chains, n))
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--trajectory", choices=["dtm", "oracle"], default="dtm")
@@ -103,48 +142,37 @@ def main(argv=None):
     parser.add_argument("--only", default="", help="only chains whose first task starts with this, e.g. lift")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    if args.grounding:
-        return grounding(args.runs, args.scene)
-    policy, vocab, config = load_policy(os.path.join(args.runs, "policy.pt"))
+    try:
+        if args.grounding:
+            return grounding(args.runs, args.scene)
+        policy, vocab, config = load_policy(os.path.join(args.runs, "policy.pt"))
+        model, dtm_vocab, dtm_config, _ = D.load_dtm(os.path.join(args.runs, "dtm.pt"))
+    except sim.FileError as err:
+        raise SystemExit(f"error: {err}") from None
     if not config.use_traj:
         raise SystemExit("error: runs/policy.pt has no trajectory input; this diagnoses the DTP")
-    model, dtm_vocab, _ = D.load_dtm(os.path.join(args.runs, "dtm.pt"))
     env = sim.TabletopEnv(args.scene, image_size=config.image_size)
     runner = PolicyRunner(policy, vocab)
     # the DTM's trajectories exactly as evaluate.py makes them (p_t inpainted, one noise seed per subtask)
-    agent = evaluate.PolicyAgent(runner, model, dtm_vocab, replan=args.replan, camera=env.camera)
+    dtm_agent = evaluate.PolicyAgent(runner, env.camera, model, dtm_vocab, ddim_steps=dtm_config.ddim_steps,
+                                     replan=args.replan)
     done = []
-    # the first `chains` evaluation chains, or with --only, the first `chains` whose first task starts so
-    chains = (i for i in itertools.count() if sim.sample_chain(sim.EVAL_SEED_OFFSET + i).tasks[0].startswith(args.only))
-    for i in itertools.islice(chains, args.chains):
+    for i in first_tasks(args.only, args.chains):
         seed = sim.EVAL_SEED_OFFSET + i
         chain = sim.sample_chain(seed)
         task = chain.tasks[0]
-        instruction = sim.instruction_for(task, np.random.default_rng(seed))  # as evaluate.run_chain draws it
+        instruction = sim.instruction_for(task, np.random.default_rng(seed))  # as sim.run_chain draws it
         path = expert_path(env, chain, seed, task, instruction)
         obs, _ = env.reset(seed=seed, options={"initial_state": chain.initial_state})
-        agent.reset(task, instruction)
-        expert = sim.Expert(env)
-        expert.reset(task, instruction)
-        start, errors, ok, progress = env.scene_state(), [], False, 0
-        for t in range(sim.STEP_BUDGET):
-            if args.trajectory == "dtm":
-                action = agent.act(obs)
-            else:
-                traj, progress = oracle_trajectory(env, path, progress, config.n_points, config.image_size)
-                action = runner.act(obs["rgb"], obs["state"], traj=traj)
-            errors.append(np.abs(action[:3] - expert.act(obs)[:3]).mean())
-            obs, *_ = env.step(action)
-            if sim.task_success(task, start, env.scene_state()):
-                ok = True
-                break
+        agent = ComparedAgent(dtm_agent if args.trajectory == "dtm" else OracleAgent(runner, env, path), env)
+        ok, steps, _ = sim.run_subtask(env, agent, task, instruction, obs)
         done.append(ok)
-        e = np.array(errors)
+        e = np.array(agent.errors)
         late = f"{e[20:].mean():.2f}" if len(e) > 20 else "  - "
-        print(f"{i:2d} {task:24s} {'done' if ok else 'fail'} in {t + 1:3d} steps (expert {len(path) - 1:3d}); "
+        print(f"{i:2d} {task:24s} {'done' if ok else 'fail'} in {steps:3d} steps (expert {len(path) - 1:3d}); "
               f"|a - expert| steps 0-4 {e[:5].mean():.2f}, 5-19 {e[5:20].mean():.2f}, 20+ {late}", flush=True)
     print(f"trajectory={args.trajectory} replan={args.replan}: first subtask done in {np.mean(done):.2f} "
-          f"of {args.chains} chains (SR@1)")
+          f"of {len(done)} chains (SR@1)")
 
 
 if __name__ == "__main__":

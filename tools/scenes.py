@@ -1,0 +1,35 @@
+"""The four scenes A, B, C, D side by side, from the static camera, in one initial state.
+
+    python tools/scenes.py docs/scenes.png
+"""
+import os
+import sys
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import sim  # noqa: E402
+
+
+def save_scenes_png(path, image_size=200, seed=0):
+    fig, axes = plt.subplots(1, len(sim.SCENES), figsize=(3 * len(sim.SCENES), 3.2))
+    for ax, scene in zip(axes, sim.SCENES):
+        env = sim.TabletopEnv(scene, image_size)
+        env.reset(seed=seed)
+        ax.imshow(env.render())
+        ax.set_title(f"scene {scene}")
+        ax.axis("off")
+        env.close()
+    fig.tight_layout()
+    sim.atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=100))
+    plt.close(fig)
+    return path
+
+
+if __name__ == "__main__":
+    if len(sys.argv) != 2:
+        raise SystemExit("usage: python tools/scenes.py PATH.png")
+    print(save_scenes_png(sys.argv[1]))
