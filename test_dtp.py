@@ -1,6 +1,8 @@
 """Tests for dtp: each checks the code against a reference outside it (PyBullet's renderer, the DDPM
 closed forms, CALVIN's metric definition, hand-made cases).   Run: python -m pytest -q test_dtp.py
 """
+import os
+
 import numpy as np
 import pytest
 import torch
@@ -771,17 +773,31 @@ def test_remaining_plan_follows_the_gripper_forward_along_the_plan():
     assert rest[:, 1].max() > 0.4  # the rest still goes down to the button (resampled, so not exactly 0.5)
 
 
-def test_readme_pipeline_end_to_end(tmp_path, monkeypatch):
-    """The README's three commands in miniature, through the same functions the CLI uses: collect 3 chains,
-    train each stage a few steps, evaluate the DTP, the baseline and the expert on one chain."""
+@pytest.fixture(scope="module")
+def tiny_runs(tmp_path_factory):
+    """The README's first two commands in miniature, run once for the tests below: collect 3 chains, train the
+    DTM, the DTP and the baseline a few steps. Returns the folder (holding data/ and runs/)."""
+    import train
+    folder = tmp_path_factory.mktemp("pipeline")
+    old = os.getcwd()
+    os.chdir(folder)
+    try:
+        train.main(["--stage", "dtm", "--device", "cpu", "--n_chains=3", "--steps=3", "--log_every=3", "--val_every=3",
+                    "--val_frames=4", "--eval_frames=4", "--K=10", "--dim=32", "--heads=2"])
+        for flag in ([], ["--no-traj"]):
+            train.main(["--stage", "policy", "--device", "cpu", *flag, "--steps=3", "--log_every=3", "--val_every=3"])
+    finally:
+        os.chdir(old)
+    return folder
+
+
+def test_readme_pipeline_end_to_end(tiny_runs, monkeypatch):
+    """The README's commands in miniature, through the same functions the CLI uses: evaluate the DTP, the
+    baseline and the expert of `tiny_runs` on one chain."""
     import json
     import evaluate
-    import train
+    tmp_path = tiny_runs
     monkeypatch.chdir(tmp_path)
-    train.main(["--stage", "dtm", "--device", "cpu", "--n_chains=3", "--steps=3", "--log_every=3", "--val_every=3",
-                "--val_frames=4", "--eval_frames=4", "--K=10", "--dim=32", "--heads=2"])
-    for flag in ([], ["--no-traj"]):
-        train.main(["--stage", "policy", "--device", "cpu", *flag, "--steps=3", "--log_every=3", "--val_every=3"])
     for policy in ("dtp", "baseline", "expert"):
         results = evaluate.main(["--chains", "1", "--policy", policy, "--gif", f"runs/{policy}.gif"])
         with open(tmp_path / "runs" / f"eval_{policy}.json") as f:
@@ -802,7 +818,131 @@ def _baseline_as_dtp(tmp_path):
     """A runs folder whose policy.pt is really a baseline checkpoint: evaluate.py must refuse it."""
     import shutil
     folder = tmp_path / "mixed"
-    folder.mkdir()
+    folder.mkdir(exist_ok=True)
     shutil.copy(tmp_path / "runs" / "policy_baseline.pt", folder / "policy.pt")
     shutil.copy(tmp_path / "runs" / "dtm.pt", folder / "dtm.pt")
     return folder
+
+
+def _tool(name):
+    """A script of tools/ as a module (tools/ is not a package: nothing imports it but the tests)."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location(name, os.path.join(os.path.dirname(__file__), "tools", f"{name}.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _one_line_exit(fn, *args):
+    """Run a command-line main; it must stop with SystemExit whose message is one line (no traceback)."""
+    with pytest.raises(SystemExit) as info:
+        fn(*args)
+    message = str(info.value)
+    assert message.startswith("error: ") and "\n" not in message, message
+    return message
+
+
+def test_bad_files_get_a_one_line_error_in_every_command(tiny_runs, tmp_path, monkeypatch):
+    """A checkpoint or data file that is truncated, corrupt, of another format or of the other stage: every
+    command line (train, evaluate, tools) names the file and says what to do, in one line."""
+    import shutil
+    import evaluate
+    import train
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "runs").mkdir()
+    shutil.copytree(tiny_runs / "data", tmp_path / "data")
+    good_dtm, good_policy = tiny_runs / "runs" / "dtm.pt", tiny_runs / "runs" / "policy.pt"
+    raw = good_dtm.read_bytes()
+    cases = {"truncated": raw[: len(raw) // 2], "corrupt": b"\x00not a checkpoint" * 50,
+             "other stage": good_policy.read_bytes()}
+    for name, content in cases.items():
+        (tmp_path / "runs" / "dtm.pt").write_bytes(content)
+        shutil.copy(good_policy, tmp_path / "runs" / "policy.pt")
+        for command in ([train.main, ["--stage", "policy"]], [evaluate.main, ["--chains", "1"]],
+                        [_tool("diagnose").main, ["--chains", "1"]], [_tool("diagnose").main, ["--grounding"]],
+                        [_tool("benchmark").main, ["--only", "dtm"]]):
+            assert "runs/dtm.pt" in _one_line_exit(*command), name
+        shutil.copy(good_dtm, tmp_path / "runs" / "dtm.pt")
+        (tmp_path / "runs" / "policy.pt").write_bytes(content if name != "other stage" else raw)
+        for command in ([evaluate.main, ["--chains", "1"]], [_tool("diagnose").main, ["--chains", "1"]]):
+            assert "runs/policy.pt" in _one_line_exit(*command), name
+    # demonstrations: truncated, and of an older format
+    data = tmp_path / "data" / "demos_tiny.npz"
+    demos = data.read_bytes()
+    data.write_bytes(demos[: len(demos) // 3])
+    assert "truncated" in _one_line_exit(train.main, ["--stage", "dtm"])
+    d = dict(np.load(tiny_runs / "data" / "demos_tiny.npz"))
+    np.savez(data, **{**d, "format_version": np.array(sim.FORMAT_VERSION - 1)})
+    assert "stale" in _one_line_exit(train.main, ["--stage", "dtm"])
+    assert "stale" in _one_line_exit(train.main, ["--stage", "policy"])  # the DTM's data, as the policy reads it
+
+
+def test_a_non_finite_loss_stops_training_and_keeps_the_checkpoints(tiny_runs, tmp_path, monkeypatch):
+    import shutil
+    import train
+    monkeypatch.chdir(tmp_path)
+    shutil.copytree(tiny_runs / "data", tmp_path / "data")
+    shutil.copytree(tiny_runs / "runs", tmp_path / "runs")
+    before = {name: (tmp_path / "runs" / name).read_bytes() for name in ("dtm.pt", "policy.pt")}
+    windows, calls = train.sample_windows, []
+
+    def poisoned(*args):  # the second training batch holds one NaN state
+        batch = windows(*args)
+        calls.append(1)
+        if len(calls) == 2:
+            batch["state"][0, -1, 0] = float("nan")
+        return batch
+
+    monkeypatch.setattr(train, "sample_windows", poisoned)
+    message = _one_line_exit(train.main, ["--stage", "policy", "--steps=5", "--val_every=100"])
+    assert "non-finite loss at step 2" in message and "arm nan" in message
+    monkeypatch.setattr(train, "sample_windows", windows)
+    message = _one_line_exit(train.main, ["--stage", "dtm", "--steps=5", "--lr=1e30", "--K=10", "--dim=32", "--heads=2"])
+    assert "non-finite loss at step" in message
+    assert {name: (tmp_path / "runs" / name).read_bytes() for name in before} == before  # both checkpoints intact
+
+
+def test_atomic_write_leaves_the_old_file_when_the_write_fails(tmp_path):
+    path = tmp_path / "results.json"
+    path.write_text("old")
+
+    def broken(tmp):
+        open(tmp, "w").write("half of the new")
+        raise OSError("disk full")
+
+    with pytest.raises(OSError, match="disk full"):
+        sim.atomic_write(str(path), broken)
+    assert path.read_text() == "old" and os.listdir(tmp_path) == ["results.json"]  # no temporary file left
+    sim.atomic_write(str(path), lambda tmp: open(tmp, "w").write("new"))
+    assert path.read_text() == "new"
+
+
+def test_imports_run_one_way():
+    """sim <- dtm <- policy <- {train, evaluate}: importing a model file never imports the scripts, and no
+    function hides an import (an import inside a function to dodge a cycle is a cycle)."""
+    import ast
+    import subprocess
+    import sys
+    here = os.path.dirname(os.path.abspath(__file__))
+    lower = {"sim": set(), "dtm": {"sim"}, "policy": {"sim", "dtm"}}
+    for name, allowed in lower.items():
+        code = (f"import sys; import {name}; print(sorted(m for m in ('sim', 'dtm', 'policy', 'train', 'evaluate') "
+                f"if m in sys.modules))")
+        out = subprocess.run([sys.executable, "-c", code], cwd=here, capture_output=True, text=True, check=True)
+        assert eval(out.stdout) == sorted(allowed | {name}), (name, out.stdout)
+    for name in ("sim", "dtm", "policy", "train", "evaluate"):
+        tree = ast.parse(open(os.path.join(here, f"{name}.py")).read())
+        for node in ast.walk(tree):
+            if isinstance(node, (ast.FunctionDef, ast.ClassDef)):
+                inner = [n for n in ast.walk(node) if isinstance(n, (ast.Import, ast.ImportFrom))]
+                assert not inner, f"{name}.py: an import inside {node.name}"
+
+
+def test_diagnosis_picks_chains_by_their_first_task():
+    diagnose = _tool("diagnose")
+    for prefix in ("lift", "open_drawer", "turn_on"):
+        picked = diagnose.first_tasks(prefix, 4)
+        first = [sim.sample_chain(sim.EVAL_SEED_OFFSET + i).tasks[0] for i in range(picked[-1] + 1)]
+        assert len(picked) == 4 and all(first[i].startswith(prefix) for i in picked)
+        assert [i for i, task in enumerate(first) if task.startswith(prefix)] == picked  # the first ones, in order
+    assert diagnose.first_tasks("", 3) == [0, 1, 2]

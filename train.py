@@ -344,7 +344,7 @@ def prepare_policy_data(demos, policy, vocab, device):
             "chain": torch.from_numpy(demos["seg_chain"])[segment]}
 
 
-def sample_windows(data, frames, config, generator, noise=True):  # TEMPORARY noise
+def sample_windows(data, frames, config, generator):
     """B windows of H frames that end at random frames of `frames` (LongTensor of allowed window ends).
 
     The history never crosses a subtask segment: steps before the segment start are padding (valid False,
@@ -359,8 +359,6 @@ def sample_windows(data, frames, config, generator, noise=True):  # TEMPORARY no
     valid = idx >= start  # (B, H)
     idx = torch.maximum(idx, start)  # (B, H)
     ntraj = data["ntraj"][idx]  # (B, H, N, 2) p_{t:T} of each step
-    torch.randint(1, (B, 1), generator=generator)  # TEMPORARY: the draws of the removed switches
-    if noise: torch.randn(B, H, 1, 2, generator=generator); torch.randn(ntraj.shape, generator=generator); torch.randn(B, 1, 3, generator=generator)  # TEMPORARY
     future = torch.minimum(idx + c.video_ahead, end - 1)  # (B, H) the frame L_video predicts
     return {"patches": data["patches"][idx].float(), "state": data["state"][idx], "tokens": data["tokens"][t],
             "ntraj_in": ntraj, "valid": valid, "action": data["action"][idx], "ntraj": ntraj,
@@ -375,7 +373,7 @@ def validate_policy(policy, data, frames, config, device, n_batches=8):
     generator = torch.Generator().manual_seed(1234)
     arm_err, gripper_ok = [], []
     for _ in range(n_batches):
-        b = {k: v.to(device) for k, v in sample_windows(data, frames, config, generator, noise=False).items()}
+        b = {k: v.to(device) for k, v in sample_windows(data, frames, config, generator).items()}
         out = policy(b["patches"], b["state"], b["tokens"], b["ntraj_in"], b["valid"])
         arm_err.append((out["arm"][:, -1] - b["action"][:, -1, :6]).abs().mean(-1))
         gripper_ok.append(((out["gripper_logit"][:, -1] > 0) == (b["action"][:, -1, 6] > 0)).float())
