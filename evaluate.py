@@ -152,18 +152,26 @@ def evaluate_chains(env, agent, *, n_chains, step_budget=None, seed_offset=sim.E
     return summarise(chains, seconds=time.time() - t0, scene=env.scene, step_budget=step_budget)
 
 
-def summarise(chains, **extra):
-    n_done = [c["n_done"] for c in chains]
-    per_task = {}
-    for c in chains:
-        for task, ok in zip(c["tasks"], c["success"]):  # only the subtasks that were attempted
-            entry = per_task.setdefault(task, {"attempts": 0, "successes": 0})
+def success_table(attempts):
+    """attempts: (task, success) pairs -> per task and per category (sim.CATEGORIES) {"attempts", "successes",
+    "rate"}, sorted by name."""
+    tables = ({}, {})
+    for task, ok in attempts:
+        for table, key in zip(tables, (task, sim.TASKS[task].category)):
+            entry = table.setdefault(key, {"attempts": 0, "successes": 0})
             entry["attempts"] += 1
             entry["successes"] += int(ok)
-    for entry in per_task.values():
-        entry["rate"] = entry["successes"] / entry["attempts"]
-    return {"success_rates": count_success(n_done), "avg_len": float(np.mean(n_done)),
-            "per_task": dict(sorted(per_task.items())), "n_chains": len(chains), **extra, "chains": chains}
+    for table in tables:
+        for entry in table.values():
+            entry["rate"] = entry["successes"] / entry["attempts"]
+    return [dict(sorted(table.items())) for table in tables]
+
+
+def summarise(chains, **extra):
+    n_done = [c["n_done"] for c in chains]
+    per_task, per_category = success_table((task, ok) for c in chains for task, ok in zip(c["tasks"], c["success"]))
+    return {"success_rates": count_success(n_done), "avg_len": float(np.mean(n_done)), "per_task": per_task,
+            "per_category": per_category, "n_chains": len(chains), **extra, "chains": chains}
 
 
 # 4. reporting ------------------------------------------------------------------------------------
@@ -180,9 +188,14 @@ def format_table(rows):
 def print_results(results, name="policy"):
     print(f"\n{results['n_chains']} chains, scene {results['scene']}, {results['seconds']:.0f} s")
     print(format_table({name: results}))
-    print("\nper-task success (attempted subtasks only):")
-    for task, e in results["per_task"].items():
-        print(f"  {task:<28} {e['successes']:>4}/{e['attempts']:<4} {e['rate']:6.1%}")
+    print_success(results["per_category"], "per category (attempted subtasks only)")
+    print_success(results["per_task"], "per task")
+
+
+def print_success(table, title):
+    print(f"\n{title}:")
+    for name, e in table.items():
+        print(f"  {name:<28} {e['successes']:>4}/{e['attempts']:<4} {e['rate']:6.1%}")
 
 
 def write_json(results, path):
