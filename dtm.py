@@ -6,8 +6,8 @@ the DTM, its config `DTMConfig` and presets, and its checkpoint loader `load_dtm
 
 In:  the static-camera image o_t, the instruction l.   Out: p_{t:T}, N future end-effector pixels (normalised).
   1. labels (III-C-1): end-effector world xyz --(intrinsics, extrinsics)--> pixels (u, v) --> p_{t:T} per frame, N points
-  2. encoders: image -> P patch tokens, instruction -> one token per word; both -> WordGrounding's keypoint g
-     of the thing the instruction names, and the predicted end of the path (not in the paper)
+  2. encoders: image -> P patch tokens, instruction -> one token per word; WordGrounding -> the keypoint g of
+     the thing the instruction names, moved to the predicted end of the path (not in the paper)
   3. DDPM (III-C-2, Eq. (4)-(6)): noise schedule, forward noising, reverse step, K-step and DDIM samplers
   4. the denoiser eps_theta(o_t, l, p^k, k) (or x_theta, predicting p^0): a causal transformer decoder over the N noisy points
 
@@ -36,12 +36,9 @@ from sim import FileError
 # 1. labels: the projection-label pipeline (Section III-C-1)
 # ---------------------------------------------------------------------------------------------------
 def project_points(points_world, intrinsics, extrinsics):
-    """OpenCV pinhole projection of world points to continuous pixels (u, v) = (column, row).
-
-    points_world (..., 3) world xyz; intrinsics (3, 3) pinhole matrix; extrinsics (4, 4) world -> camera (OpenCV axes:
-    x right, y down, z forward). Returns (..., 2). With sim.py's intrinsics (principal point at the image centre,
-    pixel i spanning [i, i + 1)) a point falls in pixel rgb[int(v), int(u)]. numpy in, numpy out.
-    """
+    """OpenCV pinhole projection of world points to continuous pixels (u, v) = (column, row), numpy in and out.
+    points_world (..., 3) world xyz; intrinsics (3, 3); extrinsics (4, 4) world -> camera (OpenCV axes: x right,
+    y down, z forward). Returns (..., 2); with sim.py's camera a point falls in pixel rgb[int(v), int(u)]."""
     points_world = np.asarray(points_world, dtype=np.float64)
     R, t = np.asarray(extrinsics, np.float64)[:3, :3], np.asarray(extrinsics, np.float64)[:3, 3]
     points_cam = points_world @ R.T + t                                         # (..., 3) camera frame
@@ -61,13 +58,9 @@ def denormalise_pixels(n, image_size):
 
 def make_labels(ee_xyz, seg_start, seg_end, intrinsics, extrinsics, image_size, n_points=16):
     """The labels p_{t:T} for every frame t: the end-effector pixels from t to its segment's end, resampled.
-
-    ee_xyz (T, 3) end-effector world xyz per frame; seg_start, seg_end (S,) frame ranges [start, end).
-    Returns ntraj (T, N, 2) float32, in [-1, 1] while the end effector is in view. Frames outside every
-    segment stay NaN (sim.py has none).
-    The remaining path has end - t frames, a different count for every t; linear interpolation on the
-    frame index resamples it to N points, so the first point is the current pixel and the last the end.
-    """
+    ee_xyz (T, 3) end-effector world xyz per frame; seg_start, seg_end (S,) frame ranges [start, end). Returns
+    ntraj (T, N, 2) float32, in [-1, 1] while in view; frames outside every segment stay NaN (sim.py has none).
+    The end - t remaining frames are resampled to N points on the frame index: first = current pixel, last = end."""
     uv = project_points(ee_xyz, intrinsics, extrinsics)                         # (T, 2) pixels
     ntraj = np.full((len(ee_xyz), n_points, 2), np.nan, np.float32)             # (T, N, 2)
     for start, end in zip(seg_start, seg_end):
@@ -87,10 +80,9 @@ def interpolate_path(path, index):
 # ---------------------------------------------------------------------------------------------------
 # 2. encoders: the instruction vocabulary, a text encoder and an image encoder
 # ---------------------------------------------------------------------------------------------------
-# The paper encodes l with a frozen CLIP text encoder and o_t with a frozen MAE ViT. No pretrained
-# weights can be downloaded here, so both are replaced by small encoders trained from scratch, which
-# is the setting of the paper's rows without pre-training (Table II). They are separate modules so
-# that policy.py reuses them and a pretrained encoder could be swapped in behind the same shapes.
+# The paper's frozen CLIP text encoder and MAE ViT are replaced by small encoders trained from scratch: no
+# pretrained weights can be downloaded; the paper's rows without pre-training (Table II). Separate modules,
+# so that policy.py reuses them and a pretrained encoder could be swapped in behind the same shapes.
 class Vocabulary:
     """Whitespace word vocabulary of the instructions (sim.py's instructions are lower-case words and spaces)."""
 
@@ -116,8 +108,7 @@ class Vocabulary:
         words = text.split()
         unknown = [w for w in words if w not in self.index]
         if unknown:
-            raise ValueError(f"unknown word(s) {unknown} in instruction {text!r}; the vocabulary is "
-                             f"{self.words[1:]}")
+            raise ValueError(f"unknown word(s) {unknown} in instruction {text!r}; the vocabulary is {self.words[1:]}")
         ids = [self.index[w] for w in words][: self.max_len]
         return torch.tensor(ids + [0] * (self.max_len - len(ids)), dtype=torch.long)  # (L,)
 
@@ -130,9 +121,8 @@ class Vocabulary:
 
 
 class TextEncoder(nn.Module):
-    """Instruction tokens (B, L) -> word + position embeddings, one self-attention layer: one token per word
-    (`words`, what the DTM attends to) or their mean over the real words (`forward`, the policy's one
-    language token, as GR-1's CLIP embedding)."""
+    """Instruction tokens (B, L) -> word + position embeddings, one self-attention layer -> one token per word
+    (`words`, what the DTM attends to) or their mean (`forward`, the policy's one language token, as GR-1's CLIP)."""
 
     def __init__(self, *, vocab_size, dim, max_len, heads=4):
         super().__init__()
@@ -161,19 +151,15 @@ class TextEncoder(nn.Module):
 
 class ImageEncoder(nn.Module):
     """RGB (B, 3, H, W) in [0, 1] -> patch tokens (B, P, D) on an H/8 x W/8 grid (8 x 8 = 64 tokens at 64 px).
-
-    A 4 x 4 patchify convolution (a ViT's patch embedding) then one overlapping 3 x 3 stride-2 convolution,
-    so each token sees a 12 px neighbourhood, plus a learned positional embedding per grid cell. Two
-    convolutions, not a deeper stack: the image encoder is most of a DTM training step on a CPU."""
+    A 4 x 4 patchify convolution (a ViT's patch embedding), one overlapping 3 x 3 stride-2 convolution (a 12 px
+    view per token) and a learned position per cell. Not deeper: it is most of a DTM training step on a CPU."""
 
     def __init__(self, *, image_size, dim):
         super().__init__()
         if image_size % 8:
             raise ValueError(f"image_size must be a multiple of 8, got {image_size}")
-        self.convs = nn.Sequential(
-            nn.Conv2d(3, 32, 4, stride=4), nn.ReLU(),                            # (B, 32, H/4, W/4)
-            nn.Conv2d(32, dim, 3, stride=2, padding=1),                          # (B, D, H/8, W/8)
-        )
+        self.convs = nn.Sequential(nn.Conv2d(3, 32, 4, stride=4), nn.ReLU(),      # (B, 32, H/4, W/4)
+                                   nn.Conv2d(32, dim, 3, stride=2, padding=1))   # (B, D, H/8, W/8)
         self.n_patches = (image_size // 8) ** 2                                  # P
         self.pos = nn.Parameter(torch.zeros(1, self.n_patches, dim))
         nn.init.normal_(self.pos, std=0.02)
@@ -187,18 +173,14 @@ class ImageEncoder(nn.Module):
 
 class WordGrounding(nn.Module):
     """Where the instruction points in the image: one keypoint g (B, 2), in the units of the labels.
-
-    Why it is here: trained from scratch on a few dozen chains, a denoiser that attends to word tokens and
-    patch tokens memorised each scene's layout and never matched "red" to the red block. The paper's frozen
-    CLIP and MAE encoders bring that matching from pre-training. This module is a short path instead:
+    Not in the paper: trained from scratch, a denoiser over word and patch tokens memorised each scene's layout and
+    never matched "red" to the red block; the paper's CLIP and MAE bring that matching from pre-training. Instead:
       1. every real word scores how much it names the thing to find: pi = softmax_i(score(e_i)) (B, L);
-      2. the chosen word's filter f = sum_i pi_i W e_i (B, C) is dotted with every pixel's features
-         phi(o) (a 1 x 1-convolution MLP of its RGB, so W e_i works as a colour detector);
-      3. a spatial soft-argmax (Levine et al. 2016's keypoints): a = softmax over the H x W pixels of
-         exp(s) f . phi, and g = sum a (u_n, v_n) with (u_n, v_n) each pixel centre, normalised as the labels.
-    e_i are the raw word embeddings of the text encoder (not its contextual tokens): "red" is the same
-    filter in every sentence. Full resolution: on 2 x 2 pixel means it did not find the named block.
-    Returns g (B, 2) and the heat map a (B, H, W)."""
+      2. the filter f = sum_i pi_i W e_i (B, C) is dotted with every pixel's features phi(o) (a 1 x 1-conv
+         MLP of its RGB, so W e_i works as a colour detector), at full resolution;
+      3. spatial soft-argmax (Levine et al. 2016): a = softmax over the H x W pixels of exp(s) f . phi,
+         g = sum a (u_n, v_n) over the pixel centres (u_n, v_n), normalised as the labels.
+    e_i are the text encoder's raw word embeddings, not its contextual tokens: "red" is one filter in every sentence."""
 
     def __init__(self, *, word_embedding, image_size, channels=16):
         super().__init__()
@@ -217,9 +199,7 @@ class WordGrounding(nn.Module):
         e = self.word(tokens)                                                    # (B, L, D)
         score = self.score(e).squeeze(-1).masked_fill(tokens == 0, float("-inf"))  # (B, L)
         f = (score.softmax(-1).unsqueeze(-1) * self.filter(e)).sum(1)           # (B, C)
-        # f . phi with phi = W2 relu(W1 x + b1) + b2, computed as (W2^T f) . relu(W1 x + b1): the same
-        # numbers (f . b2 is one constant per image, which the softmax ignores) without applying W2 to
-        # every pixel.
+        # f . phi = (W2^T f) . relu(W1 x + b1) + f . b2; the softmax ignores f . b2, so W2 never sees the pixels
         hidden = self.pixel[1](self.pixel[0](rgb * 2.0 - 1.0)).flatten(2)          # (B, C, H*W) relu(W1 x + b1)
         f = f @ self.pixel[2].weight.flatten(1)                                  # (B, C) W2^T f
         heat = (self.log_scale.exp() * torch.einsum("bc,bcn->bn", f, hidden)).softmax(-1)  # (B, H*W)
@@ -232,12 +212,8 @@ class WordGrounding(nn.Module):
 # Index convention (diffusers'): k = 0 .. K-1, where k = 0 is the first, smallest noising step, so
 # the paper's step k is index k - 1 here and "x^{k-1}" for index 0 is the clean sample x^0.
 class NoiseScheduler:
-    """DDPM noise schedule with K steps: betas, forward noising, the reverse step of Eq. (4)-(5), DDIM.
-
-    Names follow diffusers' DDPMScheduler (`betas`, `alphas_cumprod`, `add_noise`, `step`) with Diffusion
-    Policy's choices: squaredcos_cap_v2 betas, epsilon prediction, fixed_small variance (sigma^2 = the
-    posterior variance). All tensors are float32 of length K, on the CPU; `step` moves them to its inputs.
-    """
+    """DDPM noise schedule with K steps: forward noising, the reverse step of Eq. (4)-(5), DDIM. Names of diffusers'
+    DDPMScheduler, Diffusion Policy's squaredcos_cap_v2 betas and fixed_small variance; float32 (K,) CPU tensors."""
 
     def __init__(self, K=100):
         self.K = int(K)
@@ -274,22 +250,19 @@ class NoiseScheduler:
     def step(self, eps, k, x_k, noise=None):
         """One reverse step, Eq. (4)-(5): x^{k-1} = alpha (x^k - gamma eps_theta) + sigma z, z ~ N(0, I).
         eps, x_k (B, ...); k (B,) long or an int; `noise` is z (drawn when None). Returns x^{k-1} (B, ...)."""
-        alpha = self._per_sample(self.alpha, k, x_k)
-        gamma = self._per_sample(self.gamma, k, x_k)
-        sigma = self._per_sample(self.sigma, k, x_k)                                # 0 at k = 0: the last step adds no noise
+        alpha, gamma, sigma = (self._per_sample(v, k, x_k) for v in (self.alpha, self.gamma, self.sigma))
         z = torch.randn_like(x_k) if noise is None else noise
-        return alpha * (x_k - gamma * eps) + sigma * z                              # Eq. (4)
+        return alpha * (x_k - gamma * eps) + sigma * z                              # Eq. (4); sigma = 0 at k = 0
 
     def clip_eps(self, eps, k, x_k):
-        """Diffusion Policy's clip_sample, in the eps form of Eq. (4): the eps for which the predicted clean sample
-        x^0_hat = (x^k - sqrt(1 - abar_k) eps) / sqrt(abar_k) is clipped to [-1, 1], where the labels live.
-        Near k = K, abar_k ~ 0 and 1 / sqrt(abar_k) (2000 at index K-1) would blow any error in eps up."""
+        """Diffusion Policy's clip_sample in the eps form of Eq. (4): the eps whose x^0_hat = (x^k - sqrt(1 - abar_k)
+        eps) / sqrt(abar_k) is clipped to [-1, 1]; near k = K, 1 / sqrt(abar_k) (2000 at K-1) blows up errors in eps."""
         abar = self._per_sample(self.alphas_cumprod, k, x_k)
         return self.eps_from_x0((x_k - (1.0 - abar).sqrt() * eps) / abar.sqrt(), k, x_k)
 
     def eps_from_x0(self, x0_hat, k, x_k):
-        """The eps of Eq. (4) that a predicted clean sample x^0_hat, clipped to [-1, 1], implies at step k:
-        eps = (x^k - sqrt(abar_k) x^0_hat) / sqrt(1 - abar_k), the forward noising solved for eps."""
+        """The eps of Eq. (4) that x^0_hat, clipped to [-1, 1], implies at step k (forward noising solved for eps):
+        eps = (x^k - sqrt(abar_k) x^0_hat) / sqrt(1 - abar_k)."""
         abar = self._per_sample(self.alphas_cumprod, k, x_k)
         return (x_k - abar.sqrt() * x0_hat.clamp(-1.0, 1.0)) / (1.0 - abar).sqrt()
 
@@ -313,9 +286,8 @@ class NoiseScheduler:
 # 4. the denoiser eps_theta(o_t, l, p^k, k) and the full model
 # ---------------------------------------------------------------------------------------------------
 def sinusoidal_table(K, dim):
-    """Step embeddings (K, D): the Transformer's sinusoidal position features of the diffusion index k.
-    Used directly as the step token, as Diffusion Policy's TransformerForDiffusion does (no MLP: every layer
-    per denoising call adds to the batch-1 latency)."""
+    """Step embeddings (K, D): sinusoidal features of the diffusion index k, used directly as the step token as in
+    Diffusion Policy's TransformerForDiffusion (no MLP: every layer per denoising call adds batch-1 latency)."""
     freqs = torch.exp(-math.log(10000.0) * torch.arange(dim // 2) / (dim // 2 - 1))  # (D/2,)
     angles = torch.arange(K).float()[:, None] * freqs[None]                         # (K, D/2)
     return torch.cat([angles.sin(), angles.cos()], -1)                              # (K, D)
@@ -360,15 +332,11 @@ class DecoderBlock(nn.Module):
 
 class TrajectoryDenoiser(nn.Module):
     """eps_theta: a causal transformer decoder whose N queries are the noisy points p^k (Diffusion Policy's
-    TransformerForDiffusion). Memory = [step k, word_1..L, end, img_1..P]; each point attends to itself, the points
-    before it, and the whole memory, so the trajectory is decoded in order from the current pixel on.
-    The blocks are written out (instead of nn.TransformerDecoder) to show the mask and to cut the
-    per-call overhead, which dominates at this size on a CPU."""
+    TransformerForDiffusion); each attends to the points before it and the whole memory, so the path is decoded in
+    order from the current pixel on. Written out, not nn.TransformerDecoder: shows the mask, less per-call overhead."""
 
     def __init__(self, *, n_points, n_memory, K, dim, layers, heads):
         super().__init__()
-        if dim % heads:
-            raise ValueError(f"dim {dim} must be divisible by heads {heads}")
         self.point_in = nn.Linear(2, dim)
         self.point_pos = nn.Parameter(torch.zeros(1, n_points, dim))
         self.memory_pos = nn.Parameter(torch.zeros(1, n_memory, dim))              # tells step, words, end, image apart
@@ -390,22 +358,20 @@ class TrajectoryDenoiser(nn.Module):
         return self.head(self.norm(x))                                              # (B, N, 2)
 
 
-# While training, the denoiser's end token is the label's last point p_T plus this much Gaussian noise
-# (normalised units: 0.03 = 1 px at 64 px), and WordGrounding learns to predict p_T beside it; at sampling
-# the token is that prediction. Fed its own prediction instead, the denoiser kept ignoring the token.
+# While training, the end token is the label's last point p_T plus this much Gaussian noise (normalised units:
+# 0.03 = 1 px at 64 px), not the predicted end: fed its own prediction, the denoiser kept ignoring the token.
 END_NOISE = 0.03
 PREDICTIONS = ("epsilon", "sample")  # what the denoiser may output (DiffusionTrajectoryModel, DTMConfig.prediction)
 
 
 class DiffusionTrajectoryModel(nn.Module):
-    """M_d(l, o_t) -> p_{t:T} (Eq. (3)): encoders + denoiser + the DDPM schedule.
-    prediction: what the denoiser outputs, "epsilon" (the noise, Eq. (6), Diffusion Policy's default) or
-    "sample" (the clean trajectory p^0, as Diffuser; Diffusion Policy's prediction_type="sample"). The
+    """M_d(l, o_t) -> p_{t:T} (Eq. (3)): encoders + denoiser + the DDPM schedule. prediction: the denoiser outputs
+    "epsilon" (the noise, Eq. (6), Diffusion Policy's default) or "sample" (the clean p^0, as Diffuser); the
     samplers turn either into the eps of Eq. (4), so the reverse process is the same."""
 
     def __init__(self, *, image_size, vocab_size, max_len, n_points, dim, layers, heads, K, prediction):
         super().__init__()
-        if prediction not in PREDICTIONS:
+        if prediction not in PREDICTIONS:  # else an unknown value would train as "sample" and sample as "epsilon"
             raise ValueError(f"prediction must be one of {PREDICTIONS}, got {prediction!r}")
         self.image_size, self.n_points, self.prediction = image_size, n_points, prediction
         self.image_encoder = ImageEncoder(image_size=image_size, dim=dim)
@@ -418,14 +384,10 @@ class DiffusionTrajectoryModel(nn.Module):
         self.scheduler = NoiseScheduler(K)
 
     def condition(self, rgb, tokens, end=None):
-        """rgb (B, 3, H, W) in [0, 1], tokens (B, L) -> cond (B, L + 1 + P, D) = [word tokens, end token,
-        img tokens], its mask (B, L + 1 + P), False at padding words, and the predicted end (B, 2).
-        One token per word rather than the mean of the words (the policy's single language token): pooled,
-        "lift the red block" and "lift the blue block" came out nearly the same.
-        The predicted end is g + offset(instruction): WordGrounding's keypoint moved by what the task does
-        there (push it left, lift it). The end token carries `end` (B, 2) when given (training: the label's
-        last point) and the predicted end otherwise (sampling): the denoiser learns to draw the path to
-        wherever the token says, WordGrounding learns where that is."""
+        """rgb (B, 3, H, W) in [0, 1], tokens (B, L), end (B, 2) or None -> cond (B, L + 1 + P, D) = [words, end token,
+        img], its mask (B, L + 1 + P), False at padding words, and the predicted end (B, 2): WordGrounding's g moved
+        by what the task does there (push it left, lift it). The end token carries `end` if given (training), else
+        the prediction. One token per word, not one pooled: pooled, "lift the red/blue block" came out nearly alike."""
         words, keep = self.text_encoder.words(tokens)                              # (B, L, D), (B, L)
         g, _ = self.grounding(rgb, tokens)                                          # (B, 2)
         sentence = self.text_encoder.mean(words, keep)                              # (B, D)
@@ -436,14 +398,10 @@ class DiffusionTrajectoryModel(nn.Module):
         return cond, torch.cat([keep, keep.new_ones(len(rgb), 1 + img.shape[1])], 1), predicted
 
     def loss(self, rgb, tokens, ntraj):
-        """Eq. (6): L_DTM = MSE(eps_k, eps_theta(o_t, l, p^k, k)) with p^k the label noised to a random step k
-        (prediction "epsilon"); prediction "sample" (the default) regresses the clean label instead,
-        MSE(p^0, x_theta(o_t, l, p^k, k)), which is Eq. (6) weighted by the signal-to-noise ratio of step k.
-        Why: eps-prediction weights least the noisiest steps, where the model must decide from the image and
-        the instruction where the path goes; x^0 prediction gave the lower held-out error.
-        Not in the paper: the denoiser's end token is the label's own last point p_T (jittered by END_NOISE),
-        and a second term, MSE(end_hat, p_T), trains the predicted end.
-        rgb (B, 3, H, W), tokens (B, L), ntraj (B, N, 2) labels in [-1, 1]. Returns a scalar."""
+        """rgb (B, 3, H, W), tokens (B, L), ntraj (B, N, 2) labels in [-1, 1] -> a scalar. Eq. (6) ("epsilon"):
+        L_DTM = MSE(eps_k, eps_theta(o_t, l, p^k, k)), p^k the label noised to a random step k. "sample" regresses
+        MSE(p^0, x_theta(...)), Eq. (6) weighted by step k's SNR, which lowered the held-out error: eps-MSE weights
+        least the noisiest steps, where image and instruction decide the path. Not in the paper: + MSE(end_hat, p_T)."""
         k = torch.randint(0, self.scheduler.K, (len(ntraj),), device=ntraj.device)  # (B,)
         eps = torch.randn_like(ntraj)                                               # (B, N, 2)
         nx_k = self.scheduler.add_noise(ntraj, eps, k)                              # (B, N, 2)
@@ -463,14 +421,11 @@ class DiffusionTrajectoryModel(nn.Module):
     def sample(self, rgb, tokens, method="ddim", steps=None, generator=None, start=None):
         """Generate p_{t:T}: rgb (B, 3, H, W) in [0, 1], tokens (B, L) -> (B, N, 2) normalised trajectories.
         method "ddpm": the K-step chain of Eq. (5); "ddim": `steps` deterministic DDIM steps (default 10).
-        start (B, 2) or None: the known first point p_t, the current end-effector pixel (project_points of the
-        robot state). It is inpainted (Diffuser, Janner et al. 2022): after every reverse step the first
-        point is replaced by p_t noised to the new step's level, so the causal denoiser decodes the rest of
-        the path from the true p_t instead of guessing where the gripper is from the image."""
+        start (B, 2) or None: the current end-effector pixel p_t, inpainted (Diffuser, Janner et al. 2022): after each
+        reverse step the first point := p_t noised to the new level, so the causal denoiser starts from the true p_t."""
         if start is not None and tuple(start.shape) != (len(rgb), 2):
             raise ValueError(f"start must be (B, 2) = ({len(rgb)}, 2) normalised pixels, got {tuple(start.shape)}")
-        # inference_mode skips all autograd bookkeeping (faster than no_grad at batch 1); the clone, outside
-        # it, hands back an ordinary tensor that callers may modify in place.
+        # inference_mode skips autograd bookkeeping; the clone outside it is an ordinary tensor callers may modify
         with torch.inference_mode():
             nx = self._reverse_process(rgb, tokens, method, steps, generator, start)  # (B, N, 2)
         return nx.clone()
@@ -573,11 +528,8 @@ def pick_device(name="auto"):
     """cuda, then mps, then cpu, unless `name` forces one."""
     if name != "auto":
         return torch.device(name)
-    if torch.cuda.is_available():
-        return torch.device("cuda")
-    if getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available():
-        return torch.device("mps")
-    return torch.device("cpu")
+    mps = getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available()
+    return torch.device("cuda" if torch.cuda.is_available() else "mps" if mps else "cpu")
 
 
 def read_checkpoint(path, kind, retrain):

@@ -28,9 +28,7 @@ import numpy as np
 import pybullet as p
 import pybullet_data
 
-# ---------------------------------------------------------------------------------------------
-# 1. constants
-# ---------------------------------------------------------------------------------------------
+# 1. constants -------------------------------------------------------------------------------------------
 PHYSICS_HZ = 240                    # PyBullet's default time step
 CONTROL_HZ = 20                     # CALVIN's control rate
 SUBSTEPS = PHYSICS_HZ // CONTROL_HZ  # 12 physics steps per action
@@ -44,7 +42,7 @@ WORKSPACE_LOW = np.array([0.15, -0.45, 0.01])    # grasp-point targets are clamp
 WORKSPACE_HIGH = np.array([0.80, 0.45, 0.40])    # the fingertips, 9 mm below, stay off the table
 SCENES = ("A", "B", "C", "D")
 EVAL_SEED_OFFSET = 1_000_000        # evaluation chain i uses seed EVAL_SEED_OFFSET + i
-FORMAT_VERSION = 2                  # of the demonstration file; bump when its keys or the expert change (2: GRASP_HOLD 8 -> 2)
+FORMAT_VERSION = 2                  # of the demonstration file; bump when its keys or the expert change
 STEP_BUDGET = 160                   # control steps per subtask in evaluation: ~2x the expert's longest
 
 # Geometry (m). Fixtures sit at fixed places per scene; every one keeps its orientation.
@@ -57,11 +55,8 @@ SLIDER_TRAVEL = 0.20                # the sliding door moves to the left (-y)
 SWITCH_TRAVEL = 0.06                # the light switch slides away from the robot (+x)
 BUTTON_TRAVEL = 0.015               # the button is pressed down (-z)
 BUTTON_TRIGGER = 0.009              # the LED toggles when the button goes deeper than this
-# Oracle thresholds, CALVIN-like (CALVIN: 0.12 m on its drawer, 0.15 m on its slider, a lift of 0.05 m).
-DRAWER_SUCCESS = 0.08
-SLIDER_SUCCESS = 0.15
-PUSH_SUCCESS = 0.06
-LIFT_SUCCESS = 0.05
+# Oracle thresholds (m), CALVIN-like (CALVIN: 0.12 m on its drawer, 0.15 m on its slider, a lift of 0.05 m).
+DRAWER_SUCCESS, SLIDER_SUCCESS, PUSH_SUCCESS, LIFT_SUCCESS = 0.08, 0.15, 0.06, 0.05
 
 # Scene variants differ as CALVIN's do: table colour and where the fixtures stand (xy of each base).
 SCENE_LAYOUTS = {
@@ -72,15 +67,15 @@ SCENE_LAYOUTS = {
 }
 BLOCK_COLOURS = {"red": (0.85, 0.15, 0.15, 1), "blue": (0.15, 0.3, 0.85, 1), "pink": (0.95, 0.5, 0.75, 1)}
 
+
 class FileError(ValueError):
     """A data or checkpoint file that is missing, truncated, corrupt, stale or of the wrong kind. Its message
     is one line that names the file and what to do; the command-line tools print it without a traceback."""
 
 
 def atomic_write(path, write):
-    """Write `path` atomically: write(tmp) fills a temporary file beside it, which is then renamed over `path`,
-    so a crash never leaves a truncated file. The temporary name keeps the extension (savefig, PIL and
-    np.savez choose the format by it). The one writer of checkpoints, data, JSON and pictures."""
+    """Write `path` atomically: write(tmp) fills a temporary file beside it, then renamed over `path`, so a crash
+    never leaves a truncated file. tmp keeps the extension (savefig, PIL and np.savez choose the format by it)."""
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
     root, ext = os.path.splitext(path)
     tmp = f"{root}.tmp{os.getpid()}{ext}"
@@ -93,9 +88,7 @@ def atomic_write(path, write):
     return path
 
 
-# ---------------------------------------------------------------------------------------------
-# 2. tasks and chains (CALVIN's symbolic conditions and effects)
-# ---------------------------------------------------------------------------------------------
+# 2. tasks and chains (CALVIN's symbolic conditions and effects) ------------------------------------------
 @dataclasses.dataclass(frozen=True)
 class Task:
     name: str
@@ -194,9 +187,8 @@ def task_success(task, start, now):
     if name.startswith("move_slider"):
         d = now["slider"] - start["slider"]
         return d > SLIDER_SUCCESS if name.endswith("left") else d < -SLIDER_SUCCESS
-    if name.endswith("_led") or name.endswith("_lightbulb"):
-        key = "led" if name.endswith("_led") else "lightbulb"
-        want = 1 if name.startswith("turn_on") else 0
+    if name.startswith("turn_"):  # turn_on_led, turn_off_lightbulb, ...: the state key is the last word
+        key, want = name.split("_")[-1], 1 if name.startswith("turn_on") else 0
         return start[key] != want and now[key] == want
     colour = name.split("_")[1]
     b0, b1 = start["blocks"][colour], now["blocks"][colour]
@@ -216,12 +208,10 @@ def symbolic_state(s):
     return sym
 
 
-# ---------------------------------------------------------------------------------------------
-# 3. the scene
-# ---------------------------------------------------------------------------------------------
+# 3. the scene -------------------------------------------------------------------------------------------
 def low_poly_panda_urdf():
     """The Panda URDF with its visual meshes pointed at the collision meshes: ~100k triangles fewer for
-    TinyRenderer to draw every step. Written once into the temp folder."""
+    TinyRenderer to draw every step. Written once into the temp folder; returns its path."""
     root = os.path.join(pybullet_data.getDataPath(), "franka_panda")
     path = os.path.join(tempfile.gettempdir(), f"dtp_panda_low_poly_{zlib.crc32(root.encode()):08x}.urdf")
     if not os.path.exists(path):
@@ -234,12 +224,12 @@ def low_poly_panda_urdf():
 
 def _boxes(client, parts):
     """One compound shape from (half_extents, centre, rgba) boxes; returns (collision id, visual id)."""
-    half = [h for h, _, _ in parts]
-    centre = [c for _, c, _ in parts]
-    col = p.createCollisionShapeArray([p.GEOM_BOX] * len(parts), halfExtents=half, collisionFramePositions=centre,
+    half, centre, rgba = map(list, zip(*parts))
+    kinds = [p.GEOM_BOX] * len(parts)
+    col = p.createCollisionShapeArray(kinds, halfExtents=half, collisionFramePositions=centre,
                                       physicsClientId=client)
-    vis = p.createVisualShapeArray([p.GEOM_BOX] * len(parts), halfExtents=half, visualFramePositions=centre,
-                                   rgbaColors=[c for _, _, c in parts], physicsClientId=client)
+    vis = p.createVisualShapeArray(kinds, halfExtents=half, visualFramePositions=centre, rgbaColors=rgba,
+                                   physicsClientId=client)
     return col, vis
 
 
@@ -267,26 +257,19 @@ SLIDER_POST_Z = 0.06
 def build_fixtures(client, layout):
     """Drawer, sliding door, button + LED, switch + bulb. Returns {name: body id}."""
     ids = {}
-    ids["drawer"] = _fixture(client, layout["drawer"],
-        [((0.08, 0.09, 0.05), (0, 0, 0.05), GREY)],
-        [((0.08, 0.08, 0.035), (-0.01, 0, 0.045), WOOD),                      # the drawer box
+    ids["drawer"] = _fixture(client, layout["drawer"], [((0.08, 0.09, 0.05), (0, 0, 0.05), GREY)],
+        [((0.08, 0.08, 0.035), (-0.01, 0, 0.045), WOOD),                          # the drawer box
          ((0.0275, 0.006, 0.006), (-0.09 - 0.0275, -0.045, DRAWER_BAR_Z), DARK),  # two posts
          ((0.0275, 0.006, 0.006), (-0.09 - 0.0275, 0.045, DRAWER_BAR_Z), DARK),
-         ((0.0075, 0.06, 0.0075), (DRAWER_BAR_X, 0, DRAWER_BAR_Z), DARK)],     # the bar the fingers hook
+         ((0.0075, 0.06, 0.0075), (DRAWER_BAR_X, 0, DRAWER_BAR_Z), DARK)],        # the bar the fingers hook
         [0, 0, 0], [-1, 0, 0])
-    ids["slider"] = _fixture(client, layout["slider"],
-        [((0.03, 0.22, 0.055), (0, 0, 0.055), GREY)],
+    ids["slider"] = _fixture(client, layout["slider"], [((0.03, 0.22, 0.055), (0, 0, 0.055), GREY)],
         [((0.01, 0.10, 0.045), (SLIDER_DOOR_X, 0, 0.055), WOOD),
-         ((0.03, 0.01, 0.015), (SLIDER_POST_X, 0, SLIDER_POST_Z), DARK)],
-        [0, 0.10, 0], [0, -1, 0])                                             # q = 0: door on the right
-    ids["button"] = _fixture(client, layout["button"],
-        [((0.04, 0.04, 0.015), (0, 0, 0.015), GREY)],
-        [((0.02, 0.02, 0.01), (0, 0, 0.04), (0.1, 0.6, 0.1, 1))],
-        [0, 0, 0], [0, 0, -1], mass=0.05)
-    ids["switch"] = _fixture(client, layout["switch"],
-        [((0.05, 0.025, 0.01), (0, 0, 0.01), GREY)],
-        [((0.012, 0.015, 0.025), (-0.03, 0, 0.045), (0.9, 0.8, 0.2, 1))],
-        [0, 0, 0], [1, 0, 0], mass=0.05)
+         ((0.03, 0.01, 0.015), (SLIDER_POST_X, 0, SLIDER_POST_Z), DARK)], [0, 0.10, 0], [0, -1, 0])  # q = 0: right
+    ids["button"] = _fixture(client, layout["button"], [((0.04, 0.04, 0.015), (0, 0, 0.015), GREY)],
+        [((0.02, 0.02, 0.01), (0, 0, 0.04), (0.1, 0.6, 0.1, 1))], [0, 0, 0], [0, 0, -1], mass=0.05)
+    ids["switch"] = _fixture(client, layout["switch"], [((0.05, 0.025, 0.01), (0, 0, 0.01), GREY)],
+        [((0.012, 0.015, 0.025), (-0.03, 0, 0.045), (0.9, 0.8, 0.2, 1))], [0, 0, 0], [1, 0, 0], mass=0.05)
     for name, travel in (("drawer", DRAWER_TRAVEL), ("slider", SLIDER_TRAVEL), ("button", BUTTON_TRAVEL),
                          ("switch", SWITCH_TRAVEL)):
         p.changeDynamics(ids[name], 0, jointLowerLimit=0.0, jointUpperLimit=travel, physicsClientId=client)
@@ -295,13 +278,13 @@ def build_fixtures(client, layout):
         p.setJointMotorControl2(ids[name], 0, p.VELOCITY_CONTROL, targetVelocity=0, force=force, physicsClientId=client)
     p.setJointMotorControl2(ids["button"], 0, p.POSITION_CONTROL, targetPosition=0, force=3.0, physicsClientId=client)
     # The LED and the bulb are visual-only bodies (nothing can bump into them) beside their controls.
-    bx, by = layout["button"]
-    sx, sy = layout["switch"]
-    for name, xyz, radius in (("led", (bx + 0.07, by, 0.02), 0.018), ("bulb", (sx + 0.02, sy + np.sign(sy) * 0.07, 0.12), 0.03)):
+    (bx, by), (sx, sy) = layout["button"], layout["switch"]
+    bulb_x, bulb_y = sx + 0.02, sy + np.sign(sy) * 0.07  # on a post beside the switch, on the table's outer side
+    for name, xyz, radius in (("led", (bx + 0.07, by, 0.02), 0.018), ("bulb", (bulb_x, bulb_y, 0.12), 0.03)):
         vis = p.createVisualShape(p.GEOM_SPHERE, radius=radius, physicsClientId=client)
         ids[name] = p.createMultiBody(0, -1, vis, basePosition=xyz, physicsClientId=client)
     post = p.createVisualShape(p.GEOM_CYLINDER, radius=0.006, length=0.09, rgbaColor=GREY, physicsClientId=client)
-    p.createMultiBody(0, -1, post, basePosition=(sx + 0.02, sy + np.sign(sy) * 0.07, 0.045), physicsClientId=client)
+    p.createMultiBody(0, -1, post, basePosition=(bulb_x, bulb_y, 0.045), physicsClientId=client)
     return ids
 
 
@@ -321,15 +304,14 @@ class Camera:
         gl_view = np.array(self.view).reshape(4, 4).T                     # PyBullet's matrices are column-major
         self.extrinsics = np.diag([1.0, -1.0, -1.0, 1.0]) @ gl_view       # OpenGL camera (y up, -z ahead) -> OpenCV
         f = self.image_size / (2 * math.tan(math.radians(self.fov_deg) / 2))  # the fov is vertical
-        # TinyRenderer puts pixel centres at (column, row + 1) of the ideal pinhole with the principal point at
-        # the image centre (measured against a sphere's mask); shifting the principal point by half a pixel
-        # makes pixel (row, column) span [column, column + 1) x [row, row + 1).
+        # TinyRenderer puts pixel centres at (column, row + 1) of the ideal pinhole centred on the image (measured
+        # on a sphere's mask); a half-pixel shift of the centre makes pixel (row, col) cover [col, col+1) x [row, row+1).
         c = self.image_size / 2
         self.intrinsics = np.array([[f, 0, c + 0.5], [0, f, c - 0.5], [0, 0, 1.0]])
 
     def render(self, client, background, segmentation=False):
-        """(H, W, 3) uint8 rgb with `background` (rgb 0..1) where nothing is drawn, and the (H, W) body-id
-        mask when `segmentation`."""
+        """(H, W, 3) uint8 rgb, `background` (rgb 0..1) where nothing is drawn; with `segmentation` also the
+        (H, W) body-id mask."""
         flags = 0 if segmentation else p.ER_NO_SEGMENTATION_MASK
         size = (self.image_size, self.image_size)
         _, _, rgb, depth, seg = p.getCameraImage(*size, self.view, self.proj, renderer=p.ER_TINY_RENDERER,
@@ -339,11 +321,8 @@ class Camera:
         return (rgb, np.reshape(seg, size)) if segmentation else rgb
 
 
-# ---------------------------------------------------------------------------------------------
-# 4. the environment
-# ---------------------------------------------------------------------------------------------
-ARM_JOINTS = list(range(7))
-FINGER_JOINTS = [9, 10]
+# 4. the environment -------------------------------------------------------------------------------------
+ARM_JOINTS, FINGER_JOINTS = list(range(7)), [9, 10]  # the Panda URDF's joint indices
 GRASP_LINK = 11                                     # panda_grasptarget: between the finger pads
 Q_DOWN = p.getQuaternionFromEuler([math.pi, 0, 0])  # gripper pointing down, fingers closing along y
 HOME_XYZ = (0.30, 0.0, 0.18)
@@ -368,8 +347,7 @@ class TabletopEnv:
     def __init__(self, scene="A", image_size=64):
         if scene not in SCENES:
             raise ValueError(f"unknown scene {scene!r}; expected one of {SCENES}")
-        self.scene, self.image_size = scene, image_size
-        self.layout = SCENE_LAYOUTS[scene]
+        self.scene, self.image_size, self.layout = scene, image_size, SCENE_LAYOUTS[scene]
         self.client = p.connect(p.DIRECT)
         self.camera = Camera(image_size)
         self.urdf = low_poly_panda_urdf()
@@ -387,8 +365,7 @@ class TabletopEnv:
         p.resetSimulation(physicsClientId=c)
         p.setGravity(0, 0, -9.81, physicsClientId=c)
         p.setTimeStep(1.0 / PHYSICS_HZ, physicsClientId=c)
-        # The table is invisible: render() paints it into the empty pixels, which saves a third of the
-        # rendering time (TinyRenderer's cost is mostly filled pixels; a lit plane has one colour anyway).
+        # The table is invisible and render() paints its colour into the empty pixels: TinyRenderer pays per pixel.
         col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.8, 1.0, 0.02], physicsClientId=c)
         self.table = p.createMultiBody(0, col, -1, [0.4, 0, -0.02], physicsClientId=c)
         p.changeVisualShape(self.table, -1, rgbaColor=[0, 0, 0, 0], physicsClientId=c)  # else its collision box is drawn
@@ -397,7 +374,9 @@ class TabletopEnv:
         self.robot = p.loadURDF(self.urdf, useFixedBase=True, physicsClientId=c)
         for j, q in zip(ARM_JOINTS + FINGER_JOINTS, HOME_Q + [FINGER_OPEN_M] * 2):
             p.resetJointState(self.robot, j, q, physicsClientId=c)
-        self._colour_robot()
+        for link in range(-1, 12):  # a white arm, a dark hand and fingers
+            rgba = DARK if link in (8, 9, 10) else (0.92, 0.92, 0.92, 1)
+            p.changeVisualShape(self.robot, link, rgbaColor=rgba, physicsClientId=c)
         # A gear constraint couples the fingers (PyBullet's panda grasp example): symmetric, firm grasps.
         gear = p.createConstraint(self.robot, 9, self.robot, 10, p.JOINT_GEAR, [1, 0, 0], [0, 0, 0], [0, 0, 0],
                                   physicsClientId=c)
@@ -405,15 +384,14 @@ class TabletopEnv:
         for j in FINGER_JOINTS:  # friction multiplies across a contact: 1.5 x 1.0 holds a cube
             p.changeDynamics(self.robot, j, lateralFriction=1.5, frictionAnchor=True, physicsClientId=c)
         self.fixtures = build_fixtures(c, self.layout)
-        # Bodies that rest on or hang above the table never need contacts with it: ~40 % less physics time.
+        # Bodies that rest on or hang above the table never need contacts with it, which saves physics time.
         p.setCollisionFilterPair(self.robot, self.table, -1, -1, 0, physicsClientId=c)
         for name in ("drawer", "slider", "button", "switch"):
             p.setCollisionFilterPair(self.fixtures[name], self.table, 0, -1, 0, physicsClientId=c)
         self._set_fixture_state(sym)
         self.blocks = self._place_blocks(sym["block_rows"], rng)
         self.gripper_cmd = 1.0
-        # Start the arm at rest at the home pose: HOME_Q only seeds the IK, and holding an IK target from
-        # HOME_Q's own pose would make the first action of every chain a 12 cm jump.
+        # Start at rest where the IK puts HOME_XYZ: from HOME_Q itself (the IK's seed) the first action jumps 12 cm.
         home = self._ik(np.array(HOME_XYZ), Q_DOWN)
         for j, q in zip(ARM_JOINTS, home):
             p.resetJointState(self.robot, j, q, physicsClientId=c)
@@ -421,11 +399,6 @@ class TabletopEnv:
         for _ in range(SUBSTEPS):
             p.stepSimulation(physicsClientId=c)
         return self._obs(), {"initial_state": sym}
-
-    def _colour_robot(self):
-        for link in range(-1, 12):
-            rgba = DARK if link in (8, 9, 10) else (0.92, 0.92, 0.92, 1)
-            p.changeVisualShape(self.robot, link, rgbaColor=rgba, physicsClientId=self.client)
 
     def _set_fixture_state(self, sym):
         c, f = self.client, self.fixtures
@@ -436,22 +409,21 @@ class TabletopEnv:
         self._update_lights()
 
     def _place_blocks(self, rows, rng):
-        blocks = {}
+        c, half, blocks = self.client, [BLOCK_HALF] * 3, {}
         for colour, row_x in zip(rows, BLOCK_ROWS_X):
             xyz = [row_x + rng.uniform(-0.01, 0.01), rng.uniform(-BLOCK_Y_RANGE, BLOCK_Y_RANGE), BLOCK_HALF]
             quat = p.getQuaternionFromEuler([0, 0, rng.uniform(-BLOCK_YAW_RAD, BLOCK_YAW_RAD)])
-            col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[BLOCK_HALF] * 3, physicsClientId=self.client)
-            vis = p.createVisualShape(p.GEOM_BOX, halfExtents=[BLOCK_HALF] * 3, rgbaColor=BLOCK_COLOURS[colour],
-                                      physicsClientId=self.client)
-            blocks[colour] = p.createMultiBody(0.1, col, vis, xyz, quat, physicsClientId=self.client)
-            p.changeDynamics(blocks[colour], -1, lateralFriction=1.0, physicsClientId=self.client)
+            col = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=c)
+            rgba = BLOCK_COLOURS[colour]
+            vis = p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=rgba, physicsClientId=c)
+            blocks[colour] = p.createMultiBody(0.1, col, vis, xyz, quat, physicsClientId=c)
+            p.changeDynamics(blocks[colour], -1, lateralFriction=1.0, physicsClientId=c)
         return blocks
 
     # -- acting --
     def _ik(self, xyz, quat):
-        q = p.calculateInverseKinematics(self.robot, GRASP_LINK, xyz.tolist(), quat, jointDamping=[0.01] * 9,
-                                         physicsClientId=self.client)
-        return q[:7]
+        return p.calculateInverseKinematics(self.robot, GRASP_LINK, xyz.tolist(), quat, jointDamping=[0.01] * 9,
+                                            physicsClientId=self.client)[:7]
 
     def _hold_arm(self, q):
         p.setJointMotorControlArray(self.robot, ARM_JOINTS, p.POSITION_CONTROL, targetPositions=q,
@@ -523,8 +495,7 @@ class TabletopEnv:
     def scene_state(self):
         """A snapshot for the oracle: fixture joint positions (m), led / lightbulb (0/1), block poses."""
         joint = lambda name: p.getJointState(self.fixtures[name], 0, physicsClientId=self.client)[0]
-        held = self.held_block()
-        blocks = {}
+        held, blocks = self.held_block(), {}
         for colour, body in self.blocks.items():
             pos, quat = p.getBasePositionAndOrientation(body, physicsClientId=self.client)
             blocks[colour] = {"pos": list(pos), "quat": list(quat), "grasped": held == colour}
@@ -532,9 +503,7 @@ class TabletopEnv:
                 "button": joint("button"), "led": self.led, "lightbulb": self.bulb, "blocks": blocks}
 
 
-# ---------------------------------------------------------------------------------------------
-# 5. the scripted expert
-# ---------------------------------------------------------------------------------------------
+# 5. the scripted expert ---------------------------------------------------------------------------------
 TRAVEL_Z = 0.14          # the grasp point travels at this height between fixtures (m)
 EXPERT_SPEED = 0.7       # action units per step: 1.4 cm per step, 28 cm/s, in straight lines
 REACHED_M = 0.004        # a waypoint counts as reached within this distance
@@ -543,9 +512,7 @@ FINGER_HALF_X = 0.0135   # the fingers' half thickness along x
 FINGER_TIP_BELOW = 0.009 # fingertips sit this far below the grasp point (measured on the button)
 BLOCK_REACH = BLOCK_HALF * (math.cos(BLOCK_YAW_RAD) + math.sin(BLOCK_YAW_RAD))  # a yawed cube's half extent
 PUSH_DISTANCE = 0.09     # how far the expert pushes a block (success at PUSH_SUCCESS)
-GRASP_HOLD = 2           # control steps the expert holds still after closing on (or letting go of) a block: the
-                         # fingers settle in one step, and a longer wait is a pause that a policy seeing 4 frames
-                         # of the same still state cannot time (README, "What we found")
+GRASP_HOLD = 2           # steps held after a grasp or release: fingers settle in one; a longer pause is unobservable
 OPEN, CLOSE = 1.0, -1.0
 
 
@@ -559,6 +526,7 @@ class Expert:
 
     def reset(self, task, instruction=None):
         self.task = as_task(task)
+        self.grip = OPEN if self.task.name.startswith("lift") else CLOSE  # a lift descends with open fingers
         self.plan = self._clear_plan()  # [(xyz, gripper, hold steps after reaching)]
         self.looked = False             # the task's own waypoints are planned once the gripper is clear
         self.i, self.waited = 0, 0
@@ -581,9 +549,6 @@ class Expert:
         turn = np.clip(-euler / ROT_STEP_RAD, -1, 1)  # undo any drift back to pointing down
         return np.concatenate([move, turn, [grip]]).astype(np.float32)
 
-    def _grip(self):
-        return OPEN if self.task.name.startswith("lift") else CLOSE
-
     def _clear_plan(self):
         """Put down a block lifted in the previous subtask, then rise straight up to TRAVEL_Z."""
         e, plan = self.env.ee_position(), []
@@ -592,14 +557,14 @@ class Expert:
             down = np.array([e[0], e[1], BLOCK_HALF + 0.004])
             plan += [(down, CLOSE, 0), (down, OPEN, GRASP_HOLD)]
         # Rise with the fingers open after a put-down, so they do not grab the block again.
-        plan.append((np.array([e[0], e[1], TRAVEL_Z]), OPEN if held else self._grip(), 0))
+        plan.append((np.array([e[0], e[1], TRAVEL_Z]), OPEN if held else self.grip, 0))
         return plan
 
     def _task_plan(self):
         """From above the scene: travel at TRAVEL_Z, descend, do the task."""
         approach, act = self._approach_and_act(self.task.name, self.env.scene_state())
-        grip = self._grip()
-        return [(np.array([approach[0], approach[1], TRAVEL_Z]), grip, 0), (np.array(approach), grip, 0)] + act
+        above = np.array([approach[0], approach[1], TRAVEL_Z])
+        return [(above, self.grip, 0), (np.array(approach), self.grip, 0)] + act
 
     def _approach_and_act(self, name, s):
         """Where to descend to, and the waypoints that do the task from there."""
@@ -608,11 +573,9 @@ class Expert:
             bar = lambda q: L["drawer"][0] - q + DRAWER_BAR_X   # the handle bar's x at drawer position q
             y, z = L["drawer"][1], DRAWER_BAR_Z - 0.005
             if name == "open_drawer":  # hook the bar from behind, pull towards the robot
-                start = bar(s["drawer"]) + 0.0075 + 0.0275
-                end = bar(DRAWER_TRAVEL - 0.005) + 0.0075 + FINGER_HALF_X
+                start, end = bar(s["drawer"]) + 0.0075 + 0.0275, bar(DRAWER_TRAVEL - 0.005) + 0.0075 + FINGER_HALF_X
             else:                       # push the bar from the robot's side
-                start = bar(s["drawer"]) - 0.0075 - FINGER_HALF_X - 0.015
-                end = bar(0.005) - 0.0075 - FINGER_HALF_X
+                start, end = bar(s["drawer"]) - 0.0075 - FINGER_HALF_X - 0.015, bar(0.005) - 0.0075 - FINGER_HALF_X
             return (start, y, z), [(np.array([end, y, z]), CLOSE, 0)]
         if name.startswith("move_slider"):
             post = lambda q: L["slider"][1] + 0.10 - q   # the handle post's y at door position q
@@ -644,23 +607,19 @@ class Expert:
         side = BLOCK_REACH + FINGER_HALF_Y
         sign = 1.0 if name.endswith("left") else -1.0   # left is -y: start on the +y side
         z = 0.022  # fingertips 13 mm above the table: push low, the cube must not tip
-        start = by + sign * (side + 0.012)
-        end = by - sign * (PUSH_DISTANCE - side)
+        start, end = by + sign * (side + 0.012), by - sign * (PUSH_DISTANCE - side)
         return (bx, start, z), [(np.array([bx, end, z]), CLOSE, 0)]
 
 
-# ---------------------------------------------------------------------------------------------
-# 6. the subtask loop, demonstrations
-# ---------------------------------------------------------------------------------------------
+# 6. the subtask loop, demonstrations --------------------------------------------------------------------
 DEMO_KEYS = ("format_version", "image_size", "task_names", "rgb", "state", "action", "ee_xyz", "seg_start",
              "seg_end", "seg_task", "seg_instruction", "seg_scene", "seg_chain", "intrinsics", "extrinsics")
 
 
 def run_subtask(env, agent, task, instruction, obs, *, step_budget=STEP_BUDGET, record=None):
-    """Play one subtask: `agent` (reset(task, instruction), act(obs) -> action) acts until the oracle says
-    success or the budget runs out. record: None, or a dict of lists to which every step appends the keys it
-    holds of the frame acted on: "rgb", "state", "action", "ee_xyz" (the grasp point's world xyz).
-    Returns (success, steps taken, the last observation)."""
+    """Play one subtask: `agent` (reset(task, instruction), act(obs) -> action) acts until the oracle says success
+    or the budget runs out. record: None, or a dict of lists; each step appends the frame acted on to those of
+    "rgb", "state", "action", "ee_xyz" (grasp point's world xyz) it holds. Returns (success, steps, last obs)."""
     start = env.scene_state()
     agent.reset(task, instruction)
     for step in range(1, step_budget + 1):
@@ -677,14 +636,12 @@ def run_subtask(env, agent, task, instruction, obs, *, step_budget=STEP_BUDGET, 
 
 
 def run_chain(env, chain, agent, *, seed, step_budget=STEP_BUDGET, record=None):
-    """One chain with CALVIN's protocol: one reset into the chain's initial state, then its subtasks in order
-    with no reset in between (the robot carries on from where the last one left it), the oracle checked
-    after every step, and the chain stops at the first failure. The phrasings are drawn from `seed`, so the
-    expert's demonstrations and the evaluation ask alike. Returns one dict per subtask attempted:
-    {"task", "instruction", "success", "steps"}."""
+    """One chain with CALVIN's protocol: one reset into the chain's initial state, then its subtasks in order with
+    no reset in between (the robot carries on from where the last one left it), the oracle checked after every
+    step, stopping at the first failure. Phrasings are drawn from `seed`, so demonstrations and evaluation ask
+    alike. Returns one {"task", "instruction", "success", "steps"} dict per subtask attempted."""
     obs, _ = env.reset(seed=seed, options={"initial_state": chain.initial_state})
-    rng = np.random.default_rng(seed)
-    subtasks = []
+    rng, subtasks = np.random.default_rng(seed), []
     for task in chain.tasks:
         instruction = instruction_for(task, rng)
         ok, steps, obs = run_subtask(env, agent, task, instruction, obs, step_budget=step_budget, record=record)
@@ -758,9 +715,7 @@ def load_demonstrations(path):
     return data
 
 
-# ---------------------------------------------------------------------------------------------
-# 7. command line
-# ---------------------------------------------------------------------------------------------
+# 7. command line ----------------------------------------------------------------------------------------
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--collect", metavar="PATH", required=True, help="collect the expert's demonstrations into this .npz")
