@@ -3,8 +3,8 @@ Franka scene, the tasks and their oracle, instruction chains, the scripted exper
 (`run_subtask`, `run_chain`) that collection, evaluation and diagnosis share, demonstrations, and the one
 atomic file writer (`atomic_write`) every file that writes uses. It imports no other file of the project.
 
-    python sim.py --collect data/demos.npz --chains 20 --scenes A,B,C   # the expert's demonstrations
-    python evaluate.py --policy expert --chains 20                      # the expert's CALVIN table
+    python train.py --stage dtm --scenes=A,B,C     # collects the expert's demonstrations when data/ lacks them
+    python evaluate.py --policy expert --chains 20   # the expert's CALVIN table
 
 World frame: the robot base is at the origin on the table top (z = 0), x points away from the robot,
 y to the robot's left. The static camera faces the robot from across the table, so "left" and "right"
@@ -15,7 +15,6 @@ Tasks, grouped into CALVIN's categories (one task per category in a chain):
     led        turn_on_led, turn_off_led (the button)    lightbulb turn_on_lightbulb, turn_off_lightbulb (the switch)
     push       push_<colour>_block_left / _right         lift      lift_<colour>_block_table
 """
-import argparse
 import dataclasses
 import math
 import os
@@ -197,15 +196,6 @@ def task_success(task, start, now):
         return dz > LIFT_SUCCESS and b1["grasped"]
     on_table = abs(dz) < 0.01 and not b1["grasped"]
     return on_table and (dy < -PUSH_SUCCESS if name.endswith("left") else dy > PUSH_SUCCESS)
-
-
-def symbolic_state(s):
-    """The symbolic state (as in a Chain) that a scene state from env.scene_state() is in."""
-    sym = {"drawer": "open" if s["drawer"] > DRAWER_TRAVEL / 2 else "closed",
-           "slider": "left" if s["slider"] > SLIDER_TRAVEL / 2 else "right", "led": s["led"], "lightbulb": s["lightbulb"]}
-    for colour, b in s["blocks"].items():
-        sym[f"{colour}_block"] = "lifted" if b["grasped"] and b["pos"][2] > BLOCK_HALF + LIFT_SUCCESS / 2 else "table"
-    return sym
 
 
 # 3. the scene -------------------------------------------------------------------------------------------
@@ -414,8 +404,7 @@ class TabletopEnv:
             xyz = [row_x + rng.uniform(-0.01, 0.01), rng.uniform(-BLOCK_Y_RANGE, BLOCK_Y_RANGE), BLOCK_HALF]
             quat = p.getQuaternionFromEuler([0, 0, rng.uniform(-BLOCK_YAW_RAD, BLOCK_YAW_RAD)])
             col = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=c)
-            rgba = BLOCK_COLOURS[colour]
-            vis = p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=rgba, physicsClientId=c)
+            vis = p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=BLOCK_COLOURS[colour], physicsClientId=c)
             blocks[colour] = p.createMultiBody(0.1, col, vis, xyz, quat, physicsClientId=c)
             p.changeDynamics(blocks[colour], -1, lateralFriction=1.0, physicsClientId=c)
         return blocks
@@ -474,12 +463,10 @@ class TabletopEnv:
         """(3,) world xyz of the grasp point (between the finger pads)."""
         return self._grasp_pose()[0]
 
-    def gripper_opening(self):
-        return sum(p.getJointState(self.robot, j, physicsClientId=self.client)[0] for j in FINGER_JOINTS)
-
     def _obs(self):
         xyz, euler = self._grasp_pose()
-        state = np.concatenate([xyz, euler, [self.gripper_opening()]]).astype(np.float32)
+        opening = sum(p.getJointState(self.robot, j, physicsClientId=self.client)[0] for j in FINGER_JOINTS)
+        state = np.concatenate([xyz, euler, [opening]]).astype(np.float32)
         return {"rgb": self.render(), "state": state}
 
     def render(self):
@@ -579,16 +566,14 @@ class Expert:
             return (start, y, z), [(np.array([end, y, z]), CLOSE, 0)]
         if name.startswith("move_slider"):
             post = lambda q: L["slider"][1] + 0.10 - q   # the handle post's y at door position q
-            x, z = L["slider"][0] + SLIDER_POST_X - 0.01, SLIDER_POST_Z + 0.005
-            side = 0.01 + FINGER_HALF_Y
+            x, z, side = L["slider"][0] + SLIDER_POST_X - 0.01, SLIDER_POST_Z + 0.005, 0.01 + FINGER_HALF_Y
             if name.endswith("left"):
                 start, end = post(s["slider"]) + side + 0.015, post(SLIDER_TRAVEL - 0.005) + side
             else:
                 start, end = post(s["slider"]) - side - 0.015, post(0.005) - side
             return (x, start, z), [(np.array([x, end, z]), CLOSE, 0)]
         if name.endswith("_led"):       # press the button (top at z = 0.05) by 13 mm, hold, let it go
-            bx, by = L["button"]
-            top = 0.05 + FINGER_TIP_BELOW
+            (bx, by), top = L["button"], 0.05 + FINGER_TIP_BELOW
             return (bx, by, top + 0.01), [(np.array([bx, by, top - 0.013]), CLOSE, 2),
                                           (np.array([bx, by, top + 0.03]), CLOSE, 0)]
         if name.endswith("_lightbulb"):
@@ -679,8 +664,7 @@ def collect_demonstrations(path, *, n_chains, scenes=("A",), image_size=64, seed
     camera = envs[scenes[0]].camera
     for env in envs.values():
         env.close()
-    data = dict(format_version=np.array(FORMAT_VERSION), image_size=np.array(image_size),
-                task_names=np.array(TASK_NAMES),
+    data = dict(format_version=np.array(FORMAT_VERSION), image_size=np.array(image_size), task_names=np.array(TASK_NAMES),
                 rgb=np.array(frames["rgb"], np.uint8).reshape(-1, image_size, image_size, 3),
                 state=np.array(frames["state"], np.float32).reshape(-1, 7),
                 action=np.array(frames["action"], np.float32).reshape(-1, 7),
@@ -694,9 +678,9 @@ def collect_demonstrations(path, *, n_chains, scenes=("A",), image_size=64, seed
 
 def load_demonstrations(path):
     """The arrays of a file written by collect_demonstrations, checked; a FileError if missing, stale, truncated."""
-    again = f"delete it and collect again (python sim.py --collect {path} --chains N)"
+    again = "delete it and collect again (python train.py --stage dtm collects what is missing)"
     if not os.path.exists(path):
-        raise FileError(f"{path} does not exist: collect it with python sim.py --collect {path} --chains N")
+        raise FileError(f"{path} does not exist: python train.py --stage dtm collects it")
     try:
         with np.load(path, allow_pickle=False) as f:
             data = {k: f[k] for k in f.files}
@@ -713,26 +697,3 @@ def load_demonstrations(path):
             (len(data["seg_end"]) and data["seg_end"][-1] != T):
         raise FileError(f"{path} is inconsistent (frames and segments disagree); {again}")
     return data
-
-
-# 7. command line ----------------------------------------------------------------------------------------
-def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--collect", metavar="PATH", required=True, help="collect the expert's demonstrations into this .npz")
-    parser.add_argument("--chains", type=int, default=20, help="number of chains to collect")
-    parser.add_argument("--scenes", default="A", help="comma-separated scenes to cycle through (default A)")
-    parser.add_argument("--seed", type=int, default=0, help="first chain seed")
-    parser.add_argument("--image-size", type=int, default=64)
-    args = parser.parse_args(argv)
-    scenes = tuple(args.scenes.split(","))
-    bad = [s for s in scenes if s not in SCENES]
-    if bad:
-        parser.error(f"unknown scenes {bad}; choose from {SCENES}")
-    if args.chains < 1 or not 0 <= args.seed <= EVAL_SEED_OFFSET - args.chains:
-        parser.error(f"need --chains >= 1 and 0 <= --seed, --seed + --chains <= {EVAL_SEED_OFFSET} (the evaluation seeds)")
-    collect_demonstrations(args.collect, n_chains=args.chains, scenes=scenes, image_size=args.image_size, seed=args.seed)
-    print(f"wrote {args.collect}")
-
-
-if __name__ == "__main__":
-    main()

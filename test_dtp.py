@@ -14,6 +14,15 @@ import sim  # noqa: E402
 from dtm import project_points  # noqa: E402
 
 
+def symbolic_state(s):
+    """The symbolic state (as in a sim.Chain) that a scene state from env.scene_state() is in."""
+    sym = {"drawer": "open" if s["drawer"] > sim.DRAWER_TRAVEL / 2 else "closed",
+           "slider": "left" if s["slider"] > sim.SLIDER_TRAVEL / 2 else "right", "led": s["led"], "lightbulb": s["lightbulb"]}
+    for colour, b in s["blocks"].items():
+        sym[f"{colour}_block"] = "lifted" if b["grasped"] and b["pos"][2] > sim.BLOCK_HALF + sim.LIFT_SUCCESS / 2 else "table"
+    return sym
+
+
 def _state_for(task, seed):
     """A chain's initial state, changed so that `task`'s precondition holds."""
     state = dict(sim.sample_chain(seed).initial_state)
@@ -54,8 +63,8 @@ def test_oracle_says_no_when_another_task_was_done(expert_runs):
         assert sim.task_success(task, start, now)
         wrong = [other for other in sim.TASK_NAMES if other != task and sim.task_success(other, start, now)]
         assert not wrong, f"after {task} the oracle also accepts {wrong}"
-        assert sim.symbolic_state(now)[next(iter(sim.TASKS[task].condition))] == \
-            sim.apply_effect(sim.symbolic_state(start), task)[next(iter(sim.TASKS[task].condition))]
+        assert symbolic_state(now)[next(iter(sim.TASKS[task].condition))] == \
+            sim.apply_effect(symbolic_state(start), task)[next(iter(sim.TASKS[task].condition))]
 
 
 def test_tasks_and_chains_follow_calvins_rules():
@@ -77,7 +86,7 @@ def test_tasks_and_chains_follow_calvins_rules():
     for seed in range(4):
         chain = sim.sample_chain(seed)
         env.reset(seed=seed, options={"initial_state": chain.initial_state})
-        sym = sim.symbolic_state(env.scene_state())
+        sym = symbolic_state(env.scene_state())
         assert all(chain.initial_state[k] == v for k, v in sym.items()), (sym, chain.initial_state)
     env.close()
 
