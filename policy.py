@@ -1,22 +1,15 @@
 r"""Stage 2 (paper Section III-D): the Diffusion Trajectory-guided Policy, a GR-1-style causal transformer.
-It owns the policy network, its loss (Eq. 7), its config `PolicyConfig` and presets, its checkpoint loader
-`load_policy` and the closed-loop runner `PolicyRunner`.
 
     pi(l, o_{t-h:t}, s_{t-h:t}, p_{t:T}) -> a_t                                        (Eq. 1)
 
-In: an instruction l, the last h static-camera frames o and robot states s of the current subtask, and
-the 2D end-effector trajectory p_{t:T} (N pixel points, normalised to [-1, 1]; labels from dtm.make_labels
-while training, the DTM's samples at test time). Out: the action a_t (6 relative arm dims in [-1, 1] and
-the gripper, +1 open / -1 close), plus the auxiliary predictions L_traj and L_video are computed on.
-With `use_traj=False` the same network without trajectory tokens is the GR-1 baseline (no video
-pre-training). As in the paper the vision encoder is frozen; here it carries the DTM's trained weights.
-Training feeds the current label p_{t:T} of every step (Sec. III-D): the rest of the recorded path from the
-gripper's pixel. At test time the DTM plans once per subtask and evaluate.py feeds the rest of that plan from
-the gripper's pixel at every step (evaluate.remaining_plan).
+In: an instruction l, the last h static-camera frames o and robot states s of the subtask, and the 2D end-effector
+trajectory p_{t:T} (N pixels in [-1, 1]) from the gripper's pixel on: the rest of the recorded path while training
+(dtm.make_labels), of the DTM's once-per-subtask plan at test time. Out: the action a_t and the predictions of L_traj
+and L_video. use_traj=False drops the trajectory tokens: the GR-1 baseline (no video pre-training).
 
     python train.py --stage policy            # train the DTP -> runs/policy.pt  (--no-traj: the baseline)
 
-Token layout of one timestep (GR-1's, ../shared/DESIGN.md), S tokens; h timesteps are flattened in order:
+Token layout of one timestep (GR-1's), S tokens; h timesteps are flattened in order:
 
     inputs                                       | queries (nothing attends to them)
     [lang] [state] [img x M] [traj x R]          | [TRAJ x R] [ACT] [OBS x Q]
@@ -31,15 +24,11 @@ Attention mask over the flattened sequence (row = query position, column = key p
     t   inputs    ####    ....       ####    ....       query token sees the inputs of its own and all
     t   queries   ####    ....       ####    \...       earlier timesteps, plus itself ('\'), nothing else.
 
-How we read "[TRAJ] before [ACT]" (Sec. III-D: "trajectory tokens are generated prior to action tokens")
-together with GR-1's rule that no token attends to the query tokens: the [ACT] query cannot read the
-[TRAJ] queries' outputs, so the trajectory reaches the action through the trajectory latents, which [ACT]
-attends to; L_traj on the [TRAJ] outputs supervises the diffusion trajectory resampler that makes those
-latents. [TRAJ] is still placed before [ACT] in the layout, as the paper orders them.
+Our reading of "[TRAJ] before [ACT]" (Sec. III-D) given GR-1's rule that no token attends to a query: [TRAJ] sits
+before [ACT]; [ACT] reads the trajectory via the [traj] latents, and L_traj on [TRAJ] trains the resampler making them.
 
-Shape letters: B batch, H history steps (the paper's h), S tokens per step, P image patch tokens,
-M image latents, N trajectory points, R trajectory latents, Q [OBS] queries, L instruction tokens,
-D width, I image side (pixels), V side of the predicted video frame.
+Shape letters: B batch, H history steps (the paper's h), S tokens per step, P image patch tokens, M image latents,
+N trajectory points, R trajectory latents, Q [OBS] queries, L instruction tokens, D width, I image side, V video side.
 """
 import dataclasses
 import math
@@ -90,9 +79,9 @@ class PolicyConfig:
     seed: int = 0  # seed of initialisation and batch sampling (the same for DTP and baseline)
 
     def __post_init__(self):
-        for name in ("image_size", "image_dim", "vocab_size", "max_len", "history", "n_points", "dim", "n_layers", "n_heads",
-                     "n_img_latents", "n_traj_latents", "n_obs_queries", "video_size", "batch_size", "steps",
-                     "log_every", "val_every"):
+        for name in ("image_size", "image_dim", "vocab_size", "max_len", "history", "n_points", "dim", "n_layers",
+                     "n_heads", "n_img_latents", "n_traj_latents", "n_obs_queries", "video_size", "batch_size",
+                     "steps", "log_every", "val_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"PolicyConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.dim % self.n_heads:
@@ -114,11 +103,7 @@ class PolicyConfig:
             raise ValueError(f"PolicyConfig: huber_beta ({self.huber_beta}) and lr ({self.lr}) must be > 0")
 
 
-# Named presets override a few fields of the tiny defaults, as dtm.DTM_PRESETS of the same names.
-PRESETS = {
-    "tiny": {},
-    "table2": dict(dim=96, n_layers=3, n_img_latents=6, steps=5000),
-}
+PRESETS = {"tiny": {}, "table2": dict(dim=96, n_layers=3, n_img_latents=6, steps=5000)}  # as dtm.DTM_PRESETS
 
 
 def state_features(state):
@@ -147,8 +132,7 @@ class Block(nn.Module):
 
 
 class PerceiverResampler(nn.Module):
-    """n_latents learned latents cross-attend to a variable set of tokens (B, X, D) -> (B, n_latents, D).
-    As in Flamingo, the keys are the tokens and the latents themselves."""
+    """Flamingo's: n_latents learned latents attend to the tokens (B, X, D) and themselves -> (B, n_latents, D)."""
 
     def __init__(self, *, dim, n_latents, n_heads):
         super().__init__()
@@ -165,9 +149,8 @@ class PerceiverResampler(nn.Module):
 
 
 class TrajectoryResampler(nn.Module):
-    """The diffusion trajectory resampler (Sec. III-D): N point tokens of p_{t:T} -> R latents.
-    Each point token also sees its displacement from the first point (the current end-effector pixel), so
-    "where to move next" is one linear map away; the paper does not say how points are embedded."""
+    """The diffusion trajectory resampler (Sec. III-D): N point tokens of p_{t:T} -> R latents. The paper does not
+    say how points are embedded; each also sees its offset from the first (the gripper's pixel): where to move next."""
 
     def __init__(self, *, dim, n_points, n_latents, n_heads):
         super().__init__()
@@ -182,8 +165,7 @@ class TrajectoryResampler(nn.Module):
 
 
 class StateEncoder(nn.Module):
-    """Robot state s_t (7: xyz, Euler, gripper) -> one token, after the dataset's normalisation; an MLP, as
-    GR-1 feeds the state to linear layers."""
+    """Robot state s_t (7: xyz, Euler, gripper) -> one token after the dataset's normalisation (an MLP, as GR-1)."""
 
     def __init__(self, dim):
         super().__init__()
@@ -195,9 +177,7 @@ class StateEncoder(nn.Module):
         """states (T, 7): the training frames; stored in the checkpoint with the weights."""
         features = state_features(torch.as_tensor(states, dtype=torch.float32))  # (T, 10)
         self.mean.copy_(features.mean(0))
-        # The expert keeps the gripper pointing down, so the angles' sin and cos hardly vary in the data, and
-        # dividing by their std would make a closed-loop wobble of 0.01 rad a 10-sigma input. The floor keeps
-        # such noise small; of the positions (std 4-20 cm) only the height is raised to it, a plain rescaling.
+        # The gripper points down, so the angles' sin and cos hardly vary: their raw std would magnify jitter.
         self.std.copy_(features.std(0).clamp(min=STD_FLOOR))
 
     def forward(self, state):
@@ -213,10 +193,7 @@ class DTPPolicy(nn.Module):
         super().__init__()
         self.config = c = config
         D = c.dim
-        # The paper's frozen MAE and CLIP cannot be downloaded here. The vision encoder stays frozen as in
-        # the paper, with the weights of the DTM's image encoder (stage 1, the same demonstrations; train.py
-        # copies them in): frozen features can be computed once per frame, which makes training faster
-        # on a CPU. The text encoder is dtm's, trained from scratch with the policy.
+        # No MAE/CLIP weights can be downloaded: the frozen vision encoder is the DTM's, text trains from scratch.
         self.image_encoder = ImageEncoder(image_size=c.image_size, dim=c.image_dim).requires_grad_(False)
         self.image_proj = nn.Linear(c.image_dim, D)
         self.image_resampler = PerceiverResampler(dim=D, n_latents=c.n_img_latents, n_heads=c.n_heads)
@@ -229,8 +206,7 @@ class DTPPolicy(nn.Module):
             self.traj_resampler = TrajectoryResampler(dim=D, n_points=c.n_points, n_latents=R, n_heads=c.n_heads)
             self.traj_queries = nn.Parameter(0.02 * torch.randn(R, D))
             self.traj_head = nn.Linear(D, 2 * c.n_points // R)  # each [TRAJ] query -> N / R points
-        # Slots of one timestep: [lang] [state] [img x M] [traj x R] | [TRAJ x R] [ACT] [OBS x Q].
-        self.n_inputs = 2 + c.n_img_latents + R
+        self.n_inputs = 2 + c.n_img_latents + R  # slots [lang] [state] [img x M] [traj x R], then the queries
         self.traj_slots = slice(self.n_inputs, self.n_inputs + R)
         self.act_slot = self.n_inputs + R
         self.obs_slots = slice(self.act_slot + 1, self.act_slot + 1 + c.n_obs_queries)
@@ -245,8 +221,7 @@ class DTPPolicy(nn.Module):
         self.register_buffer("mask", self.attention_mask(c.history), persistent=False)
 
     def attention_mask(self, H):
-        """(H*S, H*S) bool, True = row may attend to column: causal across timesteps, inputs of a timestep
-        see each other, and nobody attends to a query token except the query itself."""
+        """(H*S, H*S) bool, True = row may attend to column: the picture in the module docstring."""
         step = torch.arange(H * self.S) // self.S  # (H*S,) timestep of each token
         is_query = (torch.arange(H * self.S) % self.S) >= self.n_inputs  # (H*S,)
         causal = step[None, :] <= step[:, None]  # (H*S, H*S)
@@ -259,12 +234,9 @@ class DTPPolicy(nn.Module):
 
     def embed_steps(self, patches, state, lang, ntraj=None):
         """The S tokens of each timestep, before time/slot embeddings (PolicyRunner caches them).
-
-        patches (B, H, P, image_dim) = encode_images(rgb); state (B, H, 7) raw; lang (B, D) =
-        text_encoder(tokens (B, L)); ntraj (B, H, N, 2) normalised p_{t:T} of each timestep (ignored by the
-        baseline). Returns (B, H, S, D)."""
-        B, H = patches.shape[:2]
-        D = self.config.dim
+        patches (B, H, P, image_dim) = encode_images(rgb); state (B, H, 7) raw; lang (B, D) = text_encoder(tokens);
+        ntraj (B, H, N, 2) normalised p_{t:T} of each timestep (ignored by the baseline). Returns (B, H, S, D)."""
+        (B, H), D = patches.shape[:2], self.config.dim
         img = self.image_resampler(self.image_proj(patches.flatten(0, 1))).view(B, H, -1, D)  # (B, H, M, D)
         lang = lang[:, None, None].expand(B, H, 1, D)  # (B, H, 1, D)
         state = self.state_encoder(state)[:, :, None]  # (B, H, 1, D)
@@ -282,12 +254,10 @@ class DTPPolicy(nn.Module):
         return torch.cat(steps, 2)  # (B, H, S, D)
 
     def transformer(self, x, valid=None):
-        """x (B, H', S, D) from embed_steps, H' <= history (the last H' timestep embeddings are used, so a
-        short history at a subtask start equals a padded one); valid (B, H') bool, False = padding.
-        Returns the final hidden states (B, H', S, D)."""
+        """x (B, H', S, D) from embed_steps, H' <= history (given the last H' step embeddings, so a short history equals
+        a padded one); valid (B, H') bool, False = padding. Returns the final hidden states (B, H', S, D)."""
         B, H, S, D = x.shape
-        x = x + self.step_pos[self.config.history - H:, None] + self.slot_pos  # (B, H', S, D)
-        x = x.reshape(B, H * S, D)  # (B, H'*S, D)
+        x = (x + self.step_pos[self.config.history - H:, None] + self.slot_pos).reshape(B, H * S, D)  # (B, H'*S, D)
         allowed = self.mask[: H * S, : H * S]  # (H'*S, H'*S)
         if valid is not None:  # padded timesteps are never attended to (each padded token sees only itself)
             key = valid.repeat_interleave(S, 1)[:, None, None, :]  # (B, 1, 1, H'*S)
@@ -319,16 +289,14 @@ class DTPPolicy(nn.Module):
 
 def policy_loss(out, action, video, ntraj, valid, config):
     """Eq. (7): L_DTP = w_traj L_traj + w_action L_action + w_video L_video, averaged over valid timesteps.
-
     out: the dict of DTPPolicy.forward; action (B, H, 7) with the gripper in {-1, +1}; video (B, H, 3, V, V)
     the static frame video_ahead steps later; ntraj (B, H, N, 2) the labels p_{t:T}; valid (B, H) bool.
     Returns a dict of scalars: "loss", "action", "arm", "gripper", "video", and "traj" for the DTP."""
     if action.shape[-1] != 7 or action.shape[:2] != out["arm"].shape[:2]:
         raise ValueError(f"action must be (B, H, 7) to match the predictions {tuple(out['arm'].shape[:2])}, got {tuple(action.shape)}")
     w = valid.float()  # (B, H)
-    n = w.sum().clamp(min=1)
-    arm = F.smooth_l1_loss(out["arm"], action[..., :6], reduction="none", beta=config.huber_beta)  # (B, H, 6)
-    arm = (arm.mean(-1) * w).sum() / n
+    n = w.sum().clamp(min=1)  # valid timesteps
+    arm = (F.smooth_l1_loss(out["arm"], action[..., :6], reduction="none", beta=config.huber_beta).mean(-1) * w).sum() / n
     gripper_open = (action[..., 6] > 0).float()  # (B, H) BCE target: 1 = open
     gripper = (F.binary_cross_entropy_with_logits(out["gripper_logit"], gripper_open, reduction="none") * w).sum() / n
     l_video = (F.mse_loss(out["video"], video, reduction="none").mean((-3, -2, -1)) * w).sum() / n
@@ -353,10 +321,9 @@ def load_policy(path, device="cpu"):
     retrain = "python train.py --stage policy [--no-traj]"
     ckpt = read_checkpoint(path, CHECKPOINT_FORMAT, retrain)
     try:
-        config = PolicyConfig(**ckpt["config"])
+        config, vocab = PolicyConfig(**ckpt["config"]), Vocabulary.from_dict(ckpt["vocab"])
         policy = DTPPolicy(config)
         policy.load_state_dict(ckpt["model"])
-        vocab = Vocabulary.from_dict(ckpt["vocab"])
     except (TypeError, ValueError, RuntimeError, KeyError) as err:  # fields or weights of another version
         raise FileError(f"{path} was written by another configuration of policy.py ({type(err).__name__}: "
                         f"{str(err).splitlines()[0][:120]}); retrain with: {retrain}") from None
@@ -365,14 +332,12 @@ def load_policy(path, device="cpu"):
 
 # ---- inference ----
 class PolicyRunner:
-    """Closed-loop use: reset(instruction) at each subtask start (GR-1 clears the history there), then
-    act(rgb, state, traj) once per control step. Each step's tokens are cached, so one step costs one image
-    encoding plus one pass of the transformer over the last `history` steps."""
+    """Closed-loop use: reset(instruction) at each subtask start (GR-1 clears the history there), then act(rgb, state,
+    traj) once per control step; one step costs one image encoding and one transformer pass (its tokens are cached)."""
 
     def __init__(self, policy, vocab, device="cpu"):
-        self.policy, self.vocab, self.device = policy.eval(), vocab, torch.device(device)
-        self.config = policy.config
-        self.steps = deque(maxlen=self.config.history)
+        self.policy, self.vocab, self.device, self.config = policy.eval(), vocab, torch.device(device), policy.config
+        self.steps = deque(maxlen=self.config.history)  # embed_steps of this subtask's last `history` steps
 
     @torch.inference_mode()  # no autograd bookkeeping: faster than no_grad at batch 1
     def reset(self, instruction):
@@ -382,15 +347,13 @@ class PolicyRunner:
 
     @torch.inference_mode()
     def act(self, rgb, state, traj=None):
-        """rgb (I, I, 3) uint8; state (7,); traj (N, 2) normalised p_{t:T} from the DTM, or None to keep the
-        last one given in this subtask (the baseline ignores it). Returns the action (7,) float32,
-        gripper in {-1, +1}."""
+        """rgb (I, I, 3) uint8; state (7,); traj (N, 2) normalised p_{t:T} from the DTM, or None to keep the last
+        one of this subtask (the baseline ignores it). Returns the action (7,) float32, gripper in {-1, +1}."""
         c = self.config
         rgb, state = np.asarray(rgb), np.asarray(state, dtype=np.float32)
-        if rgb.shape != (c.image_size, c.image_size, 3):
-            raise ValueError(f"rgb must be ({c.image_size}, {c.image_size}, 3) uint8, got {rgb.shape}")
-        if state.shape != (7,):
-            raise ValueError(f"state must be (7,), got {state.shape}")
+        if rgb.shape != (c.image_size, c.image_size, 3) or state.shape != (7,):
+            raise ValueError(f"rgb must be ({c.image_size}, {c.image_size}, 3) uint8 and state must be (7,), "
+                             f"got {rgb.shape} and {state.shape}")
         if traj is not None:
             traj = torch.as_tensor(np.asarray(traj, dtype=np.float32))
             if traj.shape != (c.n_points, 2):
@@ -404,5 +367,4 @@ class PolicyRunner:
         self.steps.append(self.policy.embed_steps(patches, state, self.lang, self.ntraj))  # (1, 1, S, D)
         out = self.policy.heads(self.policy.transformer(torch.cat(list(self.steps), 1)))  # H' = steps so far
         arm = out["arm"][0, -1].cpu().numpy()  # (6,)
-        gripper = 1.0 if out["gripper_logit"][0, -1].item() > 0 else -1.0
-        return np.append(arm, gripper).astype(np.float32)  # (7,)
+        return np.append(arm, 1.0 if out["gripper_logit"][0, -1].item() > 0 else -1.0).astype(np.float32)  # (7,)

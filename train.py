@@ -1,22 +1,21 @@
-"""Training for both stages of the Diffusion Trajectory-guided Policy (paper Section III). It owns the two
-training loops, the DTM's colour augmentation, the policy's training windows and the command line that
-maps onto the stages' config dataclasses (dtm.DTMConfig, policy.PolicyConfig).
+"""Training for both stages of the Diffusion Trajectory-guided Policy (paper Section III): the two training loops,
+the DTM's colour augmentation, the policy's training windows and the command line, which maps onto the stages'
+config dataclasses (dtm.DTMConfig, policy.PolicyConfig): tiny CPU settings are the defaults, `--preset NAME` picks
+a bigger named preset and `--key=value` overrides any field (unknown keys are rejected).
 
     python train.py --stage dtm                  # stage 1 (Sec. III-C): the Diffusion Trajectory Model -> runs/dtm.pt
     python train.py --stage policy               # stage 2 (Sec. III-D): the DTP policy                -> runs/policy.pt
     python train.py --stage policy --no-traj     # the GR-1 baseline (no trajectory tokens)          -> runs/policy_baseline.pt
 
-Tiny CPU settings are the defaults; `--preset NAME` selects a bigger named preset and `--key=value`
-overrides any field of the stage's config dataclass (unknown keys are rejected). Stage 1 collects the
-demonstrations through sim.py when data/demos_<preset>.npz does not exist yet; stage 2 trains on the
-demonstrations the DTM in runs/dtm.pt was trained on.
+Stage 1 collects the demonstrations through sim.py when data/demos_<preset>.npz does not exist yet; stage 2 trains
+on those of runs/dtm.pt. Shape letters: B batch, T frames, S segments, F held-out frames, N trajectory points,
+L instruction tokens, C block colours, I image side; stage 2 as in policy.py (H history steps, P patches, V video side).
 """
 import argparse
 import copy
 import dataclasses
 import math
 import os
-import sys
 import time
 
 import matplotlib
@@ -48,27 +47,24 @@ def check_finite(step, terms):
 
 def apply_overrides(config, overrides):
     """Apply `--key=value` strings to a config dataclass, type-checked; unknown keys raise SystemExit."""
-    fields = {f.name: f for f in dataclasses.fields(config)}
-    changes = {}
+    names, changes = {f.name for f in dataclasses.fields(config)}, {}
     for item in overrides:
         if not item.startswith("--") or "=" not in item:
             raise SystemExit(f"error: expected --key=value, got {item!r}")
         key, value = item[2:].split("=", 1)
         key = key.replace("-", "_")
-        if key not in fields:
-            raise SystemExit(f"error: unknown config key {key!r}; valid keys: {', '.join(sorted(fields))}")
+        if key not in names:
+            raise SystemExit(f"error: unknown config key {key!r}; valid keys: {', '.join(sorted(names))}")
         current = getattr(config, key)
         try:
             if isinstance(current, bool):
-                if value.lower() not in ("true", "false", "1", "0"):
-                    raise ValueError(value)
-                changes[key] = value.lower() in ("true", "1")
+                changes[key] = {"true": True, "1": True, "false": False, "0": False}[value.lower()]
             elif isinstance(current, tuple):
                 changes[key] = tuple(type(current[0])(v) if current else v for v in value.split(",") if v)
             else:
                 changes[key] = type(current)(value)
-        except ValueError:
-            raise SystemExit(f"error: --{key} expects a {type(current).__name__}, got {value!r}")
+        except (KeyError, ValueError):
+            raise SystemExit(f"error: --{key} expects a {type(current).__name__}, got {value!r}") from None
     try:
         return dataclasses.replace(config, **changes)  # re-runs __post_init__ checks
     except ValueError as err:  # a value of the right type that the config refuses: say which, no traceback
@@ -78,28 +74,27 @@ def apply_overrides(config, overrides):
 # ---- stage 1: dtm ----
 def load_or_collect_demos(path, *, n_chains, scenes, image_size):
     """The demonstrations at `path`, collected with sim.py's expert first when the file does not exist."""
-    if not os.path.exists(path):
+    if os.path.exists(path):
+        print(f"using the existing {path} (delete it to collect again with other n_chains / scenes)")
+    else:
         print(f"{path} not found: collecting {n_chains} chains in scene(s) {','.join(scenes)} at {image_size} px")
         sim.collect_demonstrations(path, n_chains=n_chains, scenes=scenes, image_size=image_size, progress=True)
-    else:
-        print(f"using the existing {path} (delete it to collect again with other n_chains / scenes)")
     demos = sim.load_demonstrations(path)  # a stale or truncated file raises a clear error here
-    if int(demos["image_size"]) != image_size:
-        raise sim.FileError(f"{path} holds {int(demos['image_size'])} px frames but image_size={image_size}; "
-                            f"delete it or pass --image_size={int(demos['image_size'])}")
+    size = int(demos["image_size"])
+    if size != image_size:
+        raise sim.FileError(f"{path} holds {size} px frames but image_size={image_size}; delete it or pass --image_size={size}")
     return demos
 
 
 def dtm_errors(model, rgb, tokens, ntraj, *, method, steps, seed, chunk=256, inpaint=False):
-    """ADE and FDE in pixels of the DTM's samples against the labels: rgb (F, 3, H, W) uint8, tokens (F, L),
-    ntraj (F, N, 2). ADE = mean distance over the N points, FDE = distance of the last point; both averaged.
-    inpaint: give the sampler the true first point p_t (known from the robot state at test time)."""
+    """ADE and FDE in pixels of the DTM's samples against the labels: rgb (F, 3, I, I) in [0, 1], tokens (F, L),
+    ntraj (F, N, 2) -> ((ADE, FDE), samples (F, N, 2)). ADE = mean distance over the N points, FDE = distance of the
+    last point; both averaged. inpaint: give the sampler the true first point p_t (known from the robot state)."""
     generator = torch.Generator(device=rgb.device).manual_seed(seed)
-    samples = torch.cat([model.sample(rgb[i:i + chunk].float() / 255.0, tokens[i:i + chunk], method=method,
-                                      steps=steps, generator=generator, start=ntraj[i:i + chunk, 0] if inpaint else None)
+    samples = torch.cat([model.sample(rgb[i:i + chunk], tokens[i:i + chunk], method=method, steps=steps,
+                                      generator=generator, start=ntraj[i:i + chunk, 0] if inpaint else None)
                          for i in range(0, len(rgb), chunk)])  # (F, N, 2)
-    return pixel_errors(dtm.denormalise_pixels(samples, model.image_size),
-                        dtm.denormalise_pixels(ntraj, model.image_size)), samples
+    return pixel_errors(dtm.denormalise_pixels(samples, model.image_size), dtm.denormalise_pixels(ntraj, model.image_size)), samples
 
 
 def pixel_errors(uv, uv_true):
@@ -109,32 +104,25 @@ def pixel_errors(uv, uv_true):
 
 
 def save_trajectory_grid(path, rgb, titles, ntraj, samples, suptitle, heat=None, ends=None):
-    """Trajectories drawn over their frames: true p_{t:T} white dashed (dot: the current pixel) and, in colours,
-    generated ones (Fig. 6 of the paper in miniature). rgb (F, H, W, 3) uint8; ntraj (F, N, 2) and
-    samples (F, S, N, 2) normalised, S >= 0 samples per frame. Optional: heat (F, h, w), the DTM's grounding
-    heat map, shaded over the frame, and ends (F, 2) normalised, its predicted end point, a red cross."""
-    size = rgb.shape[1]
-    cols = 4
-    rows = (len(rgb) + cols - 1) // cols
-    fig, axes = plt.subplots(rows, cols, figsize=(2.6 * cols, 2.9 * rows), squeeze=False)
+    """Trajectories over their frames (Fig. 6 of the paper in miniature): true p_{t:T} white dashed (dot: the current
+    pixel), generated ones in colours. rgb (F, I, I, 3) uint8; ntraj (F, N, 2) and samples (F, S, N, 2) normalised,
+    S >= 0 per frame. Optional: heat (F, I, I), the DTM's grounding heat map, shaded; ends (F, 2), its end point, a red x."""
+    size, rows = rgb.shape[1], math.ceil(len(rgb) / 4)
+    fig, axes = plt.subplots(rows, 4, figsize=(2.6 * 4, 2.9 * rows), squeeze=False)
     for ax in axes.flat:
         ax.axis("off")
     for k, (ax, image, text, true, gen) in enumerate(zip(axes.flat, rgb, titles, ntraj, samples)):
         ax.imshow(image, extent=(0, size, size, 0))  # pixel (u, v) covers [u, u + 1) x [v, v + 1)
         if heat is not None:  # cyan where a pixel holds >= 1 % of the heat map's mass, fading below
-            h = np.asarray(heat[k], np.float64)
-            overlay = np.zeros((*h.shape, 4))
-            overlay[..., 1:3], overlay[..., 3] = 1.0, 0.9 * np.clip(h / 0.01, 0.0, 1.0)
-            ax.imshow(overlay, extent=(0, size, size, 0))
+            a = 0.9 * np.clip(np.asarray(heat[k], np.float64) / 0.01, 0.0, 1.0)  # (I, I) opacity
+            ax.imshow(np.dstack([np.zeros_like(a), np.ones_like(a), np.ones_like(a), a]), extent=(0, size, size, 0))  # rgba
         if ends is not None:
-            u, v = dtm.denormalise_pixels(np.asarray(ends[k]), size)
-            ax.plot(u, v, "x", color="red", ms=7, mew=2)
+            ax.plot(*dtm.denormalise_pixels(np.asarray(ends[k]), size), "x", color="red", ms=7, mew=2)
         for g, colour in zip(gen, ("yellow", "cyan", "magenta", "orange")):
-            uv = dtm.denormalise_pixels(g, size)  # (N, 2)
-            ax.plot(uv[:, 0], uv[:, 1], "-", color=colour, lw=1.2)
+            ax.plot(*dtm.denormalise_pixels(g, size).T, "-", color=colour, lw=1.2)
         uv = dtm.denormalise_pixels(true, size)  # (N, 2)
-        ax.plot(uv[:, 0], uv[:, 1], "--", color="white", lw=1.5, marker=".", ms=3)
-        ax.plot(uv[0, 0], uv[0, 1], "o", color="white", ms=4)
+        ax.plot(*uv.T, "--", color="white", lw=1.5, marker=".", ms=3)
+        ax.plot(*uv[0], "o", color="white", ms=4)
         ax.set_title(text, fontsize=7)
     fig.suptitle(suptitle, fontsize=8)
     fig.tight_layout()
@@ -143,23 +131,20 @@ def save_trajectory_grid(path, rgb, titles, ntraj, samples, suptitle, heat=None,
 
 
 def dtm_table(model, rgb, tokens, ntraj, task_mean, *, ddim_steps, seed):
-    """Print and return ADE / FDE (pixels) of DDPM-K and DDIM samples and of two baselines on held-out frames.
-    rgb (F, 3, H, W) uint8, tokens (F, L), ntraj (F, N, 2) labels, task_mean (F, N, 2) the mean training
-    trajectory of each frame's task. Baseline 2: a straight line from the current pixel (the label's first
-    point, which a policy knows from the robot state) to the task's mean end point."""
-    size, N = model.image_size, ntraj.shape[1]
-    line = torch.linspace(0.0, 1.0, N, device=ntraj.device)[None, :, None]  # (1, N, 1)
-    start, end = ntraj[:, :1], task_mean[:, -1:]  # (F, 1, 2) each
+    """Print and return {name: {"ade_px", "fde_px"}} of DDPM-K and DDIM samples and of two baselines on held-out frames:
+    rgb (F, 3, I, I) in [0, 1], tokens (F, L), ntraj (F, N, 2) labels, task_mean (F, N, 2) the mean training trajectory
+    of each frame's task. Baseline 2: a straight line from the current pixel (known from the robot state) to the task's mean end."""
     rows = []
     for method, steps, inpaint in (("ddpm", None, False), ("ddim", ddim_steps, False), ("ddim", ddim_steps, True)):
         t0 = time.time()
         (ade, fde), _ = dtm_errors(model, rgb, tokens, ntraj, method=method, steps=steps, seed=seed, inpaint=inpaint)
         name = f"DTM, DDPM-{model.scheduler.K}" if method == "ddpm" else f"DTM, DDIM-{steps}"
-        name += ", p_t inpainted" if inpaint else ""
-        rows.append((name, ade, fde, (time.time() - t0) / len(rgb) * 1000))
-    for name, guess in (("mean training trajectory of the task", task_mean),
-                        ("straight line to the task's mean end", start + line * (end - start))):
-        rows.append((name, *pixel_errors(dtm.denormalise_pixels(guess, size), dtm.denormalise_pixels(ntraj, size)), None))
+        rows.append((name + (", p_t inpainted" if inpaint else ""), ade, fde, (time.time() - t0) / len(rgb) * 1000))
+    start, end = ntraj[:, :1], task_mean[:, -1:]  # (F, 1, 2) each
+    line = start + torch.linspace(0.0, 1.0, ntraj.shape[1], device=ntraj.device)[None, :, None] * (end - start)  # (F, N, 2)
+    uv_true = dtm.denormalise_pixels(ntraj, model.image_size)  # (F, N, 2)
+    for name, guess in (("mean training trajectory of the task", task_mean), ("straight line to the task's mean end", line)):
+        rows.append((name, *pixel_errors(dtm.denormalise_pixels(guess, model.image_size), uv_true), None))
     print(f"{'method':40s} {'ADE px':>7s} {'FDE px':>7s} {'ms/frame':>9s}")
     for name, ade, fde, ms in rows:
         print(f"{name:40s} {ade:7.2f} {fde:7.2f} " + (f"{ms:9.1f}" if ms is not None else ""))
@@ -167,22 +152,17 @@ def dtm_table(model, rgb, tokens, ntraj, task_mean, *, ddim_steps, seed):
 
 
 def recolour_blocks(rgb, tokens, perm, colours, colour_tokens):
-    """The DTM's training augmentation: repaint the blocks of each frame in a permutation of their colours and
-    rename the instruction's colour word alike, so that only the word tells which block is meant.
-
-    rgb (B, 3, H, W) float in [0, 1]; tokens (B, L) long; perm (B, C) long: block colour i becomes colour
-    perm[b, i]; colours (C, 3) the blocks' rgb (sim.BLOCK_COLOURS); colour_tokens (C,) the ids of their words.
-    TinyRenderer shades a flat-coloured face by one factor s per pixel, so a pixel belongs to the block of
-    colour c when x / c is the same s in all three channels (to the uint8 rounding); it is repainted s c'.
-    Against PyBullet's own render of the recoloured scene (the test): the same pixels, colours within 4 of
-    255 (TinyRenderer's shading is not exactly a product, so s read from one colour is ~1 % off for another).
-    Why: without it the DTM learned each training layout's block positions instead of the colour words.
-    Returns the new (rgb, tokens)."""
+    """The DTM's training augmentation: repaint each frame's blocks in a permutation of their colours and rename the
+    instruction's colour word alike, so that only the word tells which block is meant (without it the DTM learned
+    each training layout's block positions instead of the colour words). rgb (B, 3, I, I) in [0, 1]; tokens (B, L);
+    perm (B, C): block colour i becomes perm[b, i]; colours (C, 3) the rgb of sim.BLOCK_COLOURS; colour_tokens (C,)
+    their words' ids -> the new (rgb, tokens). TinyRenderer shades a flat-coloured face by one factor s per pixel: a
+    pixel is of the block of colour c when x / c is the same s in all channels (to uint8 rounding); it becomes s c'."""
     out, new_tokens = rgb.clone(), tokens.clone()
     for i in range(len(colours)):
         c = colours[i].view(1, 3, 1, 1)                                          # (1, 3, 1, 1)
-        ratio = rgb / c                                                          # (B, 3, H, W)
-        s = ratio[:, colours[i].argmax()].unsqueeze(1)                           # (B, 1, H, W) shading, from c's brightest channel
+        ratio = rgb / c                                                          # (B, 3, I, I)
+        s = ratio[:, colours[i].argmax()].unsqueeze(1)                           # (B, 1, I, I) shading, from c's brightest channel
         is_block = ((ratio - s).abs() <= 0.03 * s + 1.0 / (255 * c.min())).all(1, keepdim=True) & (s > 0.2)
         out = torch.where(is_block, (s * colours[perm[:, i]].view(-1, 3, 1, 1)).clamp(0.0, 1.0), out)
         new_tokens = torch.where(tokens == colour_tokens[i], colour_tokens[perm[:, i]].unsqueeze(1), new_tokens)
@@ -190,7 +170,7 @@ def recolour_blocks(rgb, tokens, perm, colours, colour_tokens):
 
 
 def train_dtm(preset, overrides, device):
-    """Stage 1: label the demonstrations, train the DTM with Eq. (6), evaluate it against baselines, save it."""
+    """Stage 1: label the demonstrations, train the DTM (Eq. 6), compare it with baselines, save it; returns the table."""
     if preset not in dtm.DTM_PRESETS:
         raise SystemExit(f"error: unknown preset {preset!r}; choose one of {', '.join(dtm.DTM_PRESETS)}")
     config = apply_overrides(dtm.DTMConfig(**dtm.DTM_PRESETS[preset]), overrides)
@@ -203,31 +183,26 @@ def train_dtm(preset, overrides, device):
     seg_start, seg_end = demos["seg_start"], demos["seg_end"]
     ntraj_all = dtm.make_labels(demos["ee_xyz"], seg_start, seg_end, demos["intrinsics"], demos["extrinsics"],
                                 config.image_size, config.n_points)  # (T, N, 2)
-    frame_seg = np.zeros(len(ntraj_all), np.int64)  # (T,) segment of each frame
-    for s, (start, end) in enumerate(zip(seg_start, seg_end)):
-        frame_seg[start:end] = s
+    frame_seg = np.repeat(np.arange(len(seg_start)), seg_end - seg_start)  # (T,) segment of each frame
     chains = np.unique(demos["seg_chain"])
     if len(chains) < 2:
         raise SystemExit(f"error: {path} holds {len(chains)} chain(s); need >= 2 to hold some out (raise --n_chains)")
     val_chains = chains[-max(1, round(config.val_fraction * len(chains))):]  # the last chains: never trained on
     is_val = np.isin(demos["seg_chain"][frame_seg], val_chains)  # (T,)
     train_idx, val_idx = np.flatnonzero(~is_val), np.flatnonzero(is_val)
-    # The vocabulary covers every phrasing sim.py can ask, not only those drawn in the demonstrations.
-    vocab = dtm.Vocabulary.build([str(s) for s in demos["seg_instruction"]] +
+    vocab = dtm.Vocabulary.build([str(s) for s in demos["seg_instruction"]] +  # and every phrasing sim.py can ask
                                  [text for task in sim.TASKS.values() for text in task.instructions])
     colours = torch.tensor([rgba[:3] for rgba in sim.BLOCK_COLOURS.values()], device=device)  # (C, 3)
     colour_tokens = torch.stack([vocab.encode(c)[0] for c in sim.BLOCK_COLOURS]).to(device)   # (C,) the words' ids
-    rgb_all = torch.from_numpy(demos["rgb"]).permute(0, 3, 1, 2).to(device)  # (T, 3, H, W) uint8
+    rgb_all = torch.from_numpy(demos["rgb"]).permute(0, 3, 1, 2).to(device)  # (T, 3, I, I) uint8
     tokens_seg = torch.stack([vocab.encode(str(s)) for s in demos["seg_instruction"]]).to(device)  # (S, L)
-    ntraj_t = torch.from_numpy(ntraj_all).to(device)  # (T, N, 2)
-    frame_seg_t = torch.from_numpy(frame_seg).to(device)  # (T,)
-    print(f"data: {path}: {len(ntraj_all)} frames, {len(seg_start)} segments, {len(chains)} chains; "
-          f"train {len(train_idx)} frames, held out {len(val_idx)} frames of {len(val_chains)} chains; "
-          f"vocabulary {len(vocab)} words")
+    ntraj_t, frame_seg_t = torch.from_numpy(ntraj_all).to(device), torch.from_numpy(frame_seg).to(device)  # (T, N, 2), (T,)
+    print(f"data: {path}: {len(ntraj_all)} frames, {len(seg_start)} segments, {len(chains)} chains; train {len(train_idx)} "
+          f"frames, held out {len(val_idx)} frames of {len(val_chains)} chains; vocabulary {len(vocab)} words")
 
     def batch(idx):
         idx = torch.as_tensor(idx, device=device)
-        return rgb_all[idx], tokens_seg[frame_seg_t[idx]], ntraj_t[idx]  # (B, 3, H, W) uint8, (B, L), (B, N, 2)
+        return rgb_all[idx].float() / 255.0, tokens_seg[frame_seg_t[idx]], ntraj_t[idx]  # (B, 3, I, I) in [0, 1], (B, L), (B, N, 2)
 
     # The labels of two training segments at four moments each: p_{t:T} shrinks towards the segment's end.
     shown = [int(start + f * (end - 1 - start)) for start, end in zip(seg_start[:2], seg_end[:2]) for f in (0, 0.33, 0.66, 0.9)]
@@ -243,10 +218,9 @@ def train_dtm(preset, overrides, device):
     table_idx = val_idx[np.isin(frame_task[val_idx], list(mean_traj))]
     eval_pick = np.sort(rng.choice(table_idx, min(config.eval_frames, len(table_idx)), replace=False))
 
-    # 2. model
-    model_kwargs = dict(image_size=config.image_size, vocab_size=len(vocab), max_len=vocab.max_len,
-                        n_points=config.n_points, dim=config.dim, layers=config.layers, heads=config.heads,
-                        K=config.K, prediction=config.prediction)
+    # 2. model, its weights' moving average and a warm-up + cosine learning-rate schedule
+    model_kwargs = dict(image_size=config.image_size, vocab_size=len(vocab), max_len=vocab.max_len, n_points=config.n_points,
+                        dim=config.dim, layers=config.layers, heads=config.heads, K=config.K, prediction=config.prediction)
     model = dtm.DiffusionTrajectoryModel(**model_kwargs).to(device)
     print(f"DTM: {sum(p.numel() for p in model.parameters()) / 1e6:.3f} M parameters")
     ema_model = copy.deepcopy(model).eval().requires_grad_(False)
@@ -259,7 +233,6 @@ def train_dtm(preset, overrides, device):
     t0, losses = time.time(), []
     for step in range(1, config.steps + 1):
         rgb, tokens, ntraj = batch(train_idx[torch.randint(len(train_idx), (config.batch_size,), generator=generator)])
-        rgb = rgb.float() / 255.0
         if config.recolour:
             perm = torch.rand((len(rgb), len(colours)), generator=generator).argsort(1).to(device)  # (B, C)
             rgb, tokens = recolour_blocks(rgb, tokens, perm, colours, colour_tokens)
@@ -271,9 +244,7 @@ def train_dtm(preset, overrides, device):
         optimiser.step()
         schedule.step()
         losses.append(loss.item())
-        # The weights' moving average, with a warm-up of the decay (Diffusion Policy's EMAModel): early
-        # averages forget the initialisation.
-        decay = min(config.ema, (1 + step) / (10 + step))
+        decay = min(config.ema, (1 + step) / (10 + step))  # EMA decay warm-up (Diffusion Policy's EMAModel): forget the init
         with torch.no_grad():
             for p_ema, p in zip(ema_model.parameters(), model.parameters()):
                 p_ema.lerp_(p, 1.0 - decay)
@@ -283,8 +254,8 @@ def train_dtm(preset, overrides, device):
                   f"{ms:.0f} ms/step  ETA {ms * (config.steps - step) / 1000:.0f} s", flush=True)
         if step % config.val_every == 0 or step == config.steps:
             (ade, fde), _ = dtm_errors(ema_model, *batch(val_pick), method="ddim", steps=config.ddim_steps, seed=config.seed)
-            print(f"  validation ({len(val_pick)} held-out frames, DDIM-{config.ddim_steps}): "
-                  f"ADE {ade:.2f} px  FDE {fde:.2f} px", flush=True)
+            print(f"  validation ({len(val_pick)} held-out frames, DDIM-{config.ddim_steps}): ADE {ade:.2f} px  FDE {fde:.2f} px",
+                  flush=True)
 
     # 4. evaluate on held-out frames: DDPM-K and DDIM against two baselines that know the task
     left_out = len(val_idx) - len(table_idx)
@@ -296,18 +267,16 @@ def train_dtm(preset, overrides, device):
         task_mean = torch.from_numpy(np.stack([mean_traj[t] for t in frame_task[eval_pick]])).to(device)  # (F, N, 2)
         metrics = dtm_table(ema_model, *batch(eval_pick), task_mean, ddim_steps=config.ddim_steps, seed=config.seed)
 
-    # 5. save the checkpoint (everything load_dtm needs) and the picture
+    # 5. save the checkpoint (everything load_dtm needs) and the picture: three noise seeds per held-out frame
     save_checkpoint({"format": dtm.CHECKPOINT_FORMAT, "config": dataclasses.asdict(config), "model_kwargs": model_kwargs,
                      "model": ema_model.state_dict(), "vocab": vocab.to_dict(), "data": path, "metrics": metrics},
                     os.path.join("runs", "dtm.pt"))
     show = [int(seg_start[s]) for s in np.flatnonzero(np.isin(demos["seg_chain"], val_chains))[:8]]  # subtask starts
     rgb, tokens, ntraj = batch(show)
-    samples = torch.stack([ema_model.sample(rgb.float() / 255.0, tokens, method="ddim", steps=config.ddim_steps,
-                                      generator=torch.Generator(device=device).manual_seed(seed))
-                           for seed in range(3)], 1)  # (F, 3, N, 2): three noise seeds per frame
-    with torch.no_grad():
-        _, heat = ema_model.grounding(rgb.float() / 255.0, tokens)                    # (F, H, W)
-        ends = ema_model.condition(rgb.float() / 255.0, tokens)[2]                     # (F, 2) predicted end points
+    samples = torch.stack([ema_model.sample(rgb, tokens, method="ddim", steps=config.ddim_steps,
+                                            generator=torch.Generator(device=device).manual_seed(seed))
+                           for seed in range(3)], 1)  # (F, 3, N, 2)
+    heat, ends = ema_model.grounding(rgb, tokens)[1], ema_model.condition(rgb, tokens)[2]  # heat map (F, I, I), end (F, 2)
     save_trajectory_grid(os.path.join("runs", "dtm_samples.png"), demos["rgb"][show],
                          [str(demos["seg_instruction"][frame_seg[t]]) for t in show], ntraj.cpu(), samples.cpu(),
                          "DTM: generated p_{t:T} (DDIM, one colour per noise seed) vs. true (white), held-out frames;\n"
@@ -318,89 +287,72 @@ def train_dtm(preset, overrides, device):
 
 
 # ---- stage 2: policy ----
-# Shape letters as in policy.py: B batch, H history steps, N trajectory points, I image side, V video side,
-# L instruction tokens; T frames of the demonstrations.
 def prepare_policy_data(demos, policy, vocab, device):
-    """The demonstrations as torch tensors, once.
-
-    Returns a dict: patches (T, P, image_dim) float16, the frozen image encoder's tokens of every frame;
-    state, action (T, 7); ntraj (T, N, 2) the labels p_{t:T} of dtm.make_labels; video (T, 3, V, V) uint8
-    (the frame downsampled by area averaging); per frame the start and end of its segment, its chain, and
-    its instruction's tokens (T, L)."""
+    """The demonstrations as torch tensors, once: patches (T, P, image_dim) float16, the frozen image encoder's tokens;
+    state, action (T, 7); ntraj (T, N, 2) the labels p_{t:T}; video (T, 3, V, V) uint8, the frames area-averaged;
+    tokens (T, L) of each frame's instruction; start, end and chain (T,) of each frame's segment."""
     config = policy.config
     ntraj = dtm.make_labels(demos["ee_xyz"], demos["seg_start"], demos["seg_end"], demos["intrinsics"],
-                        demos["extrinsics"], int(demos["image_size"]), n_points=config.n_points)  # (T, N, 2)
+                            demos["extrinsics"], int(demos["image_size"]), n_points=config.n_points)  # (T, N, 2)
     rgb = torch.from_numpy(demos["rgb"]).permute(0, 3, 1, 2)  # (T, 3, I, I) uint8
     patches = torch.cat([policy.encode_images(chunk.to(device).float() / 255).half().cpu()
                          for chunk in rgb.split(256)])  # (T, P, image_dim) float16: half the memory
     video = torch.cat([torch.nn.functional.avg_pool2d(chunk.float(), config.image_size // config.video_size).round().to(torch.uint8)
                        for chunk in rgb.split(1024)])  # (T, 3, V, V) uint8
-    lengths = demos["seg_end"] - demos["seg_start"]  # (S,)
     tokens = torch.stack([vocab.encode(text) for text in demos["seg_instruction"]])  # (S, L)
-    segment = torch.from_numpy(np.repeat(np.arange(len(lengths)), lengths))  # (T,) segment of each frame
+    segment = torch.from_numpy(np.repeat(np.arange(len(tokens)), demos["seg_end"] - demos["seg_start"]))  # (T,) frame -> segment
+    per_frame = {key: torch.from_numpy(demos[f"seg_{key}"])[segment] for key in ("start", "end", "chain")}  # (T,) each
     return {"patches": patches, "state": torch.from_numpy(demos["state"]), "action": torch.from_numpy(demos["action"]),
-            "ntraj": torch.from_numpy(ntraj), "video": video, "tokens": tokens[segment],
-            "start": torch.from_numpy(demos["seg_start"])[segment], "end": torch.from_numpy(demos["seg_end"])[segment],
-            "chain": torch.from_numpy(demos["seg_chain"])[segment]}
+            "ntraj": torch.from_numpy(ntraj), "video": video, "tokens": tokens[segment], **per_frame}
 
 
 def sample_windows(data, frames, config, generator):
-    """B windows of H frames that end at random frames of `frames` (LongTensor of allowed window ends).
-
-    The history never crosses a subtask segment: steps before the segment start are padding (valid False,
-    filled with the first frame) at the start of the window, as GR-1 pads. The trajectory input of each
-    step is its label p_{t:T}, the rest of the recorded path from that frame (Sec. III-D), which is also the
-    L_traj target. Returns a dict of batch tensors (see train_policy)."""
-    c = config
-    B, H = c.batch_size, c.history
+    """B windows of H frames that end at random frames of `frames` (LongTensor of allowed window ends). The history
+    never crosses a subtask segment: steps before the segment start are padding (valid False, filled with the first
+    frame), as GR-1 pads. Each step's trajectory input is its label p_{t:T}, the rest of the recorded path (Sec. III-D),
+    also the L_traj target. Returns patches (B, H, P, image_dim), state, action (B, H, 7), tokens (B, L), ntraj_in =
+    ntraj (B, H, N, 2), valid (B, H) and video (B, H, 3, V, V), the frame video_ahead later (inside the segment)."""
+    B, H = config.batch_size, config.history
     t = frames[torch.randint(len(frames), (B,), generator=generator)]  # (B,) last frame of each window
     start, end = data["start"][t, None], data["end"][t, None]  # (B, 1)
     idx = t[:, None] - H + 1 + torch.arange(H)  # (B, H) frame of each step
-    valid = idx >= start  # (B, H)
-    idx = torch.maximum(idx, start)  # (B, H)
+    valid, idx = idx >= start, torch.maximum(idx, start)  # (B, H) each: steps before the segment repeat its first frame
     ntraj = data["ntraj"][idx]  # (B, H, N, 2) p_{t:T} of each step
-    future = torch.minimum(idx + c.video_ahead, end - 1)  # (B, H) the frame L_video predicts
+    future = torch.minimum(idx + config.video_ahead, end - 1)  # (B, H) the frame L_video predicts
     return {"patches": data["patches"][idx].float(), "state": data["state"][idx], "tokens": data["tokens"][t],
             "ntraj_in": ntraj, "valid": valid, "action": data["action"][idx], "ntraj": ntraj,
-            "video": data["video"][future].float() / 255}  # video (B, H, 3, V, V)
+            "video": data["video"][future].float() / 255}
 
 
 @torch.no_grad()
 def validate_policy(policy, data, frames, config, device, n_batches=8):
-    """Action error on held-out chains at the last step of each window (the action that is executed):
-    mean |arm error| in action units and the gripper accuracy, on the same windows at every call."""
+    """Action error on held-out chains at the last step of each window (the action that is executed), on the
+    same windows at every call. Returns (mean |arm error| in action units, gripper accuracy)."""
     policy.eval()
-    generator = torch.Generator().manual_seed(1234)
-    arm_err, gripper_ok = [], []
+    generator, arm_err, gripper_ok = torch.Generator().manual_seed(1234), [], []
     for _ in range(n_batches):
         b = {k: v.to(device) for k, v in sample_windows(data, frames, config, generator).items()}
         out = policy(b["patches"], b["state"], b["tokens"], b["ntraj_in"], b["valid"])
-        arm_err.append((out["arm"][:, -1] - b["action"][:, -1, :6]).abs().mean(-1))
-        gripper_ok.append(((out["gripper_logit"][:, -1] > 0) == (b["action"][:, -1, 6] > 0)).float())
+        arm_err.append((out["arm"][:, -1] - b["action"][:, -1, :6]).abs().mean(-1))  # (B,)
+        gripper_ok.append(((out["gripper_logit"][:, -1] > 0) == (b["action"][:, -1, 6] > 0)).float())  # (B,)
     policy.train()
     return torch.cat(arm_err).mean().item(), torch.cat(gripper_ok).mean().item()
 
 
 def train_policy(preset, overrides, device, use_traj):
-    """Stage 2: train the DTP (use_traj) or the GR-1 baseline (Eq. 7) on the demonstrations of runs/dtm.pt."""
+    """Stage 2: train the DTP (use_traj) or the GR-1 baseline (Eq. 7) on runs/dtm.pt's demonstrations; returns the path."""
+    # 1. data: the DTM's demonstrations, frozen image encoder and vocabulary (every phrasing of every task), a split by chain
     t_start = time.time()
-
-    # 1. data: the demonstrations the DTM was trained on, its frozen image encoder, the labels p_{t:T},
-    # a split by chain
     if preset not in PRESETS:
         raise SystemExit(f"error: unknown policy preset {preset!r}; choose from {', '.join(PRESETS)}")
     config = apply_overrides(PolicyConfig(**PRESETS[preset]), overrides)
-    dtm_model, _, dtm_config, data_path = dtm.load_dtm(os.path.join("runs", "dtm.pt"))
+    dtm_model, vocab, dtm_config, data_path = dtm.load_dtm(os.path.join("runs", "dtm.pt"))
     demos = sim.load_demonstrations(data_path)
-    # Every phrasing of every task, so any instruction the evaluation draws is in the vocabulary.
-    vocab = dtm.Vocabulary.build([text for task in sim.TASKS.values() for text in task.instructions]
-                                 + [str(text) for text in demos["seg_instruction"]])
     config = dataclasses.replace(config, use_traj=use_traj, image_size=int(demos["image_size"]),
                                  image_dim=dtm_config.dim, vocab_size=len(vocab), max_len=vocab.max_len)
     torch.manual_seed(config.seed)  # the same initial weights and batches for the DTP and the baseline
-    policy = DTPPolicy(config)
+    policy = DTPPolicy(config).to(device)
     policy.image_encoder.load_state_dict(dtm_model.image_encoder.state_dict())
-    policy.to(device)
     t0 = time.time()
     data = prepare_policy_data(demos, policy, vocab, device)
     chains = data["chain"].unique()  # sorted
@@ -422,9 +374,8 @@ def train_policy(preset, overrides, device, use_traj):
     generator = torch.Generator().manual_seed(config.seed)  # batches: their own stream, identical for both
     optimizer = torch.optim.AdamW(trainable, lr=config.lr, weight_decay=config.weight_decay)
     # linear warm-up, then cosine decay to 10 % of the peak (nanoGPT)
-    schedule = lambda step: min(1.0, (step + 1) / max(1, config.warmup)) * (
-        0.1 + 0.45 * (1 + math.cos(math.pi * min(1.0, step / config.steps))))
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, schedule)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: min(1.0, (step + 1) / max(1, config.warmup)) *
+                                                  (0.1 + 0.45 * (1 + math.cos(math.pi * min(1.0, step / config.steps)))))
 
     # 3. train: L_DTP = w_traj L_traj + w_action L_action + w_video L_video (Eq. 7)
     t0, sums = time.time(), {}
@@ -438,11 +389,9 @@ def train_policy(preset, overrides, device, use_traj):
         torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
         optimizer.step()
         scheduler.step()
-        for k, v in terms.items():
-            sums[k] = sums.get(k, 0.0) + v.item()
+        sums = {k: sums.get(k, 0.0) + v.item() for k, v in terms.items()}
         if step % config.log_every == 0 or step == config.steps:
-            ms = 1000 * (time.time() - t0) / step
-            n = config.log_every if step % config.log_every == 0 else step % config.log_every
+            ms, n = 1000 * (time.time() - t0) / step, (step - 1) % config.log_every + 1  # n: steps since the last line
             losses = "  ".join(f"{k} {v / n:.4f}" for k, v in sums.items())
             print(f"step {step:5d}/{config.steps}  {losses}  {ms:.0f} ms/step  ETA {ms * (config.steps - step) / 1000:.0f} s",
                   flush=True)
@@ -478,4 +427,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    main()  # argparse reads sys.argv[1:]
