@@ -52,20 +52,19 @@ PLAN_WINDOW = 4.0  # plan points the gripper may advance along a plan in one ste
 
 
 class PolicyAgent:
-    """The learned policy in the protocol's agent interface (`reset(task, instruction)`, `act(obs)`).
-    It sees only the instruction, never the task name.  With a DTM, the plan p_{0:T} is generated from
-    the subtask's first observation (Sec. III-C: "initial visual observations") and, when replan > 0,
-    again every `replan` steps; at every step in between the policy gets p_{t:T}, the rest of the plan
-    from where the gripper is now (`remaining_plan`), as it was trained on the rest of the recorded path.
-    With a camera, each sample starts from the known end-effector pixel p_t (the robot state projected
-    as the labels are, see DiffusionTrajectoryModel.sample), and every sample of one subtask starts from
-    the same noise, so runs are repeatable. Without a DTM (the baseline) it only runs the policy."""
+    """The learned policy in the protocol's agent interface (`reset(task, instruction)`, `act(obs)`); it sees
+    only the instruction, never the task name. With a planner (the DTP), the plan p_{0:T} is made from the
+    subtask's first observation (Sec. III-C: "initial visual observations") and, when replan > 0, again every
+    `replan` steps; at every step the policy gets p_{t:T}, the rest of the plan from where the gripper is now
+    (`remaining_plan`). planner(rgb, instruction, start, seed) -> plan (N, 2): the DTM's sample
+    (`dtm_planner`) in evaluation, the expert's own path in tools/diagnose.py's oracle, both followed alike.
+    start is the current gripper pixel p_t (the robot state projected as the labels are); the seed counts
+    subtasks, so runs are repeatable. Without a planner (the baseline) it only runs the policy."""
 
-    def __init__(self, runner, camera, dtm_model=None, dtm_vocab=None, *, ddim_steps=10, replan=0):
-        self.runner, self.camera, self.dtm, self.dtm_vocab = runner, camera, dtm_model, dtm_vocab
-        self.ddim_steps, self.replan = ddim_steps, replan
-        self.generated = []  # (rgb, instruction, trajectory in pixels) for the overlay picture
-        self.n_subtasks = 0  # seeds the DTM's noise of each subtask
+    def __init__(self, runner, camera, planner=None, *, replan=0):
+        self.runner, self.camera, self.planner, self.replan = runner, camera, planner, replan
+        self.generated = []  # (rgb, instruction, plan) of the first subtasks, for the overlay picture
+        self.n_subtasks = 0
 
     def reset(self, task, instruction):
         self.runner.reset(instruction)
@@ -79,13 +78,12 @@ class PolicyAgent:
         return dtm.normalise_pixels(uv, obs["rgb"].shape[0])
 
     def act(self, obs):
-        if self.dtm is not None:
+        if self.planner is not None:
             current = self.gripper_pixel(obs)
             if self.t == 0 or (self.replan > 0 and self.t % self.replan == 0):
-                self.plan = generate_trajectory(self.dtm, self.dtm_vocab, obs["rgb"], self.instruction,
-                                                steps=self.ddim_steps, start=current, seed=self.n_subtasks)  # (N, 2)
+                self.plan = self.planner(obs["rgb"], self.instruction, current, self.n_subtasks)  # (N, 2)
                 self.progress = 0.0
-                if self.t == 0 and len(self.generated) < 16:  # the picture: the plan of each subtask
+                if self.t == 0 and len(self.generated) < 16:
                     self.generated.append((obs["rgb"], self.instruction, self.plan))
             self.ntraj, self.progress = remaining_plan(self.plan, self.progress, current)
         self.t += 1
@@ -112,16 +110,19 @@ def remaining_plan(plan, progress, current, window=PLAN_WINDOW):
     return rest.astype(np.float32), progress
 
 
-def generate_trajectory(model, vocab, rgb, instruction, *, steps, start, seed):
-    """One DDIM sample of the DTM p_{t:T} for one frame: (H, W, 3) uint8 -> (N, 2) normalised pixels.
-    start: (2,) the known first point in normalised pixels, inpainted; seed: of the initial noise."""
+def dtm_planner(model, vocab, steps):
+    """The DTM as PolicyAgent's planner: one DDIM sample p_{t:T} for one frame, (H, W, 3) uint8 -> (N, 2)
+    normalised pixels, with the known first point `start` (2,) inpainted and the initial noise from `seed`."""
     device = next(model.parameters()).device
-    x = torch.from_numpy(rgb).to(device).permute(2, 0, 1)[None].float() / 255.0  # (1, 3, H, W)
-    tokens = vocab.encode(instruction)[None].to(device)  # (1, L)
-    generator = torch.Generator(device=device).manual_seed(seed)
-    start = torch.as_tensor(np.asarray(start, dtype=np.float32), device=device).reshape(1, 2)  # (1, 2)
-    ntraj = model.sample(x, tokens, method="ddim", steps=steps, generator=generator, start=start)  # (1, N, 2)
-    return ntraj[0].cpu().numpy()
+
+    def plan(rgb, instruction, start, seed):
+        x = torch.from_numpy(rgb).to(device).permute(2, 0, 1)[None].float() / 255.0  # (1, 3, H, W)
+        tokens = vocab.encode(instruction)[None].to(device)  # (1, L)
+        p_t = torch.as_tensor(np.asarray(start, dtype=np.float32), device=device).reshape(1, 2)  # (1, 2)
+        generator = torch.Generator(device=device).manual_seed(seed)
+        return model.sample(x, tokens, method="ddim", steps=steps, generator=generator, start=p_t)[0].cpu().numpy()
+
+    return plan
 
 
 # 3. the protocol (the loop itself is sim.run_chain, which the demonstrations use too) -------------
@@ -273,7 +274,7 @@ def make_agent(policy, *, scene, runs_dir, device, replan):
     if dtm_config.image_size != config.image_size:
         raise SystemExit(f"error: {runs_dir}/dtm.pt was trained at {dtm_config.image_size} px but the policy at "
                          f"{config.image_size} px; retrain one of them with the same image size")
-    return env, PolicyAgent(runner, env.camera, dtm_model, dtm_vocab, ddim_steps=dtm_config.ddim_steps, replan=replan)
+    return env, PolicyAgent(runner, env.camera, dtm_planner(dtm_model, dtm_vocab, dtm_config.ddim_steps), replan=replan)
 
 
 def main(argv=None):

@@ -955,3 +955,6 @@ def test_diagnosis_picks_chains_by_their_first_task():
         assert len(picked) == 4 and all(first[i].startswith(prefix) for i in picked)
         assert [i for i, task in enumerate(first) if task.startswith(prefix)] == picked  # the first ones, in order
     assert diagnose.first_tasks("", 3) == [0, 1, 2]
+    picked = diagnose.per_category(3, diagnose.VALIDATION_SEED_OFFSET)  # 3 first subtasks of every category
+    categories = [sim.TASKS[sim.sample_chain(diagnose.VALIDATION_SEED_OFFSET + i).tasks[0]].category for i in picked]
+    assert picked == sorted(picked) and sorted(categories) == sorted(sim.CATEGORIES * 3)

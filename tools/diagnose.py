@@ -1,19 +1,21 @@
-"""Where does the closed loop fail: the DTM's trajectories, or the policy?
+"""Where does the closed loop fail: the DTM's plans, or the policy?
 
-Plays the first subtask of evaluation chains (what SR@1 measures) with the DTP, feeding it either
-the DTM's trajectories (as evaluate.py does) or an oracle's: the scripted expert's own path from the
-same reset, projected into the camera, from the recorded point nearest the gripper to the end (with
-the current gripper pixel first, as in the labels). At every step it also asks the expert what it
-would do in the policy's state, and prints the mean |policy - expert| of the xyz action over steps
-0-4, 5-19 and 20+.
+Plays the first subtask of chains (what SR@1 measures) with the DTP through evaluate.PolicyAgent, the
+agent evaluate.py runs, with its plan made either by the DTM (as evaluated) or by an oracle: the
+scripted expert's own path from the same reset, made into a plan as a label is at the subtask's first
+frame (N points, evenly spaced in time). Both are followed by the same mechanism, so the oracle row
+measures what the evaluation could reach with perfect plans. At every step it also asks the expert
+what it would do in the policy's state: the mean |policy - expert| of the xyz action, steps 0-4, 5-19, 20+.
 
-    python tools/diagnose.py --trajectory oracle          # a perfect DTM: the policy's own limit
-    python tools/diagnose.py --trajectory dtm             # the DTM's samples, as in evaluate.py
-    python tools/diagnose.py --trajectory dtm --runs runs --chains 20 --replan 1   # a new DTM plan every step
+    python tools/diagnose.py --trajectory oracle               # perfect plans: the policy's own limit
+    python tools/diagnose.py --trajectory dtm --replan 1       # the DTM's plans, a new one every step
     python tools/diagnose.py --trajectory oracle --only lift   # the first 20 chains that start with a lift
-    python tools/diagnose.py --grounding                  # the DTM alone: does it find the block it is told?
+    python tools/diagnose.py --per-category 20 --validation    # 20 first subtasks of each category, validation seeds
+    python tools/diagnose.py --grounding                       # the DTM alone: does it find the block it is told?
 
---grounding needs only runs/dtm.pt: on 40 fresh chains (seeds 900000.., collected once into
+Chains are the evaluation chains (seeds 1,000,000 + i) unless --validation picks the validation chains
+(seeds 800,000 + i, disjoint from the demonstrations and the evaluation), on which settings are chosen.
+--grounding needs only runs/dtm.pt: on 40 fresh chains (seeds 900,000.., collected once into
 data/grounding_<scene>.npz) it samples the DTM at every subtask's first frame, as evaluate.py does,
 and prints the end-point error (FDE, pixels) per kind of task; then again for the block tasks with
 the colour word replaced by another colour's. A DTM that reads the colour word ends far from the
@@ -33,29 +35,18 @@ import evaluate  # noqa: E402
 import sim  # noqa: E402
 from policy import PolicyRunner, load_policy  # noqa: E402
 
+VALIDATION_SEED_OFFSET = 800_000  # validation chain i uses seed 800,000 + i
 
-def expert_path(env, chain, seed, task, instruction):
-    """The expert's grasp-point path (T+1, 3) for the chain's first subtask, from the chain's reset."""
+
+def expert_plan(env, chain, seed, task, instruction, n_points):
+    """The expert's path for the chain's first subtask, from the chain's reset, made into a plan as a label is
+    at the subtask's first frame (dtm.make_labels): (N, 2) normalised pixels, evenly spaced in time."""
     obs, _ = env.reset(seed=seed, options={"initial_state": chain.initial_state})
     record = {"ee_xyz": []}
-    sim.run_subtask(env, sim.Expert(env), task, instruction, obs, record=record)
-    return np.array(record["ee_xyz"] + [env.ee_position()])
-
-
-class OracleAgent:
-    """The DTP fed the rest of the expert's recorded path (oracle_trajectory) instead of a DTM plan."""
-
-    def __init__(self, runner, env, path):
-        self.runner, self.env, self.path = runner, env, path
-
-    def reset(self, task, instruction):
-        self.runner.reset(instruction)
-        self.progress = 0
-
-    def act(self, obs):
-        c = self.runner.config
-        traj, self.progress = oracle_trajectory(self.env, self.path, self.progress, c.n_points, c.image_size)
-        return self.runner.act(obs["rgb"], obs["state"], traj=traj)
+    _, steps, _ = sim.run_subtask(env, sim.Expert(env), task, instruction, obs, record=record)
+    path = np.array(record["ee_xyz"])
+    return D.make_labels(path, [0], [len(path)], env.camera.intrinsics, env.camera.extrinsics, env.image_size,
+                         n_points)[0], steps
 
 
 class ComparedAgent:
@@ -73,19 +64,6 @@ class ComparedAgent:
         action = self.agent.act(obs)
         self.errors.append(np.abs(action[:3] - self.expert.act(obs)[:3]).mean())
         return action
-
-
-def oracle_trajectory(env, path, progress, n_points, image_size, window=8):
-    """The rest of the expert's path from the point nearest the gripper, as normalised p_{t:T} (N, 2), and the
-    new progress. As in evaluate.remaining_plan the search only moves forward (indices progress..progress +
-    window): a lift goes down and back up through the same points, and the nearest point of the whole path
-    would send a gripper that holds the block back to the descent."""
-    e = env.ee_position()
-    k = progress + int(np.argmin(np.linalg.norm(path[progress:progress + window + 1] - e, axis=1)))
-    rest = np.concatenate([[e], path[k + 1:]]) if k + 1 < len(path) else np.array([e, e])  # (R, 3)
-    # the label of the first frame of a segment that is `rest`: projected, resampled to N points, normalised
-    return D.make_labels(rest, np.array([0]), np.array([len(rest)]), env.camera.intrinsics, env.camera.extrinsics,
-                         image_size, n_points=n_points)[0], k  # (N, 2), int
 
 
 def grounding(runs, scene, seeds=4):
@@ -123,10 +101,16 @@ def grounding(runs, scene, seeds=4):
           f"(told the right colour: {e_right[m].mean():.2f} px)")
 
 
-def first_tasks(prefix, n):
-    """The indices i of the first n evaluation chains (seed EVAL_SEED_OFFSET + i) whose first task starts with prefix."""
-    chains = (i for i in itertools.count() if sim.sample_chain(sim.EVAL_SEED_OFFSET + i).tasks[0].startswith(prefix))
+def first_tasks(prefix, n, offset=sim.EVAL_SEED_OFFSET):
+    """The indices i of the first n chains (seed offset + i) whose first task starts with prefix."""
+    chains = (i for i in itertools.count() if sim.sample_chain(offset + i).tasks[0].startswith(prefix))
     return list(itertools.islice(chains, n))
+
+
+def per_category(n, offset=sim.EVAL_SEED_OFFSET):
+    """The indices of the first n chains of each category of first task (sim.CATEGORIES), in order."""
+    first = lambda c: (i for i in itertools.count() if sim.TASKS[sim.sample_chain(offset + i).tasks[0]].category == c)  # noqa: E731
+    return sorted(itertools.chain.from_iterable(itertools.islice(first(c), n) for c in sim.CATEGORIES))
 
 
 def main(argv=None):
@@ -134,12 +118,13 @@ def main(argv=None):
     parser.add_argument("--trajectory", choices=["dtm", "oracle"], default="dtm")
     parser.add_argument("--runs", default="runs", help="folder with policy.pt and dtm.pt")
     parser.add_argument("--chains", type=int, default=20)
-    parser.add_argument("--replan", type=int, default=0,
-                        help="DTM: a new plan every K steps (default 0: once per subtask, as evaluate.py); the oracle "
-                             "always gives the rest of the expert's path from the gripper")
-    parser.add_argument("--scene", choices=sim.SCENES, default="A")
-    parser.add_argument("--grounding", action="store_true", help="check the DTM alone (see above)")
     parser.add_argument("--only", default="", help="only chains whose first task starts with this, e.g. lift")
+    parser.add_argument("--per-category", type=int, default=0, help="instead: the first K chains of each category")
+    parser.add_argument("--validation", action="store_true", help="validation chains (seeds 800,000 + i)")
+    parser.add_argument("--replan", type=int, default=0, help="DTM: a new plan every K steps (default 0: once per subtask)")
+    parser.add_argument("--scene", choices=sim.SCENES, default="A")
+    parser.add_argument("--json", help="write the success rates (overall, per category, per task) here")
+    parser.add_argument("--grounding", action="store_true", help="check the DTM alone (see above)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     try:
@@ -151,28 +136,35 @@ def main(argv=None):
         raise SystemExit(f"error: {err}") from None
     if not config.use_traj:
         raise SystemExit("error: runs/policy.pt has no trajectory input; this diagnoses the DTP")
+    offset = VALIDATION_SEED_OFFSET if args.validation else sim.EVAL_SEED_OFFSET
     env = sim.TabletopEnv(args.scene, image_size=config.image_size)
     runner = PolicyRunner(policy, vocab)
-    # the DTM's trajectories exactly as evaluate.py makes them (p_t inpainted, one noise seed per subtask)
-    dtm_agent = evaluate.PolicyAgent(runner, env.camera, model, dtm_vocab, ddim_steps=dtm_config.ddim_steps,
-                                     replan=args.replan)
-    done = []
-    for i in first_tasks(args.only, args.chains):
-        seed = sim.EVAL_SEED_OFFSET + i
+    chains = per_category(args.per_category, offset) if args.per_category else first_tasks(args.only, args.chains, offset)
+    attempts, dtm_planner = [], evaluate.dtm_planner(model, dtm_vocab, dtm_config.ddim_steps)
+    for i in chains:
+        seed = offset + i
         chain = sim.sample_chain(seed)
         task = chain.tasks[0]
         instruction = sim.instruction_for(task, np.random.default_rng(seed))  # as sim.run_chain draws it
-        path = expert_path(env, chain, seed, task, instruction)
+        oracle, expert_steps = expert_plan(env, chain, seed, task, instruction, config.n_points)
+        planner = dtm_planner if args.trajectory == "dtm" else lambda rgb, text, start, seed, plan=oracle: plan
+        agent = ComparedAgent(evaluate.PolicyAgent(runner, env.camera, planner,
+                                                   replan=args.replan if args.trajectory == "dtm" else 0), env)
         obs, _ = env.reset(seed=seed, options={"initial_state": chain.initial_state})
-        agent = ComparedAgent(dtm_agent if args.trajectory == "dtm" else OracleAgent(runner, env, path), env)
         ok, steps, _ = sim.run_subtask(env, agent, task, instruction, obs)
-        done.append(ok)
+        attempts.append((task, ok))
         e = np.array(agent.errors)
         late = f"{e[20:].mean():.2f}" if len(e) > 20 else "  - "
-        print(f"{i:2d} {task:24s} {'done' if ok else 'fail'} in {steps:3d} steps (expert {len(path) - 1:3d}); "
+        print(f"{i:4d} {task:24s} {'done' if ok else 'fail'} in {steps:3d} steps (expert {expert_steps:3d}); "
               f"|a - expert| steps 0-4 {e[:5].mean():.2f}, 5-19 {e[5:20].mean():.2f}, 20+ {late}", flush=True)
-    print(f"trajectory={args.trajectory} replan={args.replan}: first subtask done in {np.mean(done):.2f} "
-          f"of {len(done)} chains (SR@1)")
+    per_task, per_cat = evaluate.success_table(attempts)
+    evaluate.print_success(per_cat, "first subtasks per category")
+    rate = float(np.mean([ok for _, ok in attempts]))
+    print(f"trajectory={args.trajectory} replan={args.replan}: first subtask done in {rate:.2f} of {len(attempts)} "
+          f"chains (SR@1), {'validation' if args.validation else 'evaluation'} seeds")
+    if args.json:
+        evaluate.write_json({"trajectory": args.trajectory, "replan": args.replan, "seed_offset": offset,
+                             "sr1": rate, "n": len(attempts), "per_category": per_cat, "per_task": per_task}, args.json)
 
 
 if __name__ == "__main__":
