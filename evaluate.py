@@ -1,29 +1,25 @@
-"""CALVIN-style long-horizon evaluation of the DTP, its GR-1 baseline and the scripted expert
-(paper Section IV-A; CALVIN's protocol, Mees et al. 2022). It owns the metric, the agent that turns the
-DTM's plan into the policy's p_{t:T} at test time, and the results table, JSON and pictures.
+"""CALVIN-style long-horizon evaluation of the DTP, its GR-1 baseline and the scripted expert (paper
+Section IV-A; CALVIN's protocol, Mees et al. 2022): the metric, the agent that turns the DTM's plan into
+the policy's p_{t:T} at test time, and the results table, JSON and pictures.
 
     python evaluate.py --chains 20                      # the DTP: runs/dtm.pt + runs/policy.pt
     python evaluate.py --chains 20 --policy baseline    # GR-1 without trajectories: runs/policy_baseline.pt
     python evaluate.py --chains 20 --policy expert      # the scripted expert, the upper bound
 
-The protocol, as CALVIN's `evaluate_policy` (sim.run_chain): each chain of 5 subtasks starts with one
-reset into its sampled initial state; there is no reset between subtasks (the robot carries on from
-where the last subtask left it); each subtask gets a budget of control steps, the task oracle is
-checked after every step, and the chain stops at the first failure.  SR@i is the fraction of chains
-with at least i subtasks done, Avg. Len. the mean number done (`count_success`).
+The protocol is CALVIN's `evaluate_policy` (sim.run_chain): a chain of 5 subtasks starts from one reset
+into its sampled initial state, with no reset between subtasks; each subtask has a budget of control
+steps, its task oracle is checked after every step, and the chain stops at the first failure. SR@i is
+the fraction of chains with at least i subtasks done, Avg. Len. the mean number done (`count_success`).
 
-Writes runs/eval_<policy>.json (the numbers), runs/eval_success.png (SR@1..5 of every policy
-evaluated so far), runs/eval_<policy>_trajectories.png (the DTM's trajectories drawn on the frames
-where they were generated) and, with --gif, a rollout of the first chain.
+Writes runs/eval_<policy>.json (the numbers), runs/eval_success.png (SR@1..5 of every policy so far),
+runs/eval_<policy>_trajectories.png (the DTM's plans on their frames) and, with --gif, a rollout GIF.
 """
 import argparse
 import json
 import os
-import sys
 import time
 
 import matplotlib
-
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
@@ -128,47 +124,37 @@ def dtm_planner(model, vocab, steps):
 # 3. the protocol (the loop itself is sim.run_chain, which the demonstrations use too) -------------
 def evaluate_chains(env, agent, *, n_chains, step_budget=None, seed_offset=sim.EVAL_SEED_OFFSET,
                     gif_path=None, progress=True):
-    """Evaluate `agent` in `env` on chains seed_offset + 0 .. n_chains-1 (disjoint from the demonstration
-    seeds). Returns the results dict written to runs/eval_<policy>.json."""
+    """Run `agent` in `env` on the chains of seeds seed_offset + 0 .. n_chains-1 (disjoint from the demonstrations'),
+    one line per chain if `progress`, the first chain as a GIF at gif_path. Returns summarise's results dict."""
     if n_chains < 1:
         raise ValueError(f"--chains must be >= 1, got {n_chains}")
-    step_budget = step_budget or sim.STEP_BUDGET
-    chains, t0 = [], time.time()
-    frames = {"rgb": []}
+    step_budget, chains, frames, t0 = step_budget or sim.STEP_BUDGET, [], {"rgb": []}, time.time()
     for i in range(n_chains):
-        seed = seed_offset + i
-        chain = sim.sample_chain(seed)
-        subtasks = sim.run_chain(env, chain, agent, seed=seed, step_budget=step_budget,
+        chain = sim.sample_chain(seed_offset + i)
+        subtasks = sim.run_chain(env, chain, agent, seed=seed_offset + i, step_budget=step_budget,
                                  record=frames if gif_path and i == 0 else None)
-        result = {"n_done": sum(s["success"] for s in subtasks), "tasks": list(chain.tasks),
-                  "success": [s["success"] for s in subtasks]}
-        chains.append(result)
+        success = [s["success"] for s in subtasks]
+        chains.append({"n_done": sum(success), "tasks": list(chain.tasks), "success": success})
         if progress:
-            avg = np.mean([c["n_done"] for c in chains])
             eta = (time.time() - t0) / (i + 1) * (n_chains - i - 1)
-            print(f"chain {i + 1}/{n_chains}: {result['n_done']}/5 done  "
-                  f"(running Avg. Len. {avg:.2f}, ETA {eta:.0f} s)", flush=True)
-    if gif_path:
-        save_gif(frames["rgb"], gif_path)
+            print(f"chain {i + 1}/{n_chains}: {sum(success)}/5 done  (running Avg. Len. "
+                  f"{np.mean([c['n_done'] for c in chains]):.2f}, ETA {eta:.0f} s)", flush=True)
+    save_gif(frames["rgb"], gif_path)  # no frames were recorded without a gif_path: writes nothing
     return summarise(chains, seconds=time.time() - t0, scene=env.scene, step_budget=step_budget)
 
 
 def success_table(attempts):
-    """attempts: (task, success) pairs -> per task and per category (sim.CATEGORIES) {"attempts", "successes",
-    "rate"}, sorted by name."""
+    """attempts: (task, success) pairs -> [per_task, per_category], {name: {"attempts", "successes", "rate"}} sorted."""
     tables = ({}, {})
     for task, ok in attempts:
         for table, key in zip(tables, (task, sim.TASKS[task].category)):
-            entry = table.setdefault(key, {"attempts": 0, "successes": 0})
-            entry["attempts"] += 1
-            entry["successes"] += int(ok)
-    for table in tables:
-        for entry in table.values():
-            entry["rate"] = entry["successes"] / entry["attempts"]
-    return [dict(sorted(table.items())) for table in tables]
+            table.setdefault(key, []).append(bool(ok))
+    return [{key: {"attempts": len(oks), "successes": sum(oks), "rate": sum(oks) / len(oks)}
+             for key, oks in sorted(table.items())} for table in tables]
 
 
 def summarise(chains, **extra):
+    """chains: {"n_done", "tasks", "success"} each; extra: fields to record beside them. Returns the results dict."""
     n_done = [c["n_done"] for c in chains]
     per_task, per_category = success_table((task, ok) for c in chains for task, ok in zip(c["tasks"], c["success"]))
     return {"success_rates": count_success(n_done), "avg_len": float(np.mean(n_done)), "per_task": per_task,
@@ -177,16 +163,14 @@ def summarise(chains, **extra):
 
 # 4. reporting ------------------------------------------------------------------------------------
 def format_table(rows):
-    """rows: {name: results}. The paper's table: tasks completed in a row 1..5 and Avg. Len."""
-    lines = [f"{'':<12} | {'1':>5} {'2':>5} {'3':>5} {'4':>5} {'5':>5} | Avg. Len.",
-             "-" * 12 + "-+-" + "-" * 29 + "-+-" + "-" * 9]
-    for name, r in rows.items():
-        rates = " ".join(f"{sr:5.3f}" for sr in r["success_rates"])
-        lines.append(f"{name:<12} | {rates} | {r['avg_len']:.2f}")
-    return "\n".join(lines)
+    """rows: {name: results}. Returns the paper's table as text: SR@1..5 (tasks completed in a row), Avg. Len."""
+    head = f"{'':<12} | {'1':>5} {'2':>5} {'3':>5} {'4':>5} {'5':>5} | Avg. Len.\n{'-' * 13}+{'-' * 31}+{'-' * 10}"
+    return "\n".join([head] + [f"{name:<12} | {' '.join(f'{x:5.3f}' for x in r['success_rates'])} | {r['avg_len']:.2f}"
+                               for name, r in rows.items()])
 
 
 def print_results(results, name="policy"):
+    """Print evaluate_chains' results: the table, then the success per category and per task."""
     print(f"\n{results['n_chains']} chains, scene {results['scene']}, {results['seconds']:.0f} s")
     print(format_table({name: results}))
     print_success(results["per_category"], "per category (attempted subtasks only)")
@@ -194,29 +178,28 @@ def print_results(results, name="policy"):
 
 
 def print_success(table, title):
-    print(f"\n{title}:")
-    for name, e in table.items():
-        print(f"  {name:<28} {e['successes']:>4}/{e['attempts']:<4} {e['rate']:6.1%}")
+    """table: one of success_table's; prints `title`, then successes/attempts and rate, one line per name."""
+    print("\n".join([f"\n{title}:"] + [f"  {name:<28} {e['successes']:>4}/{e['attempts']:<4} {e['rate']:6.1%}"
+                                       for name, e in table.items()]))
 
 
 def write_json(results, path):
-    """Atomically write the numbers."""
-    text = json.dumps(results, indent=1)
-    sim.atomic_write(path, lambda tmp: open(tmp, "w").write(text))
+    """Write the numbers to path atomically. Returns path."""
+    return sim.atomic_write(path, lambda tmp: open(tmp, "w").write(json.dumps(results, indent=1)))
 
 
 def save_figure(fig, path):
+    fig.tight_layout()
     sim.atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110))
     plt.close(fig)
 
 
 def plot_success(runs_dir=RUNS, path=None):
-    """SR@1..5 of every runs/eval_*.json present, in one plot (the DTP, the baseline, the expert)."""
+    """SR@1..5 of every eval_{expert,dtp,baseline}.json in runs_dir, in one plot at `path`. Returns its path."""
     path = path or os.path.join(runs_dir, "eval_success.png")
     fig, ax = plt.subplots(figsize=(5, 3.5))
     for name in ("expert", "dtp", "baseline"):
-        file = os.path.join(runs_dir, f"eval_{name}.json")
-        if os.path.exists(file):
+        if os.path.exists(file := os.path.join(runs_dir, f"eval_{name}.json")):
             with open(file) as f:
                 r = json.load(f)
             ax.plot(range(1, 6), r["success_rates"], marker="o",
@@ -224,16 +207,13 @@ def plot_success(runs_dir=RUNS, path=None):
     ax.set(xlabel="tasks completed in a row", ylabel="success rate", ylim=(0, 1.02), xticks=range(1, 6))
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
     save_figure(fig, path)
     return path
 
 
 def plot_generated(generated, path):
-    """The DTM's trajectories drawn on the frames where they were generated (start: green, end: red)."""
-    n = len(generated)
-    cols = min(n, 4)
-    rows = (n + cols - 1) // cols
+    """PolicyAgent.generated's (rgb, instruction, plan) -> each plan on its frame (start green, end red) at path."""
+    rows, cols = (len(generated) + 3) // 4, min(len(generated), 4)
     fig, axes = plt.subplots(rows, cols, figsize=(2.6 * cols, 2.9 * rows), squeeze=False)
     for ax in axes.flat:
         ax.axis("off")
@@ -243,21 +223,20 @@ def plot_generated(generated, path):
         ax.plot(uv[:, 0], uv[:, 1], "-", color="yellow", lw=1.5)
         ax.scatter(uv[:, 0], uv[:, 1], c=np.linspace(0, 1, len(uv)), cmap="RdYlGn_r", s=9, zorder=3)
         ax.set_title(instruction, fontsize=7)
-    fig.tight_layout()
     save_figure(fig, path)
+    return path
 
 
 def save_gif(frames, path, scale=4):
-    """A rollout GIF at 20 fps, frames upscaled `scale` times (nearest neighbour) for viewing."""
-    if not frames:
-        return
+    """frames: (H, W, 3) uint8 images -> a 20 fps GIF at `path`, upscaled `scale` times (nearest neighbour)."""
     images = [Image.fromarray(f).resize((f.shape[1] * scale, f.shape[0] * scale), Image.NEAREST) for f in frames]
-    sim.atomic_write(path, lambda tmp: images[0].save(tmp, save_all=True, append_images=images[1:], duration=50, loop=0))
+    if images:
+        sim.atomic_write(path, lambda tmp: images[0].save(tmp, save_all=True, append_images=images[1:], duration=50, loop=0))
 
 
 # 5. command line ---------------------------------------------------------------------------------
 def make_agent(policy, *, scene, runs_dir, device, replan):
-    """Build the environment and the agent to evaluate. Returns (env, agent)."""
+    """policy: "dtp", "baseline" or "expert", its checkpoints read from runs_dir. Returns (env, agent)."""
     if policy == "expert":
         env = sim.TabletopEnv(scene=scene)
         return env, sim.Expert(env)
@@ -266,15 +245,14 @@ def make_agent(policy, *, scene, runs_dir, device, replan):
     if config.use_traj != (policy == "dtp"):
         raise SystemExit(f"error: {ckpt} is a {'DTP' if config.use_traj else 'baseline'} checkpoint; "
                          f"use --policy {'dtp' if config.use_traj else 'baseline'}")
-    env = sim.TabletopEnv(scene=scene, image_size=config.image_size)
-    runner = PolicyRunner(model, vocab, device=device)
-    if not config.use_traj:
-        return env, PolicyAgent(runner, env.camera, replan=replan)
-    dtm_model, dtm_vocab, dtm_config, _ = dtm.load_dtm(os.path.join(runs_dir, "dtm.pt"), device)
-    if dtm_config.image_size != config.image_size:
-        raise SystemExit(f"error: {runs_dir}/dtm.pt was trained at {dtm_config.image_size} px but the policy at "
-                         f"{config.image_size} px; retrain one of them with the same image size")
-    return env, PolicyAgent(runner, env.camera, dtm_planner(dtm_model, dtm_vocab, dtm_config.ddim_steps), replan=replan)
+    env, planner = sim.TabletopEnv(scene=scene, image_size=config.image_size), None
+    if config.use_traj:
+        dtm_model, dtm_vocab, dtm_config, _ = dtm.load_dtm(os.path.join(runs_dir, "dtm.pt"), device)
+        if dtm_config.image_size != config.image_size:
+            raise SystemExit(f"error: {runs_dir}/dtm.pt was trained at {dtm_config.image_size} px but the policy at "
+                             f"{config.image_size} px; retrain one of them with the same image size")
+        planner = dtm_planner(dtm_model, dtm_vocab, dtm_config.ddim_steps)
+    return env, PolicyAgent(PolicyRunner(model, vocab, device=device), env.camera, planner, replan=replan)
 
 
 def main(argv=None):
@@ -282,22 +260,17 @@ def main(argv=None):
     parser.add_argument("--chains", type=int, default=20, help="number of evaluation chains (default 20)")
     parser.add_argument("--policy", choices=["dtp", "baseline", "expert"], default="dtp")
     parser.add_argument("--scene", choices=sim.SCENES, default="A", help="evaluation scene (default A)")
-    parser.add_argument("--replan", type=int, default=0,
-                        help="DTP: also ask the DTM for a new plan every K steps (default 0: one plan per subtask, "
-                             "from its first frame; the policy always gets the rest of the latest plan)")
+    parser.add_argument("--replan", type=int, default=0, help="DTP: also a new DTM plan every K steps (default 0: "
+                        "one per subtask, from its first frame); the policy gets the rest of the latest plan")
     parser.add_argument("--runs", default=RUNS, help="folder with the checkpoints; results are written there too")
     parser.add_argument("--json", default=None, help="where to write the numbers (default runs/eval_<policy>.json)")
     parser.add_argument("--gif", default=None, help="save a rollout GIF of the first chain here")
     parser.add_argument("--device", default="auto", help="auto (cuda, mps, cpu), or force one")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1: fastest at batch 1)")
     args = parser.parse_args(argv)
-    if args.chains < 1:
-        parser.error("--chains must be >= 1")
-    if args.replan < 0:
-        parser.error("--replan must be >= 0")
-    # Batch-1 inference of a small network: one thread is faster than two (the hand-off costs more than the
-    # matrix products), and much faster when the other core is busy.
-    torch.set_num_threads(args.threads)
+    if args.chains < 1 or args.replan < 0:
+        parser.error(f"--chains must be >= 1 and --replan >= 0 (got {args.chains} and {args.replan})")
+    torch.set_num_threads(args.threads)  # batch 1: a second thread's hand-off costs more than its share of the work
     try:
         env, agent = make_agent(args.policy, scene=args.scene, runs_dir=args.runs, device=dtm.pick_device(args.device),
                                 replan=args.replan)
@@ -306,17 +279,13 @@ def main(argv=None):
     results = evaluate_chains(env, agent, n_chains=args.chains, gif_path=args.gif)
     results.update(policy=args.policy, replan=args.replan)
     print_results(results, name=args.policy)
-    json_path = args.json or os.path.join(args.runs, f"eval_{args.policy}.json")
-    write_json(results, json_path)
-    written = [json_path, plot_success(args.runs)]
+    written = [write_json(results, args.json or os.path.join(args.runs, f"eval_{args.policy}.json")),
+               plot_success(args.runs)]
     if isinstance(agent, PolicyAgent) and agent.generated:
-        written.append(os.path.join(args.runs, f"eval_{args.policy}_trajectories.png"))
-        plot_generated(agent.generated, written[-1])
-    if args.gif:
-        written.append(args.gif)
-    print("wrote " + ", ".join(written))
+        written.append(plot_generated(agent.generated, os.path.join(args.runs, f"eval_{args.policy}_trajectories.png")))
+    print("wrote " + ", ".join(written + ([args.gif] if args.gif else [])))
     return results
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    main()

@@ -1,25 +1,14 @@
 """Where does the closed loop fail: the DTM's plans, or the policy?
 
-Plays the first subtask of chains (what SR@1 measures) with the DTP through evaluate.PolicyAgent, the
-agent evaluate.py runs, with its plan made either by the DTM (as evaluated) or by an oracle: the
-scripted expert's own path from the same reset, made into a plan as a label is at the subtask's first
-frame (N points, evenly spaced in time). Both are followed by the same mechanism, so the oracle row
-measures what the evaluation could reach with perfect plans. At every step it also asks the expert
-what it would do in the policy's state: the mean |policy - expert| of the xyz action, steps 0-4, 5-19, 20+.
+Plays the first subtask of chains (what SR@1 measures) with evaluate.PolicyAgent, its plan made by the DTM or by an
+oracle: the expert's own path from the same reset, made into a plan as a label is and followed alike, so the oracle
+row is what perfect plans reach. Each step also compares the xyz action with the expert's in the same state.
 
     python tools/diagnose.py --trajectory oracle               # perfect plans: the policy's own limit
     python tools/diagnose.py --trajectory dtm --replan 1       # the DTM's plans, a new one every step
     python tools/diagnose.py --trajectory oracle --only lift   # the first 20 chains that start with a lift
     python tools/diagnose.py --per-category 20 --validation    # 20 first subtasks of each category, validation seeds
     python tools/diagnose.py --grounding                       # the DTM alone: does it find the block it is told?
-
-Chains are the evaluation chains (seeds 1,000,000 + i) unless --validation picks the validation chains
-(seeds 800,000 + i, disjoint from the demonstrations and the evaluation), on which settings are chosen.
---grounding needs only runs/dtm.pt: on 40 fresh chains (seeds 900,000.., collected once into
-data/grounding_<scene>.npz) it samples the DTM at every subtask's first frame, as evaluate.py does,
-and prints the end-point error (FDE, pixels) per kind of task; then again for the block tasks with
-the colour word replaced by another colour's. A DTM that reads the colour word ends far from the
-true block when told the wrong colour; one that does not, ends as far from it either way.
 """
 import argparse
 import itertools
@@ -35,14 +24,13 @@ import evaluate  # noqa: E402
 import sim  # noqa: E402
 from policy import PolicyRunner, load_policy  # noqa: E402
 
-VALIDATION_SEED_OFFSET = 800_000  # validation chain i uses seed 800,000 + i
+VALIDATION_SEED_OFFSET = 800_000  # validation chain i uses seed 800,000 + i: the chains settings are chosen on
 
 
 def expert_plan(env, chain, seed, task, instruction, n_points):
     """The expert's path for the chain's first subtask, from the chain's reset, made into a plan as a label is
-    at the subtask's first frame (dtm.make_labels): (N, 2) normalised pixels, evenly spaced in time."""
-    obs, _ = env.reset(seed=seed, options={"initial_state": chain.initial_state})
-    record = {"ee_xyz": []}
+    at the subtask's first frame (dtm.make_labels). Returns (plan (N, 2) normalised pixels, the expert's steps)."""
+    obs, record = env.reset(seed=seed, options={"initial_state": chain.initial_state})[0], {"ee_xyz": []}
     _, steps, _ = sim.run_subtask(env, sim.Expert(env), task, instruction, obs, record=record)
     path = np.array(record["ee_xyz"])
     return D.make_labels(path, [0], [len(path)], env.camera.intrinsics, env.camera.extrinsics, env.image_size,
@@ -67,38 +55,33 @@ class ComparedAgent:
 
 
 def grounding(runs, scene, seeds=4):
-    """FDE (pixels) of the DTM's plans at subtask starts of fresh chains, per kind of task, with the right
-    and with a wrong colour word."""
-    path = os.path.join("data", f"grounding_{scene}.npz")
+    """The DTM alone, sampled as evaluate.py does at the first frame of each subtask of 40 fresh chains (seeds
+    900,000.., kept in data/grounding_<scene>.npz). Prints the end-point error (FDE, pixels, mean of `seeds` samples)
+    per kind of task, then for block tasks told another block's colour: far off if the DTM reads the colour word."""
     model, vocab, config, _ = D.load_dtm(os.path.join(runs, "dtm.pt"))
-    if not os.path.exists(path):
+    if not os.path.exists(path := os.path.join("data", f"grounding_{scene}.npz")):
         sim.collect_demonstrations(path, n_chains=40, scenes=(scene,), image_size=config.image_size, seed=900_000)
     d = sim.load_demonstrations(path)
-    labels = D.make_labels(d["ee_xyz"], d["seg_start"], d["seg_end"], d["intrinsics"], d["extrinsics"],
-                           config.image_size, config.n_points)[d["seg_start"]]  # (S, N, 2) at subtask starts
+    labels = torch.from_numpy(D.make_labels(d["ee_xyz"], d["seg_start"], d["seg_end"], d["intrinsics"], d["extrinsics"],
+                                            config.image_size, config.n_points)[d["seg_start"]])  # (S, N, 2) at starts
     rgb = torch.from_numpy(d["rgb"][d["seg_start"]]).permute(0, 3, 1, 2).float() / 255  # (S, 3, H, W)
-    names = [str(d["task_names"][t]) for t in d["seg_task"]]
-    kinds = np.array([n.split("_")[0] if n.split("_")[0] in ("push", "lift") else "fixture" for n in names])
+    kinds = np.array([n[:4] if n[:4] in ("push", "lift") else "fixture" for n in d["task_names"][d["seg_task"]]])
 
     def fde(instructions):  # (S,) mean over `seeds` noise seeds of the end point's distance to the label's
-        tokens, start = torch.stack([vocab.encode(text) for text in instructions]), torch.from_numpy(labels[:, 0])
-        ends = [model.sample(rgb, tokens, method="ddim", steps=config.ddim_steps, start=start,
+        tokens = torch.stack([vocab.encode(text) for text in instructions])  # (S, L)
+        ends = [model.sample(rgb, tokens, method="ddim", steps=config.ddim_steps, start=labels[:, 0],
                              generator=torch.Generator().manual_seed(seed))[:, -1] for seed in range(seeds)]
-        return np.mean([((e - torch.from_numpy(labels[:, -1])).norm(dim=-1) * config.image_size / 2).numpy()
-                        for e in ends], 0)
+        return np.mean([((e - labels[:, -1]).norm(dim=-1) * config.image_size / 2).numpy() for e in ends], 0)
 
-    right = [str(text) for text in d["seg_instruction"]]
-    colours = list(sim.BLOCK_COLOURS)
-    wrong = [next((text.replace(c, colours[(i + 1) % 3]) for i, c in enumerate(colours) if f" {c} " in f" {text} "), text)
-             for text in right]
+    right, colours = [str(text) for text in d["seg_instruction"]], list(sim.BLOCK_COLOURS)
+    wrong = [next((t.replace(c, n) for c, n in zip(colours, colours[1:] + colours[:1]) if f" {c} " in f" {t} "), t)
+             for t in right]  # each block colour told as the next one: red -> blue -> pink -> red
     e_right, e_wrong = fde(right), fde(wrong)
-    for kind in ("push", "lift", "fixture"):
-        m = kinds == kind
-        print(f"{kind:8s} {m.sum():3d} subtasks: FDE {e_right[m].mean():5.2f} px (median {np.median(e_right[m]):.2f}), "
-              f"within 2 px {np.mean(e_right[m] < 2):.2f}")
-    m = kinds != "fixture"
-    print(f"block tasks told the wrong colour: FDE {e_wrong[m].mean():5.2f} px from the right block's end "
-          f"(told the right colour: {e_right[m].mean():.2f} px)")
+    for kind, e in ((kind, e_right[kinds == kind]) for kind in ("push", "lift", "fixture")):
+        print(f"{kind:8s} {len(e):3d} subtasks: FDE {e.mean():5.2f} px (median {np.median(e):.2f}), "
+              f"within 2 px {np.mean(e < 2):.2f}")
+    print(f"block tasks told the wrong colour: FDE {e_wrong[kinds != 'fixture'].mean():5.2f} px from the right block's "
+          f"end (told the right colour: {e_right[kinds != 'fixture'].mean():.2f} px)")
 
 
 def first_tasks(prefix, n, offset=sim.EVAL_SEED_OFFSET):
@@ -124,7 +107,7 @@ def main(argv=None):
     parser.add_argument("--replan", type=int, default=0, help="DTM: a new plan every K steps (default 0: once per subtask)")
     parser.add_argument("--scene", choices=sim.SCENES, default="A")
     parser.add_argument("--json", help="write the success rates (overall, per category, per task) here")
-    parser.add_argument("--grounding", action="store_true", help="check the DTM alone (see above)")
+    parser.add_argument("--grounding", action="store_true", help="the DTM alone: does it read the colour word?")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     try:
@@ -137,29 +120,25 @@ def main(argv=None):
     if not config.use_traj:
         raise SystemExit("error: runs/policy.pt has no trajectory input; this diagnoses the DTP")
     offset = VALIDATION_SEED_OFFSET if args.validation else sim.EVAL_SEED_OFFSET
-    env = sim.TabletopEnv(args.scene, image_size=config.image_size)
-    runner = PolicyRunner(policy, vocab)
-    chains = per_category(args.per_category, offset) if args.per_category else first_tasks(args.only, args.chains, offset)
+    env, runner = sim.TabletopEnv(args.scene, image_size=config.image_size), PolicyRunner(policy, vocab)
     attempts, dtm_planner = [], evaluate.dtm_planner(model, dtm_vocab, dtm_config.ddim_steps)
-    for i in chains:
-        seed = offset + i
-        chain = sim.sample_chain(seed)
+    for i in (per_category(args.per_category, offset) if args.per_category
+              else first_tasks(args.only, args.chains, offset)):
+        chain = sim.sample_chain(offset + i)
         task = chain.tasks[0]
-        instruction = sim.instruction_for(task, np.random.default_rng(seed))  # as sim.run_chain draws it
-        oracle, expert_steps = expert_plan(env, chain, seed, task, instruction, config.n_points)
-        planner = dtm_planner if args.trajectory == "dtm" else lambda rgb, text, start, seed, plan=oracle: plan
-        agent = ComparedAgent(evaluate.PolicyAgent(runner, env.camera, planner,
-                                                   replan=args.replan if args.trajectory == "dtm" else 0), env)
-        obs, _ = env.reset(seed=seed, options={"initial_state": chain.initial_state})
+        instruction = sim.instruction_for(task, np.random.default_rng(offset + i))  # as sim.run_chain draws it
+        oracle, expert_steps = expert_plan(env, chain, offset + i, task, instruction, config.n_points)
+        planner, replan = (dtm_planner, args.replan) if args.trajectory == "dtm" else (lambda *_, plan=oracle: plan, 0)
+        agent = ComparedAgent(evaluate.PolicyAgent(runner, env.camera, planner, replan=replan), env)
+        obs, _ = env.reset(seed=offset + i, options={"initial_state": chain.initial_state})
         ok, steps, _ = sim.run_subtask(env, agent, task, instruction, obs)
         attempts.append((task, ok))
         e = np.array(agent.errors)
         late = f"{e[20:].mean():.2f}" if len(e) > 20 else "  - "
         print(f"{i:4d} {task:24s} {'done' if ok else 'fail'} in {steps:3d} steps (expert {expert_steps:3d}); "
               f"|a - expert| steps 0-4 {e[:5].mean():.2f}, 5-19 {e[5:20].mean():.2f}, 20+ {late}", flush=True)
-    per_task, per_cat = evaluate.success_table(attempts)
+    (per_task, per_cat), rate = evaluate.success_table(attempts), float(np.mean([ok for _, ok in attempts]))
     evaluate.print_success(per_cat, "first subtasks per category")
-    rate = float(np.mean([ok for _, ok in attempts]))
     print(f"trajectory={args.trajectory} replan={args.replan}: first subtask done in {rate:.2f} of {len(attempts)} "
           f"chains (SR@1), {'validation' if args.validation else 'evaluation'} seeds")
     if args.json:
@@ -168,4 +147,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    main()
