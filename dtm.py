@@ -32,9 +32,7 @@ import torch.nn.functional as F
 from sim import FileError
 
 
-# ---------------------------------------------------------------------------------------------------
-# 1. labels: the projection-label pipeline (Section III-C-1)
-# ---------------------------------------------------------------------------------------------------
+# 1. labels: the projection-label pipeline (Section III-C-1) -------------------------------------------------
 def project_points(points_world, intrinsics, extrinsics):
     """OpenCV pinhole projection of world points to continuous pixels (u, v) = (column, row), numpy in and out.
     points_world (..., 3) world xyz; intrinsics (3, 3); extrinsics (4, 4) world -> camera (OpenCV axes: x right,
@@ -77,9 +75,7 @@ def interpolate_path(path, index):
     return np.stack([np.interp(index, np.arange(len(path)), path[:, c]) for c in range(path.shape[1])], -1)
 
 
-# ---------------------------------------------------------------------------------------------------
-# 2. encoders: the instruction vocabulary, a text encoder and an image encoder
-# ---------------------------------------------------------------------------------------------------
+# 2. encoders: the instruction vocabulary, a text encoder and an image encoder -------------------------------
 # The paper's frozen CLIP text encoder and MAE ViT are replaced by small encoders trained from scratch: no
 # pretrained weights can be downloaded; the paper's rows without pre-training (Table II). Separate modules,
 # so that policy.py reuses them and a pretrained encoder could be swapped in behind the same shapes.
@@ -112,12 +108,8 @@ class Vocabulary:
         ids = [self.index[w] for w in words][: self.max_len]
         return torch.tensor(ids + [0] * (self.max_len - len(ids)), dtype=torch.long)  # (L,)
 
-    def to_dict(self):
+    def to_dict(self):  # what a checkpoint stores; Vocabulary(**d) rebuilds it
         return {"words": self.words, "max_len": self.max_len}
-
-    @classmethod
-    def from_dict(cls, d):
-        return cls(d["words"], d["max_len"])
 
 
 class TextEncoder(nn.Module):
@@ -206,9 +198,7 @@ class WordGrounding(nn.Module):
         return heat @ self.grid, heat.view(len(rgb), *rgb.shape[-2:])            # (B, 2), (B, H, W)
 
 
-# ---------------------------------------------------------------------------------------------------
-# 3. the DDPM, by hand (Section III-C-2, Eq. (4)-(6); Ho et al. 2020; Diffusion Policy's settings)
-# ---------------------------------------------------------------------------------------------------
+# 3. the DDPM, by hand (Section III-C-2, Eq. (4)-(6); Ho et al. 2020; Diffusion Policy's settings) -----------
 # Index convention (diffusers'): k = 0 .. K-1, where k = 0 is the first, smallest noising step, so
 # the paper's step k is index k - 1 here and "x^{k-1}" for index 0 is the clean sample x^0.
 class NoiseScheduler:
@@ -282,9 +272,7 @@ class NoiseScheduler:
         return math.sqrt(abar_prev) * x0_hat + math.sqrt(1.0 - abar_prev) * eps
 
 
-# ---------------------------------------------------------------------------------------------------
-# 4. the denoiser eps_theta(o_t, l, p^k, k) and the full model
-# ---------------------------------------------------------------------------------------------------
+# 4. the denoiser eps_theta(o_t, l, p^k, k) and the full model -----------------------------------------------
 def sinusoidal_table(K, dim):
     """Step embeddings (K, D): sinusoidal features of the diffusion index k, used directly as the step token as in
     Diffusion Policy's TransformerForDiffusion (no MLP: every layer per denoising call adds batch-1 latency)."""
@@ -464,9 +452,7 @@ class DiffusionTrajectoryModel(nn.Module):
         return nx.clamp(-1.0, 1.0)                                                   # labels live in [-1, 1]
 
 
-# ---------------------------------------------------------------------------------------------------
-# 5. config, presets, checkpoint
-# ---------------------------------------------------------------------------------------------------
+# 5. config, presets, checkpoint -----------------------------------------------------------------------------
 @dataclasses.dataclass
 class DTMConfig:
     """Stage 1 (Sec. III-C): the data, the model and its training. Tiny CPU defaults; DTM_PRESETS holds bigger ones."""
@@ -555,7 +541,7 @@ def load_dtm(path, device="cpu"):
         config = DTMConfig(**ckpt["config"])
         model = DiffusionTrajectoryModel(**ckpt["model_kwargs"])
         model.load_state_dict(ckpt["model"])
-        vocab, data = Vocabulary.from_dict(ckpt["vocab"]), ckpt["data"]
+        vocab, data = Vocabulary(**ckpt["vocab"]), ckpt["data"]
     except (TypeError, ValueError, RuntimeError, KeyError) as err:
         raise FileError(f"{path} was written by another configuration of dtm.py ({type(err).__name__}); "
                         f"retrain with: {retrain}") from None

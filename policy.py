@@ -321,7 +321,7 @@ def load_policy(path, device="cpu"):
     retrain = "python train.py --stage policy [--no-traj]"
     ckpt = read_checkpoint(path, CHECKPOINT_FORMAT, retrain)
     try:
-        config, vocab = PolicyConfig(**ckpt["config"]), Vocabulary.from_dict(ckpt["vocab"])
+        config, vocab = PolicyConfig(**ckpt["config"]), Vocabulary(**ckpt["vocab"])
         policy = DTPPolicy(config)
         policy.load_state_dict(ckpt["model"])
     except (TypeError, ValueError, RuntimeError, KeyError) as err:  # fields or weights of another version

@@ -212,7 +212,7 @@ def test_vocabulary_pads_and_rejects_unknown_words():
     vocab = dtm.Vocabulary.build(["open the drawer", "push the red block left"])
     tokens = vocab.encode("open the drawer")
     assert tokens.shape == (vocab.max_len,) == (5,) and tokens[3:].tolist() == [0, 0]
-    assert dtm.Vocabulary.from_dict(vocab.to_dict()).encode("push the red block left").tolist() == \
+    assert dtm.Vocabulary(**vocab.to_dict()).encode("push the red block left").tolist() == \
         vocab.encode("push the red block left").tolist()
     with pytest.raises(ValueError, match=r"unknown word.*'door'.*vocabulary is .*'drawer'"):
         vocab.encode("open the door")
