@@ -54,7 +54,7 @@ def denormalise_pixels(n, image_size):
     return (n + 1.0) * (image_size / 2.0)
 
 
-def make_labels(ee_xyz, seg_start, seg_end, intrinsics, extrinsics, image_size, n_points=16):
+def make_labels(ee_xyz, seg_start, seg_end, intrinsics, extrinsics, image_size, n_points):
     """The labels p_{t:T} for every frame t: the end-effector pixels from t to its segment's end, resampled.
     ee_xyz (T, 3) end-effector world xyz per frame; seg_start, seg_end (S,) frame ranges [start, end). Returns
     ntraj (T, N, 2) float32, in [-1, 1] while in view; frames outside every segment stay NaN (sim.py has none).
@@ -116,7 +116,7 @@ class TextEncoder(nn.Module):
     """Instruction tokens (B, L) -> word + position embeddings, one self-attention layer -> one token per word
     (`words`, what the DTM attends to) or their mean (`forward`, the policy's one language token, as GR-1's CLIP)."""
 
-    def __init__(self, *, vocab_size, dim, max_len, heads=4):
+    def __init__(self, *, vocab_size, dim, max_len, heads):
         super().__init__()
         self.word = nn.Embedding(vocab_size, dim)
         self.pos = nn.Parameter(torch.zeros(1, max_len, dim))
@@ -205,7 +205,7 @@ class NoiseScheduler:
     """DDPM noise schedule with K steps: forward noising, the reverse step of Eq. (4)-(5), DDIM. Names of diffusers'
     DDPMScheduler, Diffusion Policy's squaredcos_cap_v2 betas and fixed_small variance; float32 (K,) CPU tensors."""
 
-    def __init__(self, K=100):
+    def __init__(self, K):
         self.K = int(K)
         # squaredcos_cap_v2 (Nichol & Dhariwal 2021): alpha_bar(s) = cos^2((s + 0.008) / 1.008 * pi / 2),
         # beta_k = 1 - alpha_bar((k + 1) / K) / alpha_bar(k / K), capped at 0.999 so the last step is not pure noise.
@@ -408,7 +408,7 @@ class DiffusionTrajectoryModel(nn.Module):
 
     def sample(self, rgb, tokens, method="ddim", steps=None, generator=None, start=None):
         """Generate p_{t:T}: rgb (B, 3, H, W) in [0, 1], tokens (B, L) -> (B, N, 2) normalised trajectories.
-        method "ddpm": the K-step chain of Eq. (5); "ddim": `steps` deterministic DDIM steps (default 10).
+        method "ddpm": the K-step chain of Eq. (5); "ddim": `steps` deterministic DDIM steps (DTMConfig.ddim_steps).
         start (B, 2) or None: the current end-effector pixel p_t, inpainted (Diffuser, Janner et al. 2022): after each
         reverse step the first point := p_t noised to the new level, so the causal denoiser starts from the true p_t."""
         if start is not None and tuple(start.shape) != (len(rgb), 2):
@@ -441,7 +441,9 @@ class DiffusionTrajectoryModel(nn.Module):
                 z = torch.randn(nx.shape, generator=generator, device=rgb.device)
                 nx = inpaint(sched.step(eps, k, nx, noise=z), k - 1)
         elif method == "ddim":
-            timesteps = sched.ddim_timesteps(10 if steps is None else steps)
+            if steps is None:
+                raise ValueError("DDIM sampling needs its number of steps (DTMConfig.ddim_steps)")
+            timesteps = sched.ddim_timesteps(steps)
             nx = inpaint(nx, timesteps[0])
             for k, k_prev in zip(timesteps, timesteps[1:] + [-1]):
                 # 2. predict the noise in p^k, 3. jump deterministically to p^{k_prev}
@@ -470,7 +472,6 @@ class DTMConfig:
     lr: float = 2e-3  # peak AdamW learning rate (linear warm-up, then cosine decay to 0)
     warmup: int = 100  # linear warm-up steps
     weight_decay: float = 1e-4  # AdamW weight decay
-    recolour: bool = True  # repaint the blocks in a random permutation of their colours, words renamed (train.recolour_blocks)
     ema: float = 0.995  # decay of the weights' moving average, which is validated and saved (Diffusion Policy)
     val_fraction: float = 0.15  # fraction of chains (the last ones by seg_chain) held out for validation
     log_every: int = 100  # steps between log lines

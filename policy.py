@@ -197,7 +197,7 @@ class DTPPolicy(nn.Module):
         self.image_encoder = ImageEncoder(image_size=c.image_size, dim=c.image_dim).requires_grad_(False)
         self.image_proj = nn.Linear(c.image_dim, D)
         self.image_resampler = PerceiverResampler(dim=D, n_latents=c.n_img_latents, n_heads=c.n_heads)
-        self.text_encoder = TextEncoder(vocab_size=c.vocab_size, dim=D, max_len=c.max_len)
+        self.text_encoder = TextEncoder(vocab_size=c.vocab_size, dim=D, max_len=c.max_len, heads=c.n_heads)
         self.state_encoder = StateEncoder(D)
         self.act_query = nn.Parameter(0.02 * torch.randn(1, D))
         self.obs_queries = nn.Parameter(0.02 * torch.randn(c.n_obs_queries, D))

@@ -312,7 +312,7 @@ def test_inpainting_fixes_the_first_point_and_keeps_the_rest():
         np.testing.assert_allclose(out[:, 0], start, atol=1e-6)  # exactly the known p_t
         np.testing.assert_allclose(out[:, 1:], x0[:, 1:], atol=1e-3)  # the oracle's other points are untouched
     with pytest.raises(ValueError, match="start"):
-        model.sample(rgb, tokens, start=torch.zeros(2, 2))
+        model.sample(rgb, tokens, steps=4, start=torch.zeros(2, 2))
 
 
 def test_inpainted_start_is_the_first_label_point():

@@ -233,9 +233,8 @@ def train_dtm(preset, overrides, device):
     t0, losses = time.time(), []
     for step in range(1, config.steps + 1):
         rgb, tokens, ntraj = batch(train_idx[torch.randint(len(train_idx), (config.batch_size,), generator=generator)])
-        if config.recolour:
-            perm = torch.rand((len(rgb), len(colours)), generator=generator).argsort(1).to(device)  # (B, C)
-            rgb, tokens = recolour_blocks(rgb, tokens, perm, colours, colour_tokens)
+        perm = torch.rand((len(rgb), len(colours)), generator=generator).argsort(1).to(device)  # (B, C)
+        rgb, tokens = recolour_blocks(rgb, tokens, perm, colours, colour_tokens)  # only the word tells which block
         loss = model.loss(rgb, tokens, ntraj)
         check_finite(step, {"loss": loss})
         optimiser.zero_grad(set_to_none=True)
