@@ -1,6 +1,7 @@
 """Stage 1 of the Diffusion Trajectory-guided Policy: the Diffusion Trajectory Model (paper Section III-C).
 It owns the projection labels, the small encoders, the one attention block (policy.py uses it too), the DDPM,
-the DTM, its config `DTMConfig` and presets, and its checkpoint loader `load_dtm`.
+the DTM, its config `DTMConfig` and presets, the checkpoint reader and loader (`read_checkpoint`, `load_dtm`) and
+`pick_device`.
 
     python train.py --stage dtm          # collect demos if needed, train, evaluate -> runs/dtm.pt, runs/dtm_samples.png
 
@@ -29,7 +30,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from sim import FileError
+from sim import SCENES, FileError
 
 
 # 1. labels: the projection-label pipeline (Section III-C-1) -------------------------------------------------
@@ -495,6 +496,8 @@ class DTMConfig:
             raise ValueError(f"DTMConfig.image_size must be a multiple of 8 (the image encoder), got {self.image_size}")
         if self.prediction not in PREDICTIONS:
             raise ValueError(f"DTMConfig.prediction must be one of {PREDICTIONS}, got {self.prediction!r}")
+        if not self.scenes or not set(self.scenes) <= set(SCENES):
+            raise ValueError(f"DTMConfig.scenes must be some of {SCENES}, got {self.scenes!r}")
         if self.ddim_steps > self.K:
             raise ValueError(f"DTMConfig.ddim_steps ({self.ddim_steps}) must be <= K ({self.K})")
         if not 0 < self.val_fraction < 1 or not 0 < self.ema < 1 or self.lr <= 0 or self.warmup < 0:
@@ -536,12 +539,10 @@ def read_checkpoint(path, kind, retrain):
 
 def load_dtm(path, device="cpu"):
     """Rebuild the DTM from runs/dtm.pt alone -> (model in eval mode, Vocabulary, DTMConfig, demonstrations path)."""
-    retrain = "python train.py --stage dtm"
-    ckpt = read_checkpoint(path, CHECKPOINT_FORMAT, retrain)
+    ckpt = read_checkpoint(path, CHECKPOINT_FORMAT, retrain := "python train.py --stage dtm")
     try:
         config = DTMConfig(**ckpt["config"])
-        model = DiffusionTrajectoryModel(**ckpt["model_kwargs"])
-        model.load_state_dict(ckpt["model"])
+        (model := DiffusionTrajectoryModel(**ckpt["model_kwargs"])).load_state_dict(ckpt["model"])
         vocab, data = Vocabulary(**ckpt["vocab"]), ckpt["data"]
     except (TypeError, ValueError, RuntimeError, KeyError) as err:
         raise FileError(f"{path} was written by another configuration of dtm.py ({type(err).__name__}); "

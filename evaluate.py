@@ -17,6 +17,7 @@ runs/eval_<policy>_trajectories.png (the DTM's plans on their frames) and, with 
 import argparse
 import json
 import os
+import pathlib
 import time
 
 import matplotlib
@@ -122,25 +123,22 @@ def dtm_planner(model, vocab, steps):
 
 
 # 3. the protocol (the loop itself is sim.run_chain, which the demonstrations use too) -------------
-def evaluate_chains(env, agent, *, n_chains, step_budget=None, seed_offset=sim.EVAL_SEED_OFFSET,
-                    gif_path=None, progress=True):
-    """Run `agent` in `env` on the chains of seeds seed_offset + 0 .. n_chains-1 (disjoint from the demonstrations'),
-    one line per chain if `progress`, the first chain as a GIF at gif_path. Returns summarise's results dict."""
+def evaluate_chains(env, agent, *, n_chains, gif_path=None):
+    """Run `agent` in `env` on the evaluation chains (seeds EVAL_SEED_OFFSET + 0 .. n_chains-1, disjoint from the
+    demonstrations'), one line per chain, the first chain as a GIF at gif_path. Returns summarise's results dict."""
     if n_chains < 1:
         raise ValueError(f"--chains must be >= 1, got {n_chains}")
-    step_budget, chains, frames, t0 = step_budget or sim.STEP_BUDGET, [], {"rgb": []}, time.time()
+    chains, frames, t0 = [], {"rgb": []}, time.time()
     for i in range(n_chains):
-        chain = sim.sample_chain(seed_offset + i)
-        subtasks = sim.run_chain(env, chain, agent, seed=seed_offset + i, step_budget=step_budget,
-                                 record=frames if gif_path and i == 0 else None)
+        chain = sim.sample_chain(sim.EVAL_SEED_OFFSET + i)
+        subtasks = sim.run_chain(env, chain, agent, seed=sim.EVAL_SEED_OFFSET + i, record=frames if gif_path and i == 0 else None)
         success = [s["success"] for s in subtasks]
         chains.append({"n_done": sum(success), "tasks": list(chain.tasks), "success": success})
-        if progress:
-            eta = (time.time() - t0) / (i + 1) * (n_chains - i - 1)
-            print(f"chain {i + 1}/{n_chains}: {sum(success)}/5 done  (running Avg. Len. "
-                  f"{np.mean([c['n_done'] for c in chains]):.2f}, ETA {eta:.0f} s)", flush=True)
+        eta = (time.time() - t0) / (i + 1) * (n_chains - i - 1)
+        print(f"chain {i + 1}/{n_chains}: {sum(success)}/5 done  (running Avg. Len. "
+              f"{np.mean([c['n_done'] for c in chains]):.2f}, ETA {eta:.0f} s)", flush=True)
     save_gif(frames["rgb"], gif_path)  # no frames were recorded without a gif_path: writes nothing
-    return summarise(chains, seconds=time.time() - t0, scene=env.scene, step_budget=step_budget)
+    return summarise(chains, seconds=time.time() - t0, scene=env.scene, step_budget=sim.STEP_BUDGET)
 
 
 def success_table(attempts):
@@ -185,7 +183,7 @@ def print_success(table, title):
 
 def write_json(results, path):
     """Write the numbers to path atomically. Returns path."""
-    return sim.atomic_write(path, lambda tmp: open(tmp, "w").write(json.dumps(results, indent=1)))
+    return sim.atomic_write(path, lambda tmp: pathlib.Path(tmp).write_text(json.dumps(results, indent=1)))
 
 
 def save_figure(fig, path):
@@ -194,9 +192,9 @@ def save_figure(fig, path):
     plt.close(fig)
 
 
-def plot_success(runs_dir=RUNS, path=None):
-    """SR@1..5 of every eval_{expert,dtp,baseline}.json in runs_dir, in one plot at `path`. Returns its path."""
-    path = path or os.path.join(runs_dir, "eval_success.png")
+def plot_success(runs_dir=RUNS):
+    """SR@1..5 of every eval_{expert,dtp,baseline}.json in runs_dir, in one plot, runs_dir/eval_success.png; returns its path."""
+    path = os.path.join(runs_dir, "eval_success.png")
     fig, ax = plt.subplots(figsize=(5, 3.5))
     for name in ("expert", "dtp", "baseline"):
         if os.path.exists(file := os.path.join(runs_dir, f"eval_{name}.json")):

@@ -1,4 +1,5 @@
-r"""Stage 2 (paper Section III-D): the Diffusion Trajectory-guided Policy, a GR-1-style causal transformer.
+r"""Stage 2 (paper Section III-D): the Diffusion Trajectory-guided Policy, a GR-1-style causal transformer. It owns the
+policy network, its loss (Eq. 7), PolicyConfig and presets, the checkpoint loader and the closed-loop PolicyRunner.
 
     pi(l, o_{t-h:t}, s_{t-h:t}, p_{t:T}) -> a_t                                        (Eq. 1)
 

@@ -3,7 +3,7 @@ Franka scene, the tasks and their oracle, instruction chains, the scripted exper
 (`run_subtask`, `run_chain`) that collection, evaluation and diagnosis share, demonstrations, and the one
 atomic file writer (`atomic_write`) every file that writes uses. It imports no other file of the project.
 
-    python train.py --stage dtm --scenes=A,B,C     # collects the expert's demonstrations when data/ lacks them
+    python train.py --stage dtm --scenes=A,B,C --data=data/demos_abc.npz   # collects the expert's demonstrations
     python evaluate.py --policy expert --chains 20   # the expert's CALVIN table
 
 World frame: the robot base is at the origin on the table top (z = 0), x points away from the robot,
@@ -18,6 +18,7 @@ Tasks, grouped into CALVIN's categories (one task per category in a chain):
 import dataclasses
 import math
 import os
+import pathlib
 import tempfile
 import time
 import zipfile
@@ -208,7 +209,7 @@ def low_poly_panda_urdf():
         text = open(os.path.join(root, "panda.urdf")).read()
         text = text.replace("package://meshes/visual/", f"{root}/meshes/collision/")
         text = text.replace("package://meshes/collision/", f"{root}/meshes/collision/")
-        atomic_write(path, lambda tmp: open(tmp, "w").write(text))
+        atomic_write(path, lambda tmp: pathlib.Path(tmp).write_text(text))
     return path
 
 
@@ -684,11 +685,11 @@ def load_demonstrations(path):
     try:
         with np.load(path, allow_pickle=False) as f:
             data = {k: f[k] for k in f.files}
-    except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError) as e:
-        raise FileError(f"{path} is truncated or corrupt ({e}); {again}") from None
-    if "format_version" not in data or data["format_version"].shape != () or int(data["format_version"]) != FORMAT_VERSION:
-        found = data["format_version"] if "format_version" in data else "none"
-        raise FileError(f"{path} has format version {found}, this sim.py writes {FORMAT_VERSION}: it is stale, {again}")
+        version = int(data["format_version"]) if "format_version" in data else "none"
+    except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, TypeError, AttributeError) as e:
+        raise FileError(f"{path} is truncated, corrupt or not a demonstrations file ({type(e).__name__}); {again}") from None
+    if version != FORMAT_VERSION:
+        raise FileError(f"{path} has format version {version}, this sim.py writes {FORMAT_VERSION}: it is stale, {again}")
     missing = [k for k in DEMO_KEYS if k not in data]
     if missing:
         raise FileError(f"{path} lacks keys {missing}; {again}")

@@ -167,6 +167,12 @@ def test_demonstrations_replay_and_bad_files_are_reported(tmp_path):
     np.savez(tmp_path / "old.npz", **{**d, "format_version": np.array(sim.FORMAT_VERSION - 1)})
     with pytest.raises(ValueError, match="stale"):
         sim.load_demonstrations(str(tmp_path / "old.npz"))
+    np.savez(tmp_path / "word.npz", **{**d, "format_version": np.array("two")})  # a version that is no number
+    with open(tmp_path / "array.npz", "wb") as f:  # one array, not a demonstrations archive
+        np.save(f, np.zeros(3))
+    for name in ("word.npz", "array.npz"):
+        with pytest.raises(sim.FileError, match="not a demonstrations file"):
+            sim.load_demonstrations(str(tmp_path / name))
 
 
 # ==== dtm ====
@@ -462,11 +468,15 @@ def test_train_dtm_end_to_end_and_reload(tmp_path, monkeypatch):
         train.main(["--stage", "dtm", "--no_such_key=1"])
     with pytest.raises(SystemExit, match=r"prediction must be one of \('epsilon', 'sample'\), got 'x0'"):
         train.main(["--stage", "dtm", "--prediction=x0"])  # a refused value: a one-line error, before any data
+    with pytest.raises(SystemExit, match="scenes must be some of"):
+        train.main(["--stage", "dtm", "--scenes=A,E"])
+    with pytest.raises(SystemExit, match="n_points come from runs/dtm.pt"):  # set from the DTM, not an option
+        train.main(["--stage", "policy", "--n_points=32"])
 
 
 # ==== policy ====
 def _tiny_policy(use_traj=True, **overrides):
-    """A very small DTPPolicy (16 px frames) and its vocabulary, in eval mode (no dropout anyway)."""
+    """A very small DTPPolicy (16 px frames) and its vocabulary, in eval mode."""
     from dtm import Vocabulary
     from policy import DTPPolicy, PolicyConfig
     vocab = Vocabulary.build(["open the drawer", "lift the red block"])
@@ -698,7 +708,7 @@ def test_policy_windows_stay_inside_one_segment():
         assert steps[i, -n_valid:].tolist() == list(range(t[i].item() - n_valid + 1, t[i].item() + 1))
         assert torch.equal(steps[i, :4 - n_valid], torch.full((4 - n_valid,), float(s)))  # padded with the first frame
         # every step is fed its own label p_{t:T} (Sec. III-D), which is also the L_traj target
-        assert torch.equal(b["ntraj_in"][i, :, 0, 0], steps[i]) and torch.equal(b["ntraj"][i, :, 0, 0], steps[i])
+        assert "ntraj_in" not in b and torch.equal(b["ntraj"][i, :, 0, 0], steps[i])
         assert torch.equal((b["video"][i, :, 0, 0, 0] * 255).round(), torch.clamp(steps[i] + 3, max=e - 1))
 
 
@@ -955,6 +965,8 @@ def test_diagnosis_picks_chains_by_their_first_task():
         assert len(picked) == 4 and all(first[i].startswith(prefix) for i in picked)
         assert [i for i, task in enumerate(first) if task.startswith(prefix)] == picked  # the first ones, in order
     assert diagnose.first_tasks("", 3) == [0, 1, 2]
+    with pytest.raises(SystemExit):  # a prefix no task has would search for ever
+        diagnose.main(["--only", "lifts"])
     picked = diagnose.per_category(3, diagnose.VALIDATION_SEED_OFFSET)  # 3 first subtasks of every category
     categories = [sim.TASKS[sim.sample_chain(diagnose.VALIDATION_SEED_OFFSET + i).tasks[0]].category for i in picked]
     assert picked == sorted(picked) and sorted(categories) == sorted(sim.CATEGORIES * 3)

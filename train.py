@@ -41,7 +41,7 @@ def check_finite(step, terms):
     values = {k: float(v.detach()) for k, v in terms.items()}
     if not all(math.isfinite(v) for v in values.values()):
         losses = ", ".join(f"{k} {v:.4g}" for k, v in values.items())
-        raise SystemExit(f"error: non-finite loss at step {step} ({losses}); nothing was saved by this run: "
+        raise SystemExit(f"error: non-finite loss at step {step} ({losses}); no checkpoint was written by this run: "
                          f"check the data, or lower --lr")
 
 
@@ -309,8 +309,8 @@ def sample_windows(data, frames, config, generator):
     """B windows of H frames that end at random frames of `frames` (LongTensor of allowed window ends). The history
     never crosses a subtask segment: steps before the segment start are padding (valid False, filled with the first
     frame), as GR-1 pads. Each step's trajectory input is its label p_{t:T}, the rest of the recorded path (Sec. III-D),
-    also the L_traj target. Returns patches (B, H, P, image_dim), state, action (B, H, 7), tokens (B, L), ntraj_in =
-    ntraj (B, H, N, 2), valid (B, H) and video (B, H, 3, V, V), the frame video_ahead later (inside the segment)."""
+    also the L_traj target. Returns patches (B, H, P, image_dim), state, action (B, H, 7), tokens (B, L), ntraj
+    (B, H, N, 2), valid (B, H) and video (B, H, 3, V, V), the frame video_ahead later (inside the segment)."""
     B, H = config.batch_size, config.history
     t = frames[torch.randint(len(frames), (B,), generator=generator)]  # (B,) last frame of each window
     start, end = data["start"][t, None], data["end"][t, None]  # (B, 1)
@@ -319,7 +319,7 @@ def sample_windows(data, frames, config, generator):
     ntraj = data["ntraj"][idx]  # (B, H, N, 2) p_{t:T} of each step
     future = torch.minimum(idx + config.video_ahead, end - 1)  # (B, H) the frame L_video predicts
     return {"patches": data["patches"][idx].float(), "state": data["state"][idx], "tokens": data["tokens"][t],
-            "ntraj_in": ntraj, "valid": valid, "action": data["action"][idx], "ntraj": ntraj,
+            "valid": valid, "action": data["action"][idx], "ntraj": ntraj,
             "video": data["video"][future].float() / 255}
 
 
@@ -331,7 +331,7 @@ def validate_policy(policy, data, frames, config, device, n_batches=8):
     generator, arm_err, gripper_ok = torch.Generator().manual_seed(1234), [], []
     for _ in range(n_batches):
         b = {k: v.to(device) for k, v in sample_windows(data, frames, config, generator).items()}
-        out = policy(b["patches"], b["state"], b["tokens"], b["ntraj_in"], b["valid"])
+        out = policy(b["patches"], b["state"], b["tokens"], b["ntraj"], b["valid"])
         arm_err.append((out["arm"][:, -1] - b["action"][:, -1, :6]).abs().mean(-1))  # (B,)
         gripper_ok.append(((out["gripper_logit"][:, -1] > 0) == (b["action"][:, -1, 6] > 0)).float())  # (B,)
     policy.train()
@@ -345,10 +345,13 @@ def train_policy(preset, overrides, device, use_traj):
     if preset not in PRESETS:
         raise SystemExit(f"error: unknown policy preset {preset!r}; choose from {', '.join(PRESETS)}")
     config = apply_overrides(PolicyConfig(**PRESETS[preset]), overrides)
+    if derived := {"use_traj", "image_size", "image_dim", "vocab_size", "max_len", "n_points"} & {  # set below
+            item.lstrip("-").replace("-", "_").split("=")[0] for item in overrides}:
+        raise SystemExit(f"error: {', '.join(sorted(derived))} come from runs/dtm.pt, its data and --no-traj; not options")
     dtm_model, vocab, dtm_config, data_path = dtm.load_dtm(os.path.join("runs", "dtm.pt"))
     demos = sim.load_demonstrations(data_path)
-    config = dataclasses.replace(config, use_traj=use_traj, image_size=int(demos["image_size"]),
-                                 image_dim=dtm_config.dim, vocab_size=len(vocab), max_len=vocab.max_len)
+    config = dataclasses.replace(config, use_traj=use_traj, image_size=int(demos["image_size"]), image_dim=dtm_config.dim,
+                                 vocab_size=len(vocab), max_len=vocab.max_len, n_points=dtm_config.n_points)
     torch.manual_seed(config.seed)  # the same initial weights and batches for the DTP and the baseline
     policy = DTPPolicy(config).to(device)
     policy.image_encoder.load_state_dict(dtm_model.image_encoder.state_dict())
@@ -380,7 +383,7 @@ def train_policy(preset, overrides, device, use_traj):
     t0, sums = time.time(), {}
     for step in range(1, config.steps + 1):
         batch = {k: v.to(device) for k, v in sample_windows(data, train_frames, config, generator).items()}
-        out = policy(batch["patches"], batch["state"], batch["tokens"], batch["ntraj_in"], batch["valid"])
+        out = policy(batch["patches"], batch["state"], batch["tokens"], batch["ntraj"], batch["valid"])
         terms = policy_loss(out, batch["action"], batch["video"], batch["ntraj"], batch["valid"], config)
         check_finite(step, terms)
         optimizer.zero_grad(set_to_none=True)

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-import dtm as D  # noqa: E402
+import dtm  # noqa: E402
 import evaluate  # noqa: E402
 import sim  # noqa: E402
 from policy import PolicyRunner, load_policy  # noqa: E402
@@ -33,7 +33,7 @@ def expert_plan(env, chain, seed, task, instruction, n_points):
     obs, record = env.reset(seed=seed, options={"initial_state": chain.initial_state})[0], {"ee_xyz": []}
     _, steps, _ = sim.run_subtask(env, sim.Expert(env), task, instruction, obs, record=record)
     path = np.array(record["ee_xyz"])
-    return D.make_labels(path, [0], [len(path)], env.camera.intrinsics, env.camera.extrinsics, env.image_size,
+    return dtm.make_labels(path, [0], [len(path)], env.camera.intrinsics, env.camera.extrinsics, env.image_size,
                          n_points)[0], steps
 
 
@@ -58,11 +58,12 @@ def grounding(runs, scene, seeds=4):
     """The DTM alone, sampled as evaluate.py does at the first frame of each subtask of 40 fresh chains (seeds
     900,000.., kept in data/grounding_<scene>.npz). Prints the end-point error (FDE, pixels, mean of `seeds` samples)
     per kind of task, then for block tasks told another block's colour: far off if the DTM reads the colour word."""
-    model, vocab, config, _ = D.load_dtm(os.path.join(runs, "dtm.pt"))
+    model, vocab, config, _ = dtm.load_dtm(os.path.join(runs, "dtm.pt"))
     if not os.path.exists(path := os.path.join("data", f"grounding_{scene}.npz")):
         sim.collect_demonstrations(path, n_chains=40, scenes=(scene,), image_size=config.image_size, seed=900_000)
-    d = sim.load_demonstrations(path)
-    labels = torch.from_numpy(D.make_labels(d["ee_xyz"], d["seg_start"], d["seg_end"], d["intrinsics"], d["extrinsics"],
+    if int((d := sim.load_demonstrations(path))["image_size"]) != config.image_size:
+        raise sim.FileError(f"{path} holds {int(d['image_size'])} px frames, the DTM {config.image_size} px; delete it")
+    labels = torch.from_numpy(dtm.make_labels(d["ee_xyz"], d["seg_start"], d["seg_end"], d["intrinsics"], d["extrinsics"],
                                             config.image_size, config.n_points)[d["seg_start"]])  # (S, N, 2) at starts
     rgb = torch.from_numpy(d["rgb"][d["seg_start"]]).permute(0, 3, 1, 2).float() / 255  # (S, 3, H, W)
     kinds = np.array([n[:4] if n[:4] in ("push", "lift") else "fixture" for n in d["task_names"][d["seg_task"]]])
@@ -108,19 +109,23 @@ def main(argv=None):
     parser.add_argument("--scene", choices=sim.SCENES, default="A")
     parser.add_argument("--json", help="write the success rates (overall, per category, per task) here")
     parser.add_argument("--grounding", action="store_true", help="the DTM alone: does it read the colour word?")
+    parser.add_argument("--device", default="auto", help="auto (cuda, mps, cpu), or force one")
     args = parser.parse_args(argv)
+    if not any(name.startswith(args.only) for name in sim.TASK_NAMES):
+        parser.error(f"no task starts with --only {args.only!r}; tasks: {', '.join(sim.TASK_NAMES)}")
     torch.set_num_threads(1)
+    device = dtm.pick_device(args.device)
     try:
         if args.grounding:
             return grounding(args.runs, args.scene)
-        policy, vocab, config = load_policy(os.path.join(args.runs, "policy.pt"))
-        model, dtm_vocab, dtm_config, _ = D.load_dtm(os.path.join(args.runs, "dtm.pt"))
+        policy, vocab, config = load_policy(os.path.join(args.runs, "policy.pt"), device)
+        model, dtm_vocab, dtm_config, _ = dtm.load_dtm(os.path.join(args.runs, "dtm.pt"), device)
     except sim.FileError as err:
         raise SystemExit(f"error: {err}") from None
     if not config.use_traj:
-        raise SystemExit("error: runs/policy.pt has no trajectory input; this diagnoses the DTP")
+        raise SystemExit(f"error: {os.path.join(args.runs, 'policy.pt')} has no trajectory input; this diagnoses the DTP")
     offset = VALIDATION_SEED_OFFSET if args.validation else sim.EVAL_SEED_OFFSET
-    env, runner = sim.TabletopEnv(args.scene, image_size=config.image_size), PolicyRunner(policy, vocab)
+    env, runner = sim.TabletopEnv(args.scene, image_size=config.image_size), PolicyRunner(policy, vocab, device)
     attempts, dtm_planner = [], evaluate.dtm_planner(model, dtm_vocab, dtm_config.ddim_steps)
     for i in (per_category(args.per_category, offset) if args.per_category
               else first_tasks(args.only, args.chains, offset)):

@@ -1,6 +1,6 @@
 """The four scenes A, B, C, D side by side, from the static camera, in one initial state.
 
-    python tools/scenes.py docs/scenes.png
+    python tools/scenes.py [docs/scenes.png]
 """
 import os
 import sys
@@ -30,6 +30,4 @@ def save_scenes_png(path, image_size=200, seed=0):
 
 
 if __name__ == "__main__":
-    if len(sys.argv) != 2:
-        raise SystemExit("usage: python tools/scenes.py PATH.png")
-    print(save_scenes_png(sys.argv[1]))
+    print(save_scenes_png(sys.argv[1] if len(sys.argv) > 1 else "docs/scenes.png"))
