@@ -1,5 +1,5 @@
 """Stage 1 of the Diffusion Trajectory-guided Policy: the Diffusion Trajectory Model (paper Section III-C).
-It owns the projection labels, the small encoders, the one attention block (policy.py uses it too), the DDPM,
+It owns the projection labels, the one attention and transformer block (policy.py uses them too), the encoders, the DDPM,
 the DTM, its config `DTMConfig` and presets, the checkpoint reader and loader (`read_checkpoint`, `load_dtm`) and
 `pick_device`.
 
@@ -76,7 +76,44 @@ def interpolate_path(path, index):
     return np.stack([np.interp(index, np.arange(len(path)), path[:, c]) for c in range(path.shape[1])], -1)
 
 
-# 2. encoders: the instruction vocabulary, a text encoder and an image encoder -------------------------------
+# 2. attention and the transformer block; the instruction vocabulary, a text encoder and an image encoder ----
+class Attention(nn.Module):
+    """Multi-head attention of queries x (B, X, D) over a context (B, C, D) (the context is x for
+    self-attention). The one attention of the project: the text encoder, the denoiser and the policy use it."""
+
+    def __init__(self, dim, heads):
+        super().__init__()
+        self.heads = heads
+        self.q, self.kv, self.out = nn.Linear(dim, dim), nn.Linear(dim, 2 * dim), nn.Linear(dim, dim)
+
+    def forward(self, x, context=None, mask=None, causal=False):
+        """mask: None, or bool (True = may attend) or float (added to the scores, -inf = may not attend),
+        broadcastable to (B, heads, X, C); causal: query i attends to context positions <= i."""
+        context = x if context is None else context
+        B, X, D = x.shape
+        q = self.q(x).view(B, X, self.heads, D // self.heads).transpose(1, 2)             # (B, heads, X, D/heads)
+        k, v = self.kv(context).view(B, context.shape[1], 2, self.heads, D // self.heads).permute(2, 0, 3, 1, 4)  # 2 x (B, heads, C, D/heads)
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=causal)      # (B, heads, X, D/heads)
+        return self.out(y.transpose(1, 2).reshape(B, X, D))                                # (B, X, D)
+
+
+def mlp(dim):  # the blocks' feed-forward layer, 4x wide (GPT-2)
+    return nn.Sequential(nn.Linear(dim, 4 * dim), nn.GELU(), nn.Linear(4 * dim, dim))
+
+
+class Block(nn.Module):
+    """Pre-LN transformer block (GPT-2 / nanoGPT): x + attention(LN(x)), then x + MLP(LN(x)); mask as Attention's."""
+
+    def __init__(self, dim, heads):
+        super().__init__()
+        self.ln1, self.attn = nn.LayerNorm(dim), Attention(dim, heads)
+        self.ln2, self.mlp = nn.LayerNorm(dim), mlp(dim)
+
+    def forward(self, x, mask=None):
+        x = x + self.attn(self.ln1(x), mask=mask)
+        return x + self.mlp(self.ln2(x))
+
+
 # The paper's frozen CLIP text encoder and MAE ViT are replaced by small encoders trained from scratch: no
 # pretrained weights can be downloaded; the paper's rows without pre-training (Table II). Separate modules,
 # so that policy.py reuses them and a pretrained encoder could be swapped in behind the same shapes.
@@ -122,7 +159,7 @@ class TextEncoder(nn.Module):
         self.word = nn.Embedding(vocab_size, dim)
         self.pos = nn.Parameter(torch.zeros(1, max_len, dim))
         nn.init.normal_(self.pos, std=0.02)
-        self.layer = nn.TransformerEncoderLayer(dim, heads, 2 * dim, dropout=0.0, batch_first=True, norm_first=True)
+        self.layer = Block(dim, heads)
         self.norm = nn.LayerNorm(dim)
 
     def forward(self, tokens):
@@ -139,7 +176,7 @@ class TextEncoder(nn.Module):
         """tokens (B, L) long, 0 = padding -> one token per word (B, L, D) and the mask of real words (B, L)."""
         pad = tokens == 0                                                        # (B, L) True where padding
         x = self.word(tokens) + self.pos[:, : tokens.shape[1]]                   # (B, L, D)
-        return self.layer(x, src_key_padding_mask=pad), ~pad                     # (B, L, D), (B, L)
+        return self.layer(x, mask=~pad[:, None, None, :]), ~pad                  # (B, L, D), (B, L): padding is never attended to
 
 
 class ImageEncoder(nn.Module):
@@ -280,26 +317,6 @@ def sinusoidal_table(K, dim):
     freqs = torch.exp(-math.log(10000.0) * torch.arange(dim // 2) / (dim // 2 - 1))  # (D/2,)
     angles = torch.arange(K).float()[:, None] * freqs[None]                         # (K, D/2)
     return torch.cat([angles.sin(), angles.cos()], -1)                              # (K, D)
-
-
-class Attention(nn.Module):
-    """Multi-head attention of queries x (B, X, D) over a context (B, C, D) (the context is x for
-    self-attention). The one attention of the project: the denoiser here and the policy use it."""
-
-    def __init__(self, dim, heads):
-        super().__init__()
-        self.heads = heads
-        self.q, self.kv, self.out = nn.Linear(dim, dim), nn.Linear(dim, 2 * dim), nn.Linear(dim, dim)
-
-    def forward(self, x, context=None, mask=None, causal=False):
-        """mask: None, or bool (True = may attend) or float (added to the scores, -inf = may not attend),
-        broadcastable to (B, heads, X, C); causal: query i attends to context positions <= i."""
-        context = x if context is None else context
-        B, X, D = x.shape
-        q = self.q(x).view(B, X, self.heads, D // self.heads).transpose(1, 2)             # (B, heads, X, D/heads)
-        k, v = self.kv(context).view(B, context.shape[1], 2, self.heads, D // self.heads).permute(2, 0, 3, 1, 4)  # 2 x (B, heads, C, D/heads)
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=causal)      # (B, heads, X, D/heads)
-        return self.out(y.transpose(1, 2).reshape(B, X, D))                                # (B, X, D)
 
 
 class DecoderBlock(nn.Module):
@@ -511,7 +528,7 @@ DTM_PRESETS = {
     "table2": dict(n_chains=120, dim=96, layers=3, steps=8000, lr=1e-3, warmup=200, val_every=1000, log_every=200,
                    eval_frames=512),
 }
-CHECKPOINT_FORMAT = "dtp-dtm-4"  # bump when the model or the checkpoint layout changes
+CHECKPOINT_FORMAT = "dtp-dtm-5"  # bump when the model or the checkpoint layout changes
 
 
 def pick_device(name="auto"):

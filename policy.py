@@ -40,10 +40,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from dtm import Attention, ImageEncoder, TextEncoder, Vocabulary, read_checkpoint
+from dtm import Attention, Block, ImageEncoder, TextEncoder, Vocabulary, mlp, read_checkpoint
 from sim import FileError
 
-CHECKPOINT_FORMAT = "dtp-policy-2"  # bump when the checkpoint layout changes; load_policy refuses other versions
+CHECKPOINT_FORMAT = "dtp-policy-3"  # bump when the checkpoint layout changes; load_policy refuses other versions
 STATE_FEATURES = 10  # xyz, sin and cos of the 3 Euler angles, gripper opening (see state_features)
 STD_FLOOR = 0.05  # smallest std the state normalisation divides by (StateEncoder.set_stats)
 
@@ -114,24 +114,7 @@ def state_features(state):
     return torch.cat([state[..., :3], torch.sin(euler), torch.cos(euler), state[..., 6:]], -1)  # (..., 10)
 
 
-# ---- building blocks (the attention itself is dtm.Attention) ----
-def mlp(dim):
-    return nn.Sequential(nn.Linear(dim, 4 * dim), nn.GELU(), nn.Linear(4 * dim, dim))
-
-
-class Block(nn.Module):
-    """Pre-LN transformer block (GPT-2 / nanoGPT)."""
-
-    def __init__(self, dim, n_heads):
-        super().__init__()
-        self.ln1, self.attn = nn.LayerNorm(dim), Attention(dim, n_heads)
-        self.ln2, self.mlp = nn.LayerNorm(dim), mlp(dim)
-
-    def forward(self, x, mask):
-        x = x + self.attn(self.ln1(x), mask=mask)
-        return x + self.mlp(self.ln2(x))
-
-
+# ---- building blocks (attention, Block and mlp are dtm's) ----
 class PerceiverResampler(nn.Module):
     """Flamingo's: n_latents learned latents attend to the tokens (B, X, D) and themselves -> (B, n_latents, D)."""
 

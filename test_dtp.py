@@ -214,6 +214,18 @@ def test_labels_of_a_straight_motion_are_straight_and_ordered():
     np.testing.assert_allclose(uv[30:], np.broadcast_to(pb, (10, 8, 2)), atol=1e-4)  # still segment: one point
 
 
+def test_text_encoder_never_attends_to_padding():
+    torch.manual_seed(0)
+    enc = dtm.TextEncoder(vocab_size=10, dim=16, max_len=5, heads=2)
+    tokens = torch.tensor([[3, 4, 5, 0, 0]])
+    words, keep = enc.words(tokens)
+    with torch.no_grad():
+        enc.word.weight[0] += 5.0  # whatever the padding embeds as
+    words2, _ = enc.words(tokens)
+    assert keep.tolist() == [[True, True, True, False, False]]
+    assert torch.allclose(words[:, :3], words2[:, :3], atol=1e-6) and not torch.allclose(words[:, 3:], words2[:, 3:])
+
+
 def test_vocabulary_pads_and_rejects_unknown_words():
     vocab = dtm.Vocabulary.build(["open the drawer", "push the red block left"])
     tokens = vocab.encode("open the drawer")
