@@ -198,13 +198,13 @@ def plot_success(runs_dir=RUNS):
     fig, ax = plt.subplots(figsize=(5, 3.5))
     for name in ("expert", "dtp", "baseline"):
         if os.path.exists(file := os.path.join(runs_dir, f"eval_{name}.json")):
-            with open(file) as f:
-                r = json.load(f)
+            r = json.loads(pathlib.Path(file).read_text())
             ax.plot(range(1, 6), r["success_rates"], marker="o",
                     label=f"{name} (Avg. Len. {r['avg_len']:.2f}, {r['n_chains']} chains)")
     ax.set(xlabel="tasks completed in a row", ylabel="success rate", ylim=(0, 1.02), xticks=range(1, 6))
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    if ax.lines:  # none when this run's numbers went to another --json
+        ax.legend(fontsize=8)
     save_figure(fig, path)
     return path
 
