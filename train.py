@@ -72,13 +72,13 @@ def apply_overrides(config, overrides):
 
 
 # ---- stage 1: dtm ----
-def load_or_collect_demos(path, *, n_chains, scenes, image_size):
+def load_or_collect_demos(path, *, n_chains, scenes, image_size, seed=0):
     """The demonstrations at `path`, collected with sim.py's expert first when the file does not exist."""
     if os.path.exists(path):
         print(f"using the existing {path} (delete it to collect again with other n_chains / scenes)")
     else:
         print(f"{path} not found: collecting {n_chains} chains in scene(s) {','.join(scenes)} at {image_size} px")
-        sim.collect_demonstrations(path, n_chains=n_chains, scenes=scenes, image_size=image_size, progress=True)
+        sim.collect_demonstrations(path, n_chains=n_chains, scenes=scenes, image_size=image_size, seed=seed)
     demos = sim.load_demonstrations(path)  # a stale or truncated file raises a clear error here
     size = int(demos["image_size"])
     if size != image_size:

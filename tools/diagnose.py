@@ -22,7 +22,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import dtm  # noqa: E402
 import evaluate  # noqa: E402
 import sim  # noqa: E402
-from policy import PolicyRunner, load_policy  # noqa: E402
+import train  # noqa: E402
 
 VALIDATION_SEED_OFFSET = 800_000  # validation chain i uses seed 800,000 + i: the chains settings are chosen on
 
@@ -59,10 +59,8 @@ def grounding(runs, scene, seeds=4):
     900,000.., kept in data/grounding_<scene>.npz). Prints the end-point error (FDE, pixels, mean of `seeds` samples)
     per kind of task, then for block tasks told another block's colour: far off if the DTM reads the colour word."""
     model, vocab, config, _ = dtm.load_dtm(os.path.join(runs, "dtm.pt"))
-    if not os.path.exists(path := os.path.join("data", f"grounding_{scene}.npz")):
-        sim.collect_demonstrations(path, n_chains=40, scenes=(scene,), image_size=config.image_size, seed=900_000)
-    if int((d := sim.load_demonstrations(path))["image_size"]) != config.image_size:
-        raise sim.FileError(f"{path} holds {int(d['image_size'])} px frames, the DTM {config.image_size} px; delete it")
+    d = train.load_or_collect_demos(os.path.join("data", f"grounding_{scene}.npz"), n_chains=40, scenes=(scene,),
+                                    image_size=config.image_size, seed=900_000)
     labels = torch.from_numpy(dtm.make_labels(d["ee_xyz"], d["seg_start"], d["seg_end"], d["intrinsics"], d["extrinsics"],
                                             config.image_size, config.n_points)[d["seg_start"]])  # (S, N, 2) at starts
     rgb = torch.from_numpy(d["rgb"][d["seg_start"]]).permute(0, 3, 1, 2).float() / 255  # (S, 3, H, W)
@@ -118,23 +116,19 @@ def main(argv=None):
     try:
         if args.grounding:
             return grounding(args.runs, args.scene)
-        policy, vocab, config = load_policy(os.path.join(args.runs, "policy.pt"), device)
-        model, dtm_vocab, dtm_config, _ = dtm.load_dtm(os.path.join(args.runs, "dtm.pt"), device)
+        env, dtm_agent = evaluate.make_agent("dtp", scene=args.scene, runs_dir=args.runs, device=device, replan=args.replan)
     except sim.FileError as err:
         raise SystemExit(f"error: {err}") from None
-    if not config.use_traj:
-        raise SystemExit(f"error: {os.path.join(args.runs, 'policy.pt')} has no trajectory input; this diagnoses the DTP")
-    offset = VALIDATION_SEED_OFFSET if args.validation else sim.EVAL_SEED_OFFSET
-    env, runner = sim.TabletopEnv(args.scene, image_size=config.image_size), PolicyRunner(policy, vocab, device)
-    attempts, dtm_planner = [], evaluate.dtm_planner(model, dtm_vocab, dtm_config.ddim_steps)
+    offset, runner, attempts = VALIDATION_SEED_OFFSET if args.validation else sim.EVAL_SEED_OFFSET, dtm_agent.runner, []
     for i in (per_category(args.per_category, offset) if args.per_category
               else first_tasks(args.only, args.chains, offset)):
         chain = sim.sample_chain(offset + i)
         task = chain.tasks[0]
         instruction = sim.instruction_for(task, np.random.default_rng(offset + i))  # as sim.run_chain draws it
-        oracle, expert_steps = expert_plan(env, chain, offset + i, task, instruction, config.n_points)
-        planner, replan = (dtm_planner, args.replan) if args.trajectory == "dtm" else (lambda *_, plan=oracle: plan, 0)
-        agent = ComparedAgent(evaluate.PolicyAgent(runner, env.camera, planner, replan=replan), env)
+        oracle, expert_steps = expert_plan(env, chain, offset + i, task, instruction, runner.config.n_points)
+        # the same agent evaluate.py runs, its plan made by the DTM or by the expert's own path
+        agent = ComparedAgent(dtm_agent if args.trajectory == "dtm" else
+                              evaluate.PolicyAgent(runner, env.camera, lambda *_, plan=oracle: plan), env)
         obs, _ = env.reset(seed=offset + i, options={"initial_state": chain.initial_state})
         ok, steps, _ = sim.run_subtask(env, agent, task, instruction, obs)
         attempts.append((task, ok))
