@@ -556,10 +556,12 @@ def read_checkpoint(path, kind, retrain):
 
 def load_dtm(path, device="cpu"):
     """Rebuild the DTM from runs/dtm.pt alone -> (model in eval mode, Vocabulary, DTMConfig, demonstrations path)."""
-    ckpt = read_checkpoint(path, CHECKPOINT_FORMAT, retrain := "python train.py --stage dtm")
+    retrain = "python train.py --stage dtm"
+    ckpt = read_checkpoint(path, CHECKPOINT_FORMAT, retrain)
     try:
         config = DTMConfig(**ckpt["config"])
-        (model := DiffusionTrajectoryModel(**ckpt["model_kwargs"])).load_state_dict(ckpt["model"])
+        model = DiffusionTrajectoryModel(**ckpt["model_kwargs"])
+        model.load_state_dict(ckpt["model"])
         vocab, data = Vocabulary(**ckpt["vocab"]), ckpt["data"]
     except (TypeError, ValueError, RuntimeError, KeyError) as err:
         raise FileError(f"{path} was written by another configuration of dtm.py ({type(err).__name__}); "

@@ -482,7 +482,7 @@ def test_train_dtm_end_to_end_and_reload(tmp_path, monkeypatch):
         train.main(["--stage", "dtm", "--prediction=x0"])  # a refused value: a one-line error, before any data
     with pytest.raises(SystemExit, match="scenes must be some of"):
         train.main(["--stage", "dtm", "--scenes=A,E"])
-    with pytest.raises(SystemExit, match="n_points come from runs/dtm.pt"):  # set from the DTM, not an option
+    with pytest.raises(SystemExit, match="n_points comes from runs/dtm.pt"):  # set from the DTM, not an option
         train.main(["--stage", "policy", "--n_points=32"])
 
 

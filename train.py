@@ -45,8 +45,9 @@ def check_finite(step, terms):
                          f"check the data, or lower --lr")
 
 
-def apply_overrides(config, overrides):
-    """Apply `--key=value` strings to a config dataclass, type-checked; unknown keys raise SystemExit."""
+def apply_overrides(config, overrides, fixed=()):
+    """Apply `--key=value` strings to a config dataclass, type-checked; unknown keys, and the `fixed` ones (set by
+    the stage itself), raise SystemExit."""
     names, changes = {f.name for f in dataclasses.fields(config)}, {}
     for item in overrides:
         if not item.startswith("--") or "=" not in item:
@@ -55,6 +56,8 @@ def apply_overrides(config, overrides):
         key = key.replace("-", "_")
         if key not in names:
             raise SystemExit(f"error: unknown config key {key!r}; valid keys: {', '.join(sorted(names))}")
+        if key in fixed:
+            raise SystemExit(f"error: {key} comes from runs/dtm.pt, its data and --no-traj; it is not an option")
         current = getattr(config, key)
         try:
             if isinstance(current, bool):
@@ -344,10 +347,8 @@ def train_policy(preset, overrides, device, use_traj):
     t_start = time.time()
     if preset not in PRESETS:
         raise SystemExit(f"error: unknown policy preset {preset!r}; choose from {', '.join(PRESETS)}")
-    config = apply_overrides(PolicyConfig(**PRESETS[preset]), overrides)
-    if derived := {"use_traj", "image_size", "image_dim", "vocab_size", "max_len", "n_points"} & {  # set below
-            item.lstrip("-").replace("-", "_").split("=")[0] for item in overrides}:
-        raise SystemExit(f"error: {', '.join(sorted(derived))} come from runs/dtm.pt, its data and --no-traj; not options")
+    config = apply_overrides(PolicyConfig(**PRESETS[preset]), overrides,  # the fixed fields are set below
+                             fixed=("use_traj", "image_size", "image_dim", "vocab_size", "max_len", "n_points"))
     dtm_model, vocab, dtm_config, data_path = dtm.load_dtm(os.path.join("runs", "dtm.pt"))
     demos = sim.load_demonstrations(data_path)
     config = dataclasses.replace(config, use_traj=use_traj, image_size=int(demos["image_size"]), image_dim=dtm_config.dim,
