@@ -479,6 +479,7 @@ class DTMConfig:
     n_chains: int = 40  # demonstration chains collected into data/demos_<preset>.npz when it is missing
     scenes: tuple = ("A",)  # scenes the demonstrations are played in, cycled through
     image_size: int = 64  # H = W, side of the static-camera frames (px); must match the demonstrations
+    gripper_size: int = 32  # side of the gripper camera's frames the demonstrations keep for the policy (px)
     n_points: int = 16  # N, points of each trajectory p_{t:T}
     dim: int = 64  # D, token width of the encoders and the denoiser
     layers: int = 2  # decoder blocks of the denoiser
@@ -501,7 +502,7 @@ class DTMConfig:
     seed: int = 0  # seed of initialisation, batches, the validation frames and sampling
 
     def __post_init__(self):
-        for name in ("n_chains", "image_size", "n_points", "dim", "layers", "heads", "K", "steps", "batch_size",
+        for name in ("n_chains", "image_size", "gripper_size", "n_points", "dim", "layers", "heads", "K", "steps", "batch_size",
                      "log_every", "val_every", "val_frames", "eval_frames", "ddim_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"DTMConfig.{name} must be >= 1, got {getattr(self, name)}")

@@ -72,19 +72,19 @@ class PolicyAgent:
     def gripper_pixel(self, obs):
         """p_t: the grasp point obs["state"][:3] seen by the static camera, normalised as the labels (2,)."""
         uv = dtm.project_points(obs["state"][:3].astype(np.float64), self.camera.intrinsics, self.camera.extrinsics)
-        return dtm.normalise_pixels(uv, obs["rgb"].shape[0])
+        return dtm.normalise_pixels(uv, obs["rgb_static"].shape[0])
 
     def act(self, obs):
         if self.planner is not None:
             current = self.gripper_pixel(obs)
             if self.t == 0 or (self.replan > 0 and self.t % self.replan == 0):
-                self.plan = self.planner(obs["rgb"], self.instruction, current, self.n_subtasks)  # (N, 2)
+                self.plan = self.planner(obs["rgb_static"], self.instruction, current, self.n_subtasks)  # (N, 2)
                 self.progress = 0.0
                 if self.t == 0 and len(self.generated) < 16:
-                    self.generated.append((obs["rgb"], self.instruction, self.plan))
+                    self.generated.append((obs["rgb_static"], self.instruction, self.plan))
             self.ntraj, self.progress = remaining_plan(self.plan, self.progress, current)
         self.t += 1
-        return self.runner.act(obs["rgb"], obs["state"], traj=self.ntraj)
+        return self.runner.act(obs["rgb_static"], obs["rgb_gripper"], obs["state"], traj=self.ntraj)
 
 
 def remaining_plan(plan, progress, current, window=PLAN_WINDOW):
@@ -128,7 +128,7 @@ def evaluate_chains(env, agent, *, n_chains, gif_path=None):
     demonstrations'), one line per chain, the first chain as a GIF at gif_path. Returns summarise's results dict."""
     if n_chains < 1:
         raise ValueError(f"--chains must be >= 1, got {n_chains}")
-    chains, frames, t0 = [], {"rgb": []}, time.time()
+    chains, frames, t0 = [], {"rgb_static": []}, time.time()
     for i in range(n_chains):
         chain = sim.sample_chain(sim.EVAL_SEED_OFFSET + i)
         subtasks = sim.run_chain(env, chain, agent, seed=sim.EVAL_SEED_OFFSET + i, record=frames if gif_path and i == 0 else None)
@@ -137,7 +137,7 @@ def evaluate_chains(env, agent, *, n_chains, gif_path=None):
         eta = (time.time() - t0) / (i + 1) * (n_chains - i - 1)
         print(f"chain {i + 1}/{n_chains}: {sum(success)}/5 done  (running Avg. Len. "
               f"{np.mean([c['n_done'] for c in chains]):.2f}, ETA {eta:.0f} s)", flush=True)
-    save_gif(frames["rgb"], gif_path)  # no frames were recorded without a gif_path: writes nothing
+    save_gif(frames["rgb_static"], gif_path)  # no frames were recorded without a gif_path: writes nothing
     return summarise(chains, seconds=time.time() - t0, scene=env.scene, step_budget=sim.STEP_BUDGET)
 
 
@@ -243,7 +243,7 @@ def make_agent(policy, *, scene, runs_dir, device, replan):
     if config.use_traj != (policy == "dtp"):
         raise SystemExit(f"error: {ckpt} is a {'DTP' if config.use_traj else 'baseline'} checkpoint; "
                          f"use --policy {'dtp' if config.use_traj else 'baseline'}")
-    env, planner = sim.TabletopEnv(scene=scene, image_size=config.image_size), None
+    env, planner = sim.TabletopEnv(scene, config.image_size, config.gripper_size), None
     if config.use_traj:
         dtm_model, dtm_vocab, dtm_config, _ = dtm.load_dtm(os.path.join(runs_dir, "dtm.pt"), device)
         if dtm_config.image_size != config.image_size:

@@ -3,7 +3,8 @@ policy network, its loss (Eq. 7), PolicyConfig and presets, the checkpoint loade
 
     pi(l, o_{t-h:t}, s_{t-h:t}, p_{t:T}) -> a_t                                        (Eq. 1)
 
-In: an instruction l, the last h static-camera frames o and robot states s of the subtask, and the 2D end-effector
+In: an instruction l, the last h frames o of both cameras (static and gripper, as GR-1) and robot states s of the
+subtask, and the 2D end-effector
 trajectory p_{t:T} (N pixels in [-1, 1]) from the gripper's pixel on: the rest of the recorded path while training
 (dtm.make_labels), of the DTM's once-per-subtask plan at test time. Out: the action a_t and the predictions of L_traj
 and L_video. use_traj=False drops the trajectory tokens: the GR-1 baseline (no video pre-training).
@@ -12,9 +13,10 @@ and L_video. use_traj=False drops the trajectory tokens: the GR-1 baseline (no v
 
 Token layout of one timestep (GR-1's), S tokens; h timesteps are flattened in order:
 
-    inputs                                       | queries (nothing attends to them)
-    [lang] [state] [img x M] [traj x R]          | [TRAJ x R] [ACT] [OBS x Q]
-                           ^^^^^^^^^^ ^^^^^^^^^^ only when use_traj (the DTP); the baseline has neither
+    inputs                                               | queries (nothing attends to them)
+    [lang] [state] [static x M] [hand x M] [traj x R]    | [TRAJ x R] [ACT] [OBS x Q]
+                                           ^^^^^^^^^^      ^^^^^^^^^^ only when use_traj (the DTP); the baseline
+                                                                      has neither, and both cameras
 
 Attention mask over the flattened sequence (row = query position, column = key position; '#' may attend):
 
@@ -29,7 +31,8 @@ Our reading of "[TRAJ] before [ACT]" (Sec. III-D) given GR-1's rule that no toke
 before [ACT]; [ACT] reads the trajectory via the [traj] latents, and L_traj on [TRAJ] trains the resampler making them.
 
 Shape letters: B batch, H history steps (the paper's h), S tokens per step, P image patch tokens, M image latents,
-N trajectory points, R trajectory latents, Q [OBS] queries, L instruction tokens, D width, I image side, V video side.
+N trajectory points, R trajectory latents, Q [OBS] queries, L instruction tokens, D width, I image side, G gripper
+image side, V video side.
 """
 import dataclasses
 import math
@@ -43,7 +46,7 @@ from torch import nn
 from dtm import Attention, Block, ImageEncoder, TextEncoder, Vocabulary, mlp, read_checkpoint
 from sim import FileError
 
-CHECKPOINT_FORMAT = "dtp-policy-3"  # bump when the checkpoint layout changes; load_policy refuses other versions
+CHECKPOINT_FORMAT = "dtp-policy-4"  # bump when the checkpoint layout changes; load_policy refuses other versions
 STATE_FEATURES = 10  # xyz, sin and cos of the 3 Euler angles, gripper opening (see state_features)
 STD_FLOOR = 0.05  # smallest std the state normalisation divides by (StateEncoder.set_stats)
 
@@ -52,6 +55,7 @@ STD_FLOOR = 0.05  # smallest std the state normalisation divides by (StateEncode
 class PolicyConfig:
     use_traj: bool = True  # True: the DTP (trajectory tokens + [TRAJ] queries); False: the GR-1 baseline
     image_size: int = 64  # I, side of the static-camera frames (set from the data when training)
+    gripper_size: int = 32  # G, side of the gripper-camera frames (set from the data when training)
     image_dim: int = 64  # width of the frozen image encoder's patch tokens (set from the DTM checkpoint)
     vocab_size: int = 64  # words in the instruction vocabulary incl. padding (set from the Vocabulary)
     max_len: int = 12  # L, instruction tokens (set from the Vocabulary)
@@ -80,7 +84,7 @@ class PolicyConfig:
     seed: int = 0  # seed of initialisation and batch sampling (the same for DTP and baseline)
 
     def __post_init__(self):
-        for name in ("image_size", "image_dim", "vocab_size", "max_len", "history", "n_points", "dim", "n_layers",
+        for name in ("image_size", "gripper_size", "image_dim", "vocab_size", "max_len", "history", "n_points", "dim", "n_layers",
                      "n_heads", "n_img_latents", "n_traj_latents", "n_obs_queries", "video_size", "batch_size",
                      "steps", "log_every", "val_every"):
             if getattr(self, name) < 1:
@@ -180,6 +184,9 @@ class DTPPolicy(nn.Module):
         # No MAE/CLIP weights can be downloaded: the frozen vision encoder is the DTM's, text trains from scratch.
         self.image_encoder = ImageEncoder(image_size=c.image_size, dim=c.image_dim).requires_grad_(False)
         self.image_proj = nn.Linear(c.image_dim, D)
+        # The gripper camera has no stage-1 encoder: its own trains with the policy. Both cameras' tokens go through
+        # one perceiver resampler, as GR-1's do, each camera with its own projection and slots.
+        self.hand_encoder = ImageEncoder(image_size=c.gripper_size, dim=D)
         self.image_resampler = PerceiverResampler(dim=D, n_latents=c.n_img_latents, n_heads=c.n_heads)
         self.text_encoder = TextEncoder(vocab_size=c.vocab_size, dim=D, max_len=c.max_len, heads=c.n_heads)
         self.state_encoder = StateEncoder(D)
@@ -190,7 +197,7 @@ class DTPPolicy(nn.Module):
             self.traj_resampler = TrajectoryResampler(dim=D, n_points=c.n_points, n_latents=R, n_heads=c.n_heads)
             self.traj_queries = nn.Parameter(0.02 * torch.randn(R, D))
             self.traj_head = nn.Linear(D, 2 * c.n_points // R)  # each [TRAJ] query -> N / R points
-        self.n_inputs = 2 + c.n_img_latents + R  # slots [lang] [state] [img x M] [traj x R], then the queries
+        self.n_inputs = 2 + 2 * c.n_img_latents + R  # slots [lang] [state] [static x M] [hand x M] [traj x R], queries
         self.traj_slots = slice(self.n_inputs, self.n_inputs + R)
         self.act_slot = self.n_inputs + R
         self.obs_slots = slice(self.act_slot + 1, self.act_slot + 1 + c.n_obs_queries)
@@ -216,12 +223,14 @@ class DTPPolicy(nn.Module):
         """The frozen vision encoder: rgb (..., 3, I, I) float in [0, 1] -> patch tokens (..., P, image_dim)."""
         return self.image_encoder(rgb.flatten(0, -4)).view(*rgb.shape[:-3], -1, self.config.image_dim)
 
-    def embed_steps(self, patches, state, lang, ntraj=None):
+    def embed_steps(self, patches, hand, state, lang, ntraj=None):
         """The S tokens of each timestep, before time/slot embeddings (PolicyRunner caches them).
-        patches (B, H, P, image_dim) = encode_images(rgb); state (B, H, 7) raw; lang (B, D) = text_encoder(tokens);
-        ntraj (B, H, N, 2) normalised p_{t:T} of each timestep (ignored by the baseline). Returns (B, H, S, D)."""
+        patches (B, H, P, image_dim) = encode_images(static rgb); hand (B, H, 3, G, G) float in [0, 1], the gripper
+        camera; state (B, H, 7) raw; lang (B, D) = text_encoder(tokens); ntraj (B, H, N, 2) normalised p_{t:T} of
+        each timestep (ignored by the baseline). Returns (B, H, S, D)."""
         (B, H), D = patches.shape[:2], self.config.dim
         img = self.image_resampler(self.image_proj(patches.flatten(0, 1))).view(B, H, -1, D)  # (B, H, M, D)
+        hand = self.image_resampler(self.hand_encoder(hand.flatten(0, 1))).view(B, H, -1, D)  # (B, H, M, D)
         lang = lang[:, None, None].expand(B, H, 1, D)  # (B, H, 1, D)
         state = self.state_encoder(state)[:, :, None]  # (B, H, 1, D)
         act = self.act_query.expand(B, H, 1, D)  # (B, H, 1, D)
@@ -232,9 +241,9 @@ class DTPPolicy(nn.Module):
                 raise ValueError("the DTP (use_traj=True) needs the trajectory ntraj (B, H, N, 2)")
             traj = self.traj_resampler(ntraj.flatten(0, 1)).view(B, H, -1, D)  # (B, H, R, D)
             traj_q = self.traj_queries.expand(B, H, -1, D)  # (B, H, R, D)
-            steps = [lang, state, img, traj, traj_q, act, obs]
+            steps = [lang, state, img, hand, traj, traj_q, act, obs]
         else:
-            steps = [lang, state, img, act, obs]
+            steps = [lang, state, img, hand, act, obs]
         return torch.cat(steps, 2)  # (B, H, S, D)
 
     def transformer(self, x, valid=None):
@@ -265,9 +274,9 @@ class DTPPolicy(nn.Module):
             out["ntraj"] = self.traj_head(hidden[:, :, self.traj_slots]).reshape(B, H, c.n_points, 2)  # (B, H, N, 2)
         return out
 
-    def forward(self, patches, state, tokens, ntraj=None, valid=None):
-        """patches, state, ntraj as embed_steps; tokens (B, L) long; valid (B, H) bool or None -> heads()."""
-        steps = self.embed_steps(patches, state, self.text_encoder(tokens), ntraj)  # (B, H, S, D)
+    def forward(self, patches, hand, state, tokens, ntraj=None, valid=None):
+        """patches, hand, state, ntraj as embed_steps; tokens (B, L) long; valid (B, H) bool or None -> heads()."""
+        steps = self.embed_steps(patches, hand, state, self.text_encoder(tokens), ntraj)  # (B, H, S, D)
         return self.heads(self.transformer(steps, valid))
 
 
@@ -317,7 +326,7 @@ def load_policy(path, device="cpu"):
 # ---- inference ----
 class PolicyRunner:
     """Closed-loop use: reset(instruction) at each subtask start (GR-1 clears the history there), then act(rgb, state,
-    traj) once per control step; one step costs one image encoding and one transformer pass (its tokens are cached)."""
+    traj) once per control step; one step costs two image encodings and one transformer pass (its tokens are cached)."""
 
     def __init__(self, policy, vocab, device="cpu"):
         self.policy, self.vocab, self.device, self.config = policy.eval(), vocab, torch.device(device), policy.config
@@ -330,14 +339,16 @@ class PolicyRunner:
         self.ntraj = None
 
     @torch.inference_mode()
-    def act(self, rgb, state, traj=None):
-        """rgb (I, I, 3) uint8; state (7,); traj (N, 2) normalised p_{t:T} from the DTM, or None to keep the last
-        one of this subtask (the baseline ignores it). Returns the action (7,) float32, gripper in {-1, +1}."""
+    def act(self, rgb, hand, state, traj=None):
+        """rgb (I, I, 3) and hand (G, G, 3) uint8, the static and gripper cameras; state (7,); traj (N, 2) normalised
+        p_{t:T} from the DTM, or None to keep the last one of this subtask (the baseline ignores it). Returns the
+        action (7,) float32, gripper in {-1, +1}."""
         c = self.config
-        rgb, state = np.asarray(rgb), np.asarray(state, dtype=np.float32)
-        if rgb.shape != (c.image_size, c.image_size, 3) or state.shape != (7,):
-            raise ValueError(f"rgb must be ({c.image_size}, {c.image_size}, 3) uint8 and state must be (7,), "
-                             f"got {rgb.shape} and {state.shape}")
+        rgb, hand, state = np.asarray(rgb), np.asarray(hand), np.asarray(state, dtype=np.float32)
+        if rgb.shape != (c.image_size, c.image_size, 3) or hand.shape != (c.gripper_size, c.gripper_size, 3) or \
+                state.shape != (7,):
+            raise ValueError(f"rgb must be ({c.image_size}, {c.image_size}, 3), hand ({c.gripper_size}, {c.gripper_size}, "
+                             f"3) uint8 and state (7,), got {rgb.shape}, {hand.shape} and {state.shape}")
         if traj is not None:
             traj = torch.as_tensor(np.asarray(traj, dtype=np.float32))
             if traj.shape != (c.n_points, 2):
@@ -345,10 +356,11 @@ class PolicyRunner:
             self.ntraj = traj[None, None].to(self.device)  # (1, 1, N, 2)
         if c.use_traj and self.ntraj is None:
             raise ValueError("the DTP needs a trajectory at the first act() of a subtask (from the DTM)")
-        nrgb = torch.as_tensor(rgb, device=self.device).permute(2, 0, 1)[None, None].float() / 255  # (1, 1, 3, I, I)
+        nrgb, nhand = (torch.as_tensor(x, device=self.device).permute(2, 0, 1)[None, None].float() / 255
+                       for x in (rgb, hand))  # (1, 1, 3, I, I), (1, 1, 3, G, G)
         patches = self.policy.encode_images(nrgb)  # (1, 1, P, image_dim)
         state = torch.as_tensor(state, device=self.device)[None, None]  # (1, 1, 7)
-        self.steps.append(self.policy.embed_steps(patches, state, self.lang, self.ntraj))  # (1, 1, S, D)
+        self.steps.append(self.policy.embed_steps(patches, nhand, state, self.lang, self.ntraj))  # (1, 1, S, D)
         out = self.policy.heads(self.policy.transformer(torch.cat(list(self.steps), 1)))  # H' = steps so far
         arm = out["arm"][0, -1].cpu().numpy()  # (6,)
         return np.append(arm, 1.0 if out["gripper_logit"][0, -1].item() > 0 else -1.0).astype(np.float32)  # (7,)

@@ -42,7 +42,7 @@ WORKSPACE_LOW = np.array([0.15, -0.45, 0.01])    # grasp-point targets are clamp
 WORKSPACE_HIGH = np.array([0.80, 0.45, 0.40])    # the fingertips, 9 mm below, stay off the table
 SCENES = ("A", "B", "C", "D")
 EVAL_SEED_OFFSET = 1_000_000        # evaluation chain i uses seed EVAL_SEED_OFFSET + i
-FORMAT_VERSION = 2                  # of the demonstration file; bump when its keys or the expert change
+FORMAT_VERSION = 3                  # of the demonstration file; bump when its keys or the expert change
 STEP_BUDGET = 160                   # control steps per subtask in evaluation: ~2x the expert's longest
 
 # Geometry (m). Fixtures sit at fixed places per scene; every one keeps its orientation.
@@ -279,6 +279,17 @@ def build_fixtures(client, layout):
     return ids
 
 
+def render_view(client, size, view, proj, background, segmentation=False):
+    """(size, size, 3) uint8 rgb through PyBullet's view and projection matrices, `background` (rgb 0..1) where
+    nothing is drawn; with `segmentation` also the (size, size) body-id mask."""
+    flags = 0 if segmentation else p.ER_NO_SEGMENTATION_MASK
+    _, _, rgb, depth, seg = p.getCameraImage(size, size, view, proj, renderer=p.ER_TINY_RENDERER, flags=flags,
+                                             physicsClientId=client)
+    rgb = np.array(np.reshape(rgb, (size, size, 4))[:, :, :3], np.uint8)
+    rgb[np.reshape(depth, (size, size)) >= 1.0] = np.round(np.multiply(background[:3], 255))  # the far plane: empty
+    return (rgb, np.reshape(seg, (size, size))) if segmentation else rgb
+
+
 @dataclasses.dataclass
 class Camera:
     """The static camera. intrinsics K (3x3) and extrinsics (4x4 world -> camera, OpenCV axes: x right,
@@ -301,15 +312,25 @@ class Camera:
         self.intrinsics = np.array([[f, 0, c + 0.5], [0, f, c - 0.5], [0, 0, 1.0]])
 
     def render(self, client, background, segmentation=False):
-        """(H, W, 3) uint8 rgb, `background` (rgb 0..1) where nothing is drawn; with `segmentation` also the
-        (H, W) body-id mask."""
-        flags = 0 if segmentation else p.ER_NO_SEGMENTATION_MASK
-        size = (self.image_size, self.image_size)
-        _, _, rgb, depth, seg = p.getCameraImage(*size, self.view, self.proj, renderer=p.ER_TINY_RENDERER,
-                                                 flags=flags, physicsClientId=client)
-        rgb = np.array(np.reshape(rgb, (*size, 4))[:, :, :3], np.uint8)
-        rgb[np.reshape(depth, size) >= 1.0] = np.round(np.multiply(background[:3], 255))  # the far plane: empty
-        return (rgb, np.reshape(seg, size)) if segmentation else rgb
+        return render_view(client, self.image_size, self.view, self.proj, background, segmentation)
+
+
+class GripperCamera:
+    """The camera fixed to the hand (CALVIN's rgb_gripper, GR-1's hand camera). In the grasp point's frame (z along
+    the fingers, y the way they close) it sits 8 cm to the side of the fingers and 6 cm behind the grasp point, and
+    looks at a point 3 cm past it: the fingertips at the bottom edge, what lies between them in the centre."""
+    EYE, TARGET, FOV_DEG = (0.08, 0.0, -0.06), (0.0, 0.0, 0.03), 70.0
+
+    def __init__(self, image_size):
+        self.image_size = image_size
+        self.proj = p.computeProjectionMatrixFOV(self.FOV_DEG, 1.0, 0.01, 5.0)
+
+    def render(self, client, background, pos, quat, segmentation=False):
+        """The image from the grasp point's world pose (pos, quat), as Camera.render."""
+        eye, target = (p.multiplyTransforms(pos, quat, local, [0, 0, 0, 1])[0] for local in (self.EYE, self.TARGET))
+        up = p.multiplyTransforms([0, 0, 0], quat, [1, 0, 0], [0, 0, 0, 1])[0]  # away from the fingers: image top
+        return render_view(client, self.image_size, p.computeViewMatrix(eye, target, up), self.proj, background,
+                           segmentation)
 
 
 # 4. the environment -------------------------------------------------------------------------------------
@@ -327,7 +348,8 @@ def _quat_mul(a, b):
 class TabletopEnv:
     """Gymnasium-style env (without depending on Gymnasium).
 
-    obs["rgb"]   (H, W, 3) uint8, the static camera
+    obs["rgb_static"]  (H, W, 3) uint8, the static camera (image_size px)
+    obs["rgb_gripper"] (G, G, 3) uint8, the camera on the hand (gripper_size px); CALVIN's names
     obs["state"] (7,) float32: grasp-point xyz (m), its Euler xyz (rad) relative to pointing straight down
                  (so the resting gripper reads 0, away from the +-pi wrap), gripper opening (m, 0..0.08)
     action (7,): [0:3] relative xyz (x 0.02 m), [3:6] relative Euler (x 0.05 rad), both clipped to [-1, 1];
@@ -335,12 +357,12 @@ class TabletopEnv:
     reward is always 0 and terminated/truncated False: success is the task oracle's business.
     """
 
-    def __init__(self, scene="A", image_size=64):
+    def __init__(self, scene="A", image_size=64, gripper_size=32):
         if scene not in SCENES:
             raise ValueError(f"unknown scene {scene!r}; expected one of {SCENES}")
-        self.scene, self.image_size, self.layout = scene, image_size, SCENE_LAYOUTS[scene]
+        self.scene, self.image_size, self.gripper_size, self.layout = scene, image_size, gripper_size, SCENE_LAYOUTS[scene]
         self.client = p.connect(p.DIRECT)
-        self.camera = Camera(image_size)
+        self.camera, self.gripper_camera = Camera(image_size), GripperCamera(gripper_size)
         self.urdf = low_poly_panda_urdf()
 
     def close(self):
@@ -468,10 +490,14 @@ class TabletopEnv:
         xyz, euler = self._grasp_pose()
         opening = sum(p.getJointState(self.robot, j, physicsClientId=self.client)[0] for j in FINGER_JOINTS)
         state = np.concatenate([xyz, euler, [opening]]).astype(np.float32)
-        return {"rgb": self.render(), "state": state}
+        return {"rgb_static": self.render(), "rgb_gripper": self.render_gripper(), "state": state}
 
     def render(self):
         return self.camera.render(self.client, self.layout["table"])
+
+    def render_gripper(self, segmentation=False):
+        s = p.getLinkState(self.robot, GRASP_LINK, physicsClientId=self.client)
+        return self.gripper_camera.render(self.client, self.layout["table"], s[4], s[5], segmentation)
 
     def held_block(self):
         """The colour of the block touching both fingers, or None."""
@@ -598,21 +624,20 @@ class Expert:
 
 
 # 6. the subtask loop, demonstrations --------------------------------------------------------------------
-DEMO_KEYS = ("format_version", "image_size", "task_names", "rgb", "state", "action", "ee_xyz", "seg_start",
+DEMO_KEYS = ("format_version", "image_size", "gripper_size", "task_names", "rgb_static", "rgb_gripper", "state", "action", "ee_xyz", "seg_start",
              "seg_end", "seg_task", "seg_instruction", "seg_scene", "seg_chain", "intrinsics", "extrinsics")
 
 
 def run_subtask(env, agent, task, instruction, obs, *, step_budget=STEP_BUDGET, record=None):
     """Play one subtask: `agent` (reset(task, instruction), act(obs) -> action) acts until the oracle says success
     or the budget runs out. record: None, or a dict of lists; each step appends the frame acted on to those of
-    "rgb", "state", "action", "ee_xyz" (grasp point's world xyz) it holds. Returns (success, steps, last obs)."""
+    the observation's keys, "action" and "ee_xyz" (grasp point's world xyz) it holds. Returns (success, steps, last obs)."""
     start = env.scene_state()
     agent.reset(task, instruction)
     for step in range(1, step_budget + 1):
         action = agent.act(obs)
         if record is not None:
-            frame = {"rgb": obs["rgb"], "state": obs["state"], "action": action,
-                     "ee_xyz": env.ee_position() if "ee_xyz" in record else None}
+            frame = {**obs, "action": action, "ee_xyz": env.ee_position() if "ee_xyz" in record else None}
             for key, values in record.items():
                 values.append(frame[key])
         obs, *_ = env.step(action)
@@ -637,18 +662,18 @@ def run_chain(env, chain, agent, *, seed, step_budget=STEP_BUDGET, record=None):
     return subtasks
 
 
-def collect_demonstrations(path, *, n_chains, scenes=("A",), image_size=64, seed=0, progress=True):
+def collect_demonstrations(path, *, n_chains, scenes=("A",), image_size=64, gripper_size=32, seed=0, progress=True):
     """The expert plays n_chains random chains (seeds seed..seed+n_chains-1, all < EVAL_SEED_OFFSET), cycling
     through `scenes` (CALVIN's play data: no reset between subtasks). Only successful subtasks are kept: where
     the expert fails, the rest of that chain is dropped. Writes one .npz atomically; returns path."""
     if seed + n_chains > EVAL_SEED_OFFSET:
         raise ValueError("demonstration seeds must stay below EVAL_SEED_OFFSET (those are the evaluation chains)")
-    frames = {k: [] for k in ("rgb", "state", "action", "ee_xyz")}
+    frames = {k: [] for k in ("rgb_static", "rgb_gripper", "state", "action", "ee_xyz")}
     segs = {k: [] for k in ("start", "end", "task", "instruction", "scene", "chain")}
-    envs = {s: TabletopEnv(s, image_size) for s in scenes}
+    envs = {s: TabletopEnv(s, image_size, gripper_size) for s in scenes}
     t0 = time.perf_counter()
     for i in range(n_chains):
-        env, start = envs[scenes[i % len(scenes)]], len(frames["rgb"])
+        env, start = envs[scenes[i % len(scenes)]], len(frames["state"])
         for sub in run_chain(env, sample_chain(seed + i), Expert(env), seed=seed + i, record=frames):
             if not sub["success"]:  # drop the failed subtask's frames; the chain stopped there
                 for values in frames.values():
@@ -660,13 +685,15 @@ def collect_demonstrations(path, *, n_chains, scenes=("A",), image_size=64, seed
             start += sub["steps"]
         if progress and ((i + 1) % 10 == 0 or i + 1 == n_chains):
             dt = time.perf_counter() - t0
-            print(f"collect: chain {i + 1}/{n_chains}, {len(segs['start'])} segments, {len(frames['rgb'])} frames, "
-                  f"{len(frames['rgb']) / dt:.0f} frames/s, ETA {dt / (i + 1) * (n_chains - i - 1):.0f} s", flush=True)
+            print(f"collect: chain {i + 1}/{n_chains}, {len(segs['start'])} segments, {len(frames['state'])} frames, "
+                  f"{len(frames['state']) / dt:.0f} frames/s, ETA {dt / (i + 1) * (n_chains - i - 1):.0f} s", flush=True)
     camera = envs[scenes[0]].camera
     for env in envs.values():
         env.close()
     data = dict(format_version=np.array(FORMAT_VERSION), image_size=np.array(image_size), task_names=np.array(TASK_NAMES),
-                rgb=np.array(frames["rgb"], np.uint8).reshape(-1, image_size, image_size, 3),
+                gripper_size=np.array(gripper_size),
+                rgb_static=np.array(frames["rgb_static"], np.uint8).reshape(-1, image_size, image_size, 3),
+                rgb_gripper=np.array(frames["rgb_gripper"], np.uint8).reshape(-1, gripper_size, gripper_size, 3),
                 state=np.array(frames["state"], np.float32).reshape(-1, 7),
                 action=np.array(frames["action"], np.float32).reshape(-1, 7),
                 ee_xyz=np.array(frames["ee_xyz"], np.float32).reshape(-1, 3),
@@ -693,8 +720,8 @@ def load_demonstrations(path):
     missing = [k for k in DEMO_KEYS if k not in data]
     if missing:
         raise FileError(f"{path} lacks keys {missing}; {again}")
-    T = len(data["rgb"])
-    if not (len(data["state"]) == len(data["action"]) == len(data["ee_xyz"]) == T) or \
+    T = len(data["rgb_static"])
+    if not (len(data["rgb_gripper"]) == len(data["state"]) == len(data["action"]) == len(data["ee_xyz"]) == T) or \
             (len(data["seg_end"]) and data["seg_end"][-1] != T):
         raise FileError(f"{path} is inconsistent (frames and segments disagree); {again}")
     return data

@@ -1,6 +1,7 @@
 """Tests for dtp: each checks the code against a reference outside it (PyBullet's renderer, the DDPM
 closed forms, CALVIN's metric definition, hand-made cases).   Run: python -m pytest -q test_dtp.py
 """
+import itertools
 import os
 
 import numpy as np
@@ -125,11 +126,41 @@ def test_same_seed_and_actions_give_identical_observations():
         runs.append(frames)
     for other in runs[1:]:
         for a, b in zip(runs[0], other):
-            np.testing.assert_array_equal(a["rgb"], b["rgb"])
-            np.testing.assert_array_equal(a["state"], b["state"])
-    assert not np.array_equal(runs[0][0]["rgb"], runs[0][-1]["rgb"])  # the robot did move
+            for key in ("rgb_static", "rgb_gripper", "state"):
+                np.testing.assert_array_equal(a[key], b[key])
+    for key in ("rgb_static", "rgb_gripper"):
+        assert not np.array_equal(runs[0][0][key], runs[0][-1][key])  # the robot did move
     for env in envs:
         env.close()
+
+
+def test_gripper_camera_sees_the_block_between_the_fingers_at_the_grasp():
+    """At the expert's grasp (its first close command) in a lift, PyBullet's segmentation mask of the gripper camera
+    shows the named block over the whole centre of the image."""
+    env = sim.TabletopEnv("A")
+    for seed in range(3):
+        chain = next(c for c in map(sim.sample_chain, itertools.count(500 + 10 * seed)) if c.tasks[0].startswith("lift"))
+        obs, _ = env.reset(seed=seed, options={"initial_state": chain.initial_state})
+        expert, colour = sim.Expert(env), chain.tasks[0].split("_")[1]
+        expert.reset(chain.tasks[0])
+        while (action := expert.act(obs))[6] > 0:
+            obs = env.step(action)[0]
+        _, seg = env.render_gripper(segmentation=True)
+        G = env.gripper_size
+        centre = seg[G // 2 - 3: G // 2 + 3, G // 2 - 3: G // 2 + 3]  # the central 6 x 6 pixels
+        assert (centre == env.blocks[colour]).all(), (seed, np.unique(centre))
+    env.close()
+
+
+def test_gripper_image_follows_the_hand():
+    env = sim.TabletopEnv("B")
+    start = env.reset(seed=4)[0]
+    again = env.reset(seed=4)[0]
+    np.testing.assert_array_equal(start["rgb_gripper"], again["rgb_gripper"])  # the same pose: the same image
+    moved = env.step([1.0, -1.0, 0, 0, 0, 0, 1])[0]  # the hand 2 cm away and 2 cm to the right
+    assert np.abs(moved["state"][:3] - start["state"][:3]).max() > 0.01
+    assert (np.abs(moved["rgb_gripper"].astype(int) - start["rgb_gripper"]).max(-1) > 0).mean() > 0.05  # > 5 % of pixels
+    env.close()
 
 
 def test_bad_actions_raise_value_error():
@@ -139,7 +170,9 @@ def test_bad_actions_raise_value_error():
         with pytest.raises(ValueError):
             env.step(bad)
     obs, *_ = env.step(np.full(7, 5.0))  # out of range is clipped, not an error
-    assert obs["rgb"].shape == (64, 64, 3) and obs["rgb"].dtype == np.uint8 and obs["state"].dtype == np.float32
+    assert obs["rgb_static"].shape == (64, 64, 3) and obs["rgb_static"].dtype == np.uint8
+    assert obs["rgb_gripper"].shape == (32, 32, 3) and obs["rgb_gripper"].dtype == np.uint8
+    assert obs["state"].dtype == np.float32
     env.close()
 
 
@@ -147,7 +180,8 @@ def test_demonstrations_replay_and_bad_files_are_reported(tmp_path):
     path = str(tmp_path / "demos.npz")
     sim.collect_demonstrations(path, n_chains=1, seed=5, progress=False)
     d = sim.load_demonstrations(path)
-    T = len(d["rgb"])
+    T = len(d["rgb_static"])
+    assert d["rgb_gripper"].shape == (T, 32, 32, 3)
     assert T > 0 and d["seg_start"][0] == 0 and d["seg_end"][-1] == T
     np.testing.assert_array_equal(d["seg_start"][1:], d["seg_end"][:-1])  # every frame in one segment
     np.testing.assert_allclose(d["ee_xyz"], d["state"][:, :3], atol=1e-6)
@@ -155,7 +189,8 @@ def test_demonstrations_replay_and_bad_files_are_reported(tmp_path):
     env = sim.TabletopEnv("A")
     obs, _ = env.reset(seed=5, options={"initial_state": sim.sample_chain(5).initial_state})
     for t in range(T):
-        np.testing.assert_array_equal(obs["rgb"], d["rgb"][t])
+        for key in ("rgb_static", "rgb_gripper"):
+            np.testing.assert_array_equal(obs[key], d[key][t])
         obs = env.step(d["action"][t])[0]
     env.close()
     with pytest.raises(sim.FileError, match="does not exist"):
@@ -164,8 +199,10 @@ def test_demonstrations_replay_and_bad_files_are_reported(tmp_path):
     open(tmp_path / "cut.npz", "wb").write(raw[: len(raw) // 2])
     with pytest.raises(ValueError, match="truncated"):
         sim.load_demonstrations(str(tmp_path / "cut.npz"))
-    np.savez(tmp_path / "old.npz", **{**d, "format_version": np.array(sim.FORMAT_VERSION - 1)})
-    with pytest.raises(ValueError, match="stale"):
+    # format 2, before the gripper camera: one "rgb" per frame, no "rgb_gripper"
+    old = {k: v for k, v in d.items() if k not in ("rgb_static", "rgb_gripper", "gripper_size")}
+    np.savez(tmp_path / "old.npz", **{**old, "rgb": d["rgb_static"], "format_version": np.array(2)})
+    with pytest.raises(sim.FileError, match="format version 2, this sim.py writes 3: it is stale"):
         sim.load_demonstrations(str(tmp_path / "old.npz"))
     np.savez(tmp_path / "word.npz", **{**d, "format_version": np.array("two")})  # a version that is no number
     with open(tmp_path / "array.npz", "wb") as f:  # one array, not a demonstrations archive
@@ -415,7 +452,7 @@ def test_recolouring_matches_pybullets_render_of_the_recoloured_scene():
                                    physicsClientId=env.client)
     truth = torch.from_numpy(env.render()).permute(2, 0, 1).float()        # (3, H, W) 0..255
     env.close()
-    rgb = torch.from_numpy(obs["rgb"]).permute(2, 0, 1)[None].float() / 255
+    rgb = torch.from_numpy(obs["rgb_static"]).permute(2, 0, 1)[None].float() / 255
     tokens = torch.tensor([[7, 1, 2, 3, 0]])                                # ids 1, 2, 3 = red, blue, pink
     out, new_tokens = train.recolour_blocks(rgb, tokens, perm, colours, torch.tensor([1, 2, 3]))
     changed = (truth - rgb[0] * 255).abs().amax(0) > 3                      # pixels PyBullet drew differently
@@ -492,7 +529,7 @@ def _tiny_policy(use_traj=True, **overrides):
     from dtm import Vocabulary
     from policy import DTPPolicy, PolicyConfig
     vocab = Vocabulary.build(["open the drawer", "lift the red block"])
-    fields = dict(use_traj=use_traj, image_size=16, image_dim=16, vocab_size=len(vocab), max_len=vocab.max_len,
+    fields = dict(use_traj=use_traj, image_size=16, gripper_size=16, image_dim=16, vocab_size=len(vocab), max_len=vocab.max_len,
                   history=3, n_points=8, dim=32, n_layers=2, n_heads=2, n_img_latents=2, n_traj_latents=2,
                   n_obs_queries=4, video_size=8)
     torch.manual_seed(0)
@@ -500,12 +537,14 @@ def _tiny_policy(use_traj=True, **overrides):
 
 
 def _policy_inputs(policy, vocab, B=2, seed=1):
-    """Random inputs of DTPPolicy.forward: patches (B, H, P, image_dim), state (B, H, 7), tokens (B, L), ntraj (B, H, N, 2)."""
+    """Random inputs of DTPPolicy.forward: patches (B, H, P, image_dim), hand (B, H, 3, G, G), state (B, H, 7),
+    tokens (B, L), ntraj (B, H, N, 2)."""
     c = policy.config
     g = torch.Generator().manual_seed(seed)
     rgb = torch.rand(B, c.history, 3, c.image_size, c.image_size, generator=g)  # (B, H, 3, I, I)
+    hand = torch.rand(B, c.history, 3, c.gripper_size, c.gripper_size, generator=g)  # (B, H, 3, G, G)
     tokens = torch.stack([vocab.encode("open the drawer"), vocab.encode("lift the red block")][:B])  # (B, L)
-    return (policy.encode_images(rgb), torch.randn(B, c.history, 7, generator=g), tokens,
+    return (policy.encode_images(rgb), hand, torch.randn(B, c.history, 7, generator=g), tokens,
             torch.rand(B, c.history, c.n_points, 2, generator=g) * 2 - 1)
 
 
@@ -514,9 +553,9 @@ def test_policy_shapes_match_the_docstrings():
     for use_traj in (True, False):
         policy, vocab = _tiny_policy(use_traj)
         c = policy.config
-        patches, state, tokens, ntraj = _policy_inputs(policy, vocab)
+        patches, hand, state, tokens, ntraj = _policy_inputs(policy, vocab)
         assert patches.shape == (2, c.history, (c.image_size // 8) ** 2, c.image_dim)
-        out = policy(patches, state, tokens, ntraj)
+        out = policy(patches, hand, state, tokens, ntraj)
         assert out["arm"].shape == (2, c.history, 6) and out["arm"].abs().max() <= 1
         assert out["gripper_logit"].shape == (2, c.history)
         assert out["video"].shape == (2, c.history, 3, c.video_size, c.video_size)
@@ -531,14 +570,15 @@ def test_policy_shapes_match_the_docstrings():
 
 def test_policy_causal_mask_keeps_the_past_independent_of_the_future():
     policy, vocab = _tiny_policy()
-    patches, state, tokens, ntraj = _policy_inputs(policy, vocab)
-    out = policy(patches, state, tokens, ntraj)
+    patches, hand, state, tokens, ntraj = _policy_inputs(policy, vocab)
+    out = policy(patches, hand, state, tokens, ntraj)
     # Change every input of the last timestep: its own outputs must change, the earlier ones must not.
-    patches2, state2, ntraj2 = patches.clone(), state.clone(), ntraj.clone()
+    patches2, hand2, state2, ntraj2 = patches.clone(), hand.clone(), state.clone(), ntraj.clone()
     patches2[:, -1] += 1.0
+    hand2[:, -1] = 1.0 - hand2[:, -1]
     state2[:, -1] += 1.0
     ntraj2[:, -1] = -ntraj2[:, -1]
-    out2 = policy(patches2, state2, tokens, ntraj2)
+    out2 = policy(patches2, hand2, state2, tokens, ntraj2)
     for key in out:
         assert torch.allclose(out[key][:, :-1], out2[key][:, :-1], atol=1e-5), key
         assert not torch.allclose(out[key][:, -1], out2[key][:, -1], atol=1e-4), key
@@ -546,8 +586,8 @@ def test_policy_causal_mask_keeps_the_past_independent_of_the_future():
 
 def test_policy_no_token_attends_to_the_query_tokens():
     policy, vocab = _tiny_policy()
-    patches, state, tokens, ntraj = _policy_inputs(policy, vocab)
-    steps = policy.embed_steps(patches, state, policy.text_encoder(tokens), ntraj)  # (B, H, S, D)
+    patches, hand, state, tokens, ntraj = _policy_inputs(policy, vocab)
+    steps = policy.embed_steps(patches, hand, state, policy.text_encoder(tokens), ntraj)  # (B, H, S, D)
     hidden = policy.transformer(steps)  # (B, H, S, D)
     H, S = steps.shape[1:3]
     n_queries = policy.S - policy.n_inputs  # [TRAJ] x R, [ACT], [OBS] x Q
@@ -565,8 +605,8 @@ def test_policy_no_token_attends_to_the_query_tokens():
 def test_policy_padding_at_the_segment_start_equals_a_short_history():
     # Training pads windows at the segment start (valid False); PolicyRunner runs the short history instead.
     policy, vocab = _tiny_policy()
-    patches, state, tokens, ntraj = _policy_inputs(policy, vocab)
-    steps = policy.embed_steps(patches, state, policy.text_encoder(tokens), ntraj)  # (B, H, S, D)
+    patches, hand, state, tokens, ntraj = _policy_inputs(policy, vocab)
+    steps = policy.embed_steps(patches, hand, state, policy.text_encoder(tokens), ntraj)  # (B, H, S, D)
     valid = torch.tensor([[False, True, True], [False, True, True]])
     padded = policy.transformer(steps, valid)[:, 1:]
     padded_garbage = steps.clone()
@@ -579,16 +619,17 @@ def test_policy_padding_at_the_segment_start_equals_a_short_history():
 def test_baseline_ignores_the_trajectory_and_the_dtp_uses_it():
     for use_traj in (False, True):
         policy, vocab = _tiny_policy(use_traj)
-        patches, state, tokens, ntraj = _policy_inputs(policy, vocab)
-        out_a = policy(patches, state, tokens, ntraj)
-        out_b = policy(patches, state, tokens, -ntraj)
+        patches, hand, state, tokens, ntraj = _policy_inputs(policy, vocab)
+        out_a = policy(patches, hand, state, tokens, ntraj)
+        out_b = policy(patches, hand, state, tokens, -ntraj)
         same = torch.allclose(out_a["arm"], out_b["arm"], atol=1e-6)
         assert same == (not use_traj)
     baseline, _ = _tiny_policy(False)
-    assert torch.allclose(baseline(patches, state, tokens, None)["arm"], baseline(patches, state, tokens, ntraj)["arm"])
+    assert torch.allclose(baseline(patches, hand, state, tokens, None)["arm"],
+                          baseline(patches, hand, state, tokens, ntraj)["arm"])
     assert not hasattr(baseline, "traj_resampler") and baseline.S == policy.S - 2 * policy.config.n_traj_latents
     with pytest.raises(ValueError, match="trajectory"):
-        policy(patches, state, tokens, None)
+        policy(patches, hand, state, tokens, None)
 
 
 def test_policy_overfits_one_batch():
@@ -596,7 +637,7 @@ def test_policy_overfits_one_batch():
     policy, vocab = _tiny_policy(n_layers=1)
     policy.train()
     c = policy.config
-    patches, state, tokens, ntraj = _policy_inputs(policy, vocab)
+    patches, hand, state, tokens, ntraj = _policy_inputs(policy, vocab)
     g = torch.Generator().manual_seed(2)
     arm = torch.rand(2, c.history, 6, generator=g) * 1.6 - 0.8  # (B, H, 6) in [-0.8, 0.8]
     gripper = torch.tensor([[1.0, -1.0, 1.0], [-1.0, -1.0, 1.0]])[..., None]  # (B, H, 1)
@@ -605,13 +646,13 @@ def test_policy_overfits_one_batch():
     valid = torch.ones(2, c.history, dtype=torch.bool)
     optimiser = torch.optim.Adam([p for p in policy.parameters() if p.requires_grad], lr=3e-3)
     for step in range(100):
-        terms = policy_loss(policy(patches, state, tokens, ntraj), action, video, ntraj, valid, c)
+        terms = policy_loss(policy(patches, hand, state, tokens, ntraj), action, video, ntraj, valid, c)
         if step == 0:
             first = {k: v.item() for k, v in terms.items()}
         optimiser.zero_grad()
         terms["loss"].backward()
         optimiser.step()
-    out = policy.eval()(patches, state, tokens, ntraj)
+    out = policy.eval()(patches, hand, state, tokens, ntraj)
     assert terms["arm"].item() < 0.02 * first["arm"] and terms["traj"].item() < 0.05 * first["traj"]
     assert (out["arm"] - arm).abs().max() < 0.05
     assert torch.equal(out["gripper_logit"] > 0, gripper[..., 0] > 0)
@@ -633,8 +674,9 @@ def test_policy_runner_and_checkpoint_round_trip(tmp_path):
     traj = rng.uniform(-1, 1, (c.n_points, 2)).astype(np.float32)
     for t in range(c.history + 2):  # more steps than the history holds
         rgb = rng.integers(0, 256, (c.image_size, c.image_size, 3), dtype=np.uint8)
+        hand = rng.integers(0, 256, (c.gripper_size, c.gripper_size, 3), dtype=np.uint8)
         state = rng.normal(size=7).astype(np.float32)
-        a, b = (r.act(rgb, state, traj if t == 0 else None) for r in runners)
+        a, b = (r.act(rgb, hand, state, traj if t == 0 else None) for r in runners)
         assert a.shape == (7,) and a.dtype == np.float32 and a[6] in (-1.0, 1.0)
         np.testing.assert_allclose(a, b, atol=1e-5)  # the checkpoint alone rebuilds the same policy
     assert len(runners[0].steps) == c.history
@@ -649,16 +691,19 @@ def test_policy_errors_are_clear(tmp_path):
     runner = PolicyRunner(policy, vocab)
     runner.reset("open the drawer")
     rgb, state = np.zeros((c.image_size, c.image_size, 3), np.uint8), np.zeros(7, np.float32)
+    hand = np.zeros((c.gripper_size, c.gripper_size, 3), np.uint8)
     with pytest.raises(ValueError, match="needs a trajectory"):
-        runner.act(rgb, state)  # the DTP without a trajectory at the first step of a subtask
+        runner.act(rgb, hand, state)  # the DTP without a trajectory at the first step of a subtask
     with pytest.raises(ValueError, match="rgb must be"):
-        runner.act(np.zeros((c.image_size + 8, c.image_size, 3), np.uint8), state, np.zeros((c.n_points, 2)))
-    with pytest.raises(ValueError, match="state must be"):
-        runner.act(rgb, np.zeros(6), np.zeros((c.n_points, 2)))
+        runner.act(np.zeros((c.image_size + 8, c.image_size, 3), np.uint8), hand, state, np.zeros((c.n_points, 2)))
+    with pytest.raises(ValueError, match="hand .* uint8"):
+        runner.act(rgb, np.zeros((c.gripper_size + 8, c.gripper_size, 3), np.uint8), state, np.zeros((c.n_points, 2)))
+    with pytest.raises(ValueError, match="state"):
+        runner.act(rgb, hand, np.zeros(6), np.zeros((c.n_points, 2)))
     with pytest.raises(ValueError, match="traj must be"):
-        runner.act(rgb, state, np.zeros((c.n_points + 1, 2)))
-    patches, state_b, tokens, ntraj = _policy_inputs(policy, vocab)
-    out = policy(patches, state_b, tokens, ntraj)
+        runner.act(rgb, hand, state, np.zeros((c.n_points + 1, 2)))
+    patches, hand, state_b, tokens, ntraj = _policy_inputs(policy, vocab)
+    out = policy(patches, hand, state_b, tokens, ntraj)
     video = torch.zeros(2, c.history, 3, c.video_size, c.video_size)
     with pytest.raises(ValueError, match="action must be"):
         policy_loss(out, torch.zeros(2, c.history, 6), video, ntraj, torch.ones(2, c.history, dtype=torch.bool), c)
@@ -704,7 +749,8 @@ def test_policy_windows_stay_inside_one_segment():
     start = torch.tensor([0] * 5 + [5] * 3)
     end = torch.tensor([5] * 5 + [8] * 3)
     frame = torch.arange(8.0)
-    data = {"patches": frame[:, None, None].expand(8, 4, 2).half(), "state": frame[:, None].expand(8, 7),
+    data = {"patches": frame[:, None, None].expand(8, 4, 2).half(), "hand": frame[:, None, None, None].expand(8, 3, 2, 2).to(torch.uint8),
+            "state": frame[:, None].expand(8, 7),
             "action": frame[:, None].expand(8, 7), "ntraj": frame[:, None, None].expand(8, 4, 2),
             "video": frame[:, None, None, None].expand(8, 3, 2, 2).to(torch.uint8), "tokens": torch.zeros(8, 3, dtype=torch.long),
             "start": start, "end": end}
@@ -721,6 +767,7 @@ def test_policy_windows_stay_inside_one_segment():
         assert torch.equal(steps[i, :4 - n_valid], torch.full((4 - n_valid,), float(s)))  # padded with the first frame
         # every step is fed its own label p_{t:T} (Sec. III-D), which is also the L_traj target
         assert "ntraj_in" not in b and torch.equal(b["ntraj"][i, :, 0, 0], steps[i])
+        assert torch.equal((b["hand"][i, :, 0, 0, 0] * 255).round(), steps[i])  # the gripper camera's frame of each step
         assert torch.equal((b["video"][i, :, 0, 0, 0] * 255).round(), torch.clamp(steps[i] + 3, max=e - 1))
 
 
@@ -748,11 +795,11 @@ class _CountingEnv:
 
     def reset(self, seed=None, options=None):
         self.resets += 1
-        return {"rgb": np.zeros((4, 4, 3), np.uint8), "state": np.zeros(7, np.float32)}, {}
+        return {"rgb_static": np.zeros((4, 4, 3), np.uint8), "state": np.zeros(7, np.float32)}, {}
 
     def step(self, action):
         self.steps += 1
-        return {"rgb": np.zeros((4, 4, 3), np.uint8), "state": np.zeros(7, np.float32)}, 0.0, False, False, {}
+        return {"rgb_static": np.zeros((4, 4, 3), np.uint8), "state": np.zeros(7, np.float32)}, 0.0, False, False, {}
 
     def scene_state(self):
         return {"steps": self.steps}

@@ -75,17 +75,20 @@ def apply_overrides(config, overrides, fixed=()):
 
 
 # ---- stage 1: dtm ----
-def load_or_collect_demos(path, *, n_chains, scenes, image_size, seed=0):
+def load_or_collect_demos(path, *, n_chains, scenes, image_size, gripper_size, seed=0):
     """The demonstrations at `path`, collected with sim.py's expert first when the file does not exist."""
     if os.path.exists(path):
         print(f"using the existing {path} (delete it to collect again with other n_chains / scenes)")
     else:
-        print(f"{path} not found: collecting {n_chains} chains in scene(s) {','.join(scenes)} at {image_size} px")
-        sim.collect_demonstrations(path, n_chains=n_chains, scenes=scenes, image_size=image_size, seed=seed)
+        print(f"{path} not found: collecting {n_chains} chains in scene(s) {','.join(scenes)} at {image_size} px "
+              f"(gripper camera {gripper_size} px)")
+        sim.collect_demonstrations(path, n_chains=n_chains, scenes=scenes, image_size=image_size,
+                                   gripper_size=gripper_size, seed=seed)
     demos = sim.load_demonstrations(path)  # a stale or truncated file raises a clear error here
-    size = int(demos["image_size"])
-    if size != image_size:
-        raise sim.FileError(f"{path} holds {size} px frames but image_size={image_size}; delete it or pass --image_size={size}")
+    for key, want in (("image_size", image_size), ("gripper_size", gripper_size)):
+        if int(demos[key]) != want:
+            raise sim.FileError(f"{path} holds {key} {int(demos[key])} but {key}={want}; delete it or pass "
+                                f"--{key}={int(demos[key])}")
     return demos
 
 
@@ -182,7 +185,8 @@ def train_dtm(preset, overrides, device):
 
     # 1. data: demonstrations -> labels p_{t:T} per frame, split by chain
     path = config.data or os.path.join("data", f"demos_{preset}.npz")
-    demos = load_or_collect_demos(path, n_chains=config.n_chains, scenes=config.scenes, image_size=config.image_size)
+    demos = load_or_collect_demos(path, n_chains=config.n_chains, scenes=config.scenes, image_size=config.image_size,
+                                  gripper_size=config.gripper_size)
     seg_start, seg_end = demos["seg_start"], demos["seg_end"]
     ntraj_all = dtm.make_labels(demos["ee_xyz"], seg_start, seg_end, demos["intrinsics"], demos["extrinsics"],
                                 config.image_size, config.n_points)  # (T, N, 2)
@@ -197,7 +201,7 @@ def train_dtm(preset, overrides, device):
                                  [text for task in sim.TASKS.values() for text in task.instructions])
     colours = torch.tensor([rgba[:3] for rgba in sim.BLOCK_COLOURS.values()], device=device)  # (C, 3)
     colour_tokens = torch.stack([vocab.encode(c)[0] for c in sim.BLOCK_COLOURS]).to(device)   # (C,) the words' ids
-    rgb_all = torch.from_numpy(demos["rgb"]).permute(0, 3, 1, 2).to(device)  # (T, 3, I, I) uint8
+    rgb_all = torch.from_numpy(demos["rgb_static"]).permute(0, 3, 1, 2).to(device)  # (T, 3, I, I) uint8
     tokens_seg = torch.stack([vocab.encode(str(s)) for s in demos["seg_instruction"]]).to(device)  # (S, L)
     ntraj_t, frame_seg_t = torch.from_numpy(ntraj_all).to(device), torch.from_numpy(frame_seg).to(device)  # (T, N, 2), (T,)
     print(f"data: {path}: {len(ntraj_all)} frames, {len(seg_start)} segments, {len(chains)} chains; train {len(train_idx)} "
@@ -209,7 +213,7 @@ def train_dtm(preset, overrides, device):
 
     # The labels of two training segments at four moments each: p_{t:T} shrinks towards the segment's end.
     shown = [int(start + f * (end - 1 - start)) for start, end in zip(seg_start[:2], seg_end[:2]) for f in (0, 0.33, 0.66, 0.9)]
-    save_trajectory_grid(os.path.join("runs", "dtm_labels.png"), demos["rgb"][shown],
+    save_trajectory_grid(os.path.join("runs", "dtm_labels.png"), demos["rgb_static"][shown],
                          [f"{demos['seg_instruction'][frame_seg[t]]}, t={t - seg_start[frame_seg[t]]}" for t in shown],
                          ntraj_all[shown], np.zeros((len(shown), 0)),
                          f"labels p_{{t:T}}: end-effector pixels from t to the subtask's end, N={config.n_points} points")
@@ -279,7 +283,7 @@ def train_dtm(preset, overrides, device):
                                             generator=torch.Generator(device=device).manual_seed(seed))
                            for seed in range(3)], 1)  # (F, 3, N, 2)
     heat, ends = ema_model.grounding(rgb, tokens)[1], ema_model.condition(rgb, tokens)[2]  # heat map (F, I, I), end (F, 2)
-    save_trajectory_grid(os.path.join("runs", "dtm_samples.png"), demos["rgb"][show],
+    save_trajectory_grid(os.path.join("runs", "dtm_samples.png"), demos["rgb_static"][show],
                          [str(demos["seg_instruction"][frame_seg[t]]) for t in show], ntraj.cpu(), samples.cpu(),
                          "DTM: generated p_{t:T} (DDIM, one colour per noise seed) vs. true (white), held-out frames;\n"
                          "cyan: where the instruction's word points (WordGrounding's heat map), x: the predicted end",
@@ -291,12 +295,13 @@ def train_dtm(preset, overrides, device):
 # ---- stage 2: policy ----
 def prepare_policy_data(demos, policy, vocab, device):
     """The demonstrations as torch tensors, once: patches (T, P, image_dim) float16, the frozen image encoder's tokens;
+    hand (T, 3, G, G) uint8, the gripper camera's frames;
     state, action (T, 7); ntraj (T, N, 2) the labels p_{t:T}; video (T, 3, V, V) uint8, the frames area-averaged;
     tokens (T, L) of each frame's instruction; start, end and chain (T,) of each frame's segment."""
     config = policy.config
     ntraj = dtm.make_labels(demos["ee_xyz"], demos["seg_start"], demos["seg_end"], demos["intrinsics"],
                             demos["extrinsics"], int(demos["image_size"]), n_points=config.n_points)  # (T, N, 2)
-    rgb = torch.from_numpy(demos["rgb"]).permute(0, 3, 1, 2)  # (T, 3, I, I) uint8
+    rgb = torch.from_numpy(demos["rgb_static"]).permute(0, 3, 1, 2)  # (T, 3, I, I) uint8
     patches = torch.cat([policy.encode_images(chunk.to(device).float() / 255).half().cpu()
                          for chunk in rgb.split(256)])  # (T, P, image_dim) float16: half the memory
     video = torch.cat([torch.nn.functional.avg_pool2d(chunk.float(), config.image_size // config.video_size).round().to(torch.uint8)
@@ -304,7 +309,7 @@ def prepare_policy_data(demos, policy, vocab, device):
     tokens = torch.stack([vocab.encode(text) for text in demos["seg_instruction"]])  # (S, L)
     segment = torch.from_numpy(np.repeat(np.arange(len(tokens)), demos["seg_end"] - demos["seg_start"]))  # (T,) frame -> segment
     per_frame = {key: torch.from_numpy(demos[f"seg_{key}"])[segment] for key in ("start", "end", "chain")}  # (T,) each
-    return {"patches": patches, "state": torch.from_numpy(demos["state"]), "action": torch.from_numpy(demos["action"]),
+    return {"patches": patches, "hand": torch.from_numpy(demos["rgb_gripper"]).permute(0, 3, 1, 2), "state": torch.from_numpy(demos["state"]), "action": torch.from_numpy(demos["action"]),
             "ntraj": torch.from_numpy(ntraj), "video": video, "tokens": tokens[segment], **per_frame}
 
 
@@ -312,7 +317,7 @@ def sample_windows(data, frames, config, generator):
     """B windows of H frames that end at random frames of `frames` (LongTensor of allowed window ends). The history
     never crosses a subtask segment: steps before the segment start are padding (valid False, filled with the first
     frame), as GR-1 pads. Each step's trajectory input is its label p_{t:T}, the rest of the recorded path (Sec. III-D),
-    also the L_traj target. Returns patches (B, H, P, image_dim), state, action (B, H, 7), tokens (B, L), ntraj
+    also the L_traj target. Returns patches (B, H, P, image_dim), hand (B, H, 3, G, G), state, action (B, H, 7), tokens (B, L), ntraj
     (B, H, N, 2), valid (B, H) and video (B, H, 3, V, V), the frame video_ahead later (inside the segment)."""
     B, H = config.batch_size, config.history
     t = frames[torch.randint(len(frames), (B,), generator=generator)]  # (B,) last frame of each window
@@ -321,7 +326,7 @@ def sample_windows(data, frames, config, generator):
     valid, idx = idx >= start, torch.maximum(idx, start)  # (B, H) each: steps before the segment repeat its first frame
     ntraj = data["ntraj"][idx]  # (B, H, N, 2) p_{t:T} of each step
     future = torch.minimum(idx + config.video_ahead, end - 1)  # (B, H) the frame L_video predicts
-    return {"patches": data["patches"][idx].float(), "state": data["state"][idx], "tokens": data["tokens"][t],
+    return {"patches": data["patches"][idx].float(), "hand": data["hand"][idx].float() / 255, "state": data["state"][idx], "tokens": data["tokens"][t],
             "valid": valid, "action": data["action"][idx], "ntraj": ntraj,
             "video": data["video"][future].float() / 255}
 
@@ -334,7 +339,7 @@ def validate_policy(policy, data, frames, config, device, n_batches=8):
     generator, arm_err, gripper_ok = torch.Generator().manual_seed(1234), [], []
     for _ in range(n_batches):
         b = {k: v.to(device) for k, v in sample_windows(data, frames, config, generator).items()}
-        out = policy(b["patches"], b["state"], b["tokens"], b["ntraj"], b["valid"])
+        out = policy(b["patches"], b["hand"], b["state"], b["tokens"], b["ntraj"], b["valid"])
         arm_err.append((out["arm"][:, -1] - b["action"][:, -1, :6]).abs().mean(-1))  # (B,)
         gripper_ok.append(((out["gripper_logit"][:, -1] > 0) == (b["action"][:, -1, 6] > 0)).float())  # (B,)
     policy.train()
@@ -348,10 +353,11 @@ def train_policy(preset, overrides, device, use_traj):
     if preset not in PRESETS:
         raise SystemExit(f"error: unknown policy preset {preset!r}; choose from {', '.join(PRESETS)}")
     config = apply_overrides(PolicyConfig(**PRESETS[preset]), overrides,  # the fixed fields are set below
-                             fixed=("use_traj", "image_size", "image_dim", "vocab_size", "max_len", "n_points"))
+                             fixed=("use_traj", "image_size", "gripper_size", "image_dim", "vocab_size", "max_len", "n_points"))
     dtm_model, vocab, dtm_config, data_path = dtm.load_dtm(os.path.join("runs", "dtm.pt"))
     demos = sim.load_demonstrations(data_path)
-    config = dataclasses.replace(config, use_traj=use_traj, image_size=int(demos["image_size"]), image_dim=dtm_config.dim,
+    config = dataclasses.replace(config, use_traj=use_traj, image_size=int(demos["image_size"]),
+                                 gripper_size=int(demos["gripper_size"]), image_dim=dtm_config.dim,
                                  vocab_size=len(vocab), max_len=vocab.max_len, n_points=dtm_config.n_points)
     torch.manual_seed(config.seed)  # the same initial weights and batches for the DTP and the baseline
     policy = DTPPolicy(config).to(device)
@@ -384,7 +390,7 @@ def train_policy(preset, overrides, device, use_traj):
     t0, sums = time.time(), {}
     for step in range(1, config.steps + 1):
         batch = {k: v.to(device) for k, v in sample_windows(data, train_frames, config, generator).items()}
-        out = policy(batch["patches"], batch["state"], batch["tokens"], batch["ntraj"], batch["valid"])
+        out = policy(batch["patches"], batch["hand"], batch["state"], batch["tokens"], batch["ntraj"], batch["valid"])
         terms = policy_loss(out, batch["action"], batch["video"], batch["ntraj"], batch["valid"], config)
         check_finite(step, terms)
         optimizer.zero_grad(set_to_none=True)

@@ -42,7 +42,7 @@ def main(argv=None):
         for seed in range(sim.EVAL_SEED_OFFSET, sim.EVAL_SEED_OFFSET + args.chains):
             sim.run_chain(env, sim.sample_chain(seed), sim.Expert(env), seed=seed, record=frames)
         wall, cpu, n = time.perf_counter() - wall, time.process_time() - cpu, len(frames["state"])
-        print(f"expert: {n} control steps at 64 px: {n / wall:.0f} steps/s wall clock, {n / cpu:.0f} per CPU second")
+        print(f"expert: {n} control steps, static camera {env.image_size} px and gripper camera {env.gripper_size} px: {n / wall:.0f} steps/s wall clock, {n / cpu:.0f} per CPU second")
     if args.only in (None, "dtm"):  # what evaluate.py pays per plan
         try:
             model, vocab, config, _ = dtm.load_dtm(args.dtm)

@@ -60,10 +60,10 @@ def grounding(runs, scene, seeds=4):
     per kind of task, then for block tasks told another block's colour: far off if the DTM reads the colour word."""
     model, vocab, config, _ = dtm.load_dtm(os.path.join(runs, "dtm.pt"))
     d = train.load_or_collect_demos(os.path.join("data", f"grounding_{scene}.npz"), n_chains=40, scenes=(scene,),
-                                    image_size=config.image_size, seed=900_000)
+                                    image_size=config.image_size, gripper_size=config.gripper_size, seed=900_000)
     labels = torch.from_numpy(dtm.make_labels(d["ee_xyz"], d["seg_start"], d["seg_end"], d["intrinsics"], d["extrinsics"],
                                             config.image_size, config.n_points)[d["seg_start"]])  # (S, N, 2) at starts
-    rgb = torch.from_numpy(d["rgb"][d["seg_start"]]).permute(0, 3, 1, 2).float() / 255  # (S, 3, H, W)
+    rgb = torch.from_numpy(d["rgb_static"][d["seg_start"]]).permute(0, 3, 1, 2).float() / 255  # (S, 3, H, W)
     kinds = np.array([n[:4] if n[:4] in ("push", "lift") else "fixture" for n in d["task_names"][d["seg_task"]]])
 
     def fde(instructions):  # (S,) mean over `seeds` noise seeds of the end point's distance to the label's
