@@ -1,20 +1,21 @@
-"""sim.py: the tabletop of the paper's benchmark in miniature (Section IV-A, CALVIN). It owns the PyBullet
-Franka scene, the tasks and their oracle, instruction chains, the scripted expert, the one subtask loop
-(`run_subtask`, `run_chain`) that collection, evaluation and diagnosis share, demonstrations, and the one
+"""sim.py: the tabletop of the paper's benchmark in miniature (Section IV-A, CALVIN). It owns the PyBullet Franka scene
+with its static and gripper cameras, the tasks and their oracle, instruction chains, the scripted expert, the one
+subtask loop (`run_subtask`, `run_chain`) that collection, evaluation and diagnosis share, demonstrations, and the one
 atomic file writer (`atomic_write`) every file that writes uses. It imports no other file of the project.
 
     python train.py --stage dtm --scenes=A,B,C --data=data/demos_abc.npz   # collects the expert's demonstrations
     python evaluate.py --policy expert --chains 20   # the expert's CALVIN table
 
-World frame: the robot base is at the origin on the table top (z = 0), x points away from the robot,
-y to the robot's left. The static camera faces the robot from across the table, so "left" and "right"
-in the task names are as seen in the camera image: left is -y (CALVIN also names them from its view).
+World frame: the robot base is at the origin on the table top (z = 0), x points away from the robot, y to the robot's
+left. The static camera faces the robot from across the table, so "left" and "right" in the task names are as seen in
+the camera image: left is -y (CALVIN also names them from its view).
 
 Tasks, grouped into CALVIN's categories (one task per category in a chain):
     drawer     open_drawer, close_drawer                 slider    move_slider_left, move_slider_right
     led        turn_on_led, turn_off_led (the button)    lightbulb turn_on_lightbulb, turn_off_lightbulb (the switch)
     push       push_<colour>_block_left / _right         lift      lift_<colour>_block_table
 """
+import collections
 import dataclasses
 import math
 import os
@@ -148,10 +149,7 @@ def apply_effect(sym, task):
     return new
 
 
-@dataclasses.dataclass
-class Chain:
-    initial_state: dict
-    tasks: list
+Chain = collections.namedtuple("Chain", ["initial_state", "tasks"])  # a symbolic state (dict), 5 task names (list)
 
 
 def sample_chain(seed):
@@ -201,8 +199,8 @@ def task_success(task, start, now):
 
 # 3. the scene -------------------------------------------------------------------------------------------
 def low_poly_panda_urdf():
-    """The Panda URDF with its visual meshes pointed at the collision meshes: ~100k triangles fewer for
-    TinyRenderer to draw every step. Written once into the temp folder; returns its path."""
+    """The Panda URDF with its visual meshes pointed at the collision meshes: ~100k triangles fewer for TinyRenderer
+    to draw every step. Written once into the temp folder; returns its path."""
     root = os.path.join(pybullet_data.getDataPath(), "franka_panda")
     path = os.path.join(tempfile.gettempdir(), f"dtp_panda_low_poly_{zlib.crc32(root.encode()):08x}.urdf")
     if not os.path.exists(path):
@@ -279,30 +277,22 @@ def build_fixtures(client, layout):
     return ids
 
 
-def render_view(client, size, view, proj, background, segmentation=False):
-    """(size, size, 3) uint8 rgb through PyBullet's view and projection matrices, `background` (rgb 0..1) where
-    nothing is drawn; with `segmentation` also the (size, size) body-id mask."""
-    flags = 0 if segmentation else p.ER_NO_SEGMENTATION_MASK
-    _, _, rgb, depth, seg = p.getCameraImage(size, size, view, proj, renderer=p.ER_TINY_RENDERER, flags=flags,
-                                             physicsClientId=client)
-    rgb = np.array(np.reshape(rgb, (size, size, 4))[:, :, :3], np.uint8)
-    rgb[np.reshape(depth, (size, size)) >= 1.0] = np.round(np.multiply(background[:3], 255))  # the far plane: empty
-    return (rgb, np.reshape(seg, (size, size))) if segmentation else rgb
-
-
 @dataclasses.dataclass
 class Camera:
-    """The static camera. intrinsics K (3x3) and extrinsics (4x4 world -> camera, OpenCV axes: x right,
-    y down, z forward) give pixel (u, v) = (column, row) with the point drawn in rgb[int(v), int(u)]."""
+    """A pinhole camera. The static one (the defaults) stands still: its intrinsics K (3x3) and extrinsics (4x4
+    world -> camera, OpenCV axes: x right, y down, z forward) give pixel (u, v) = (column, row) with the point drawn
+    in rgb[int(v), int(u)]. The gripper camera (GRIPPER_CAMERA) has eye, target and up in the grasp point's frame
+    and moves with the hand: render(..., pose=(xyz, quaternion) of the grasp point)."""
     image_size: int
     eye: tuple = (1.00, 0.0, 1.20)
     target: tuple = (0.50, 0.0, 0.0)
     up: tuple = (-1.0, 0.0, 0.0)
     fov_deg: float = 45.0  # vertical field of view
+    near: float = 0.05  # near clipping plane (m)
 
     def __post_init__(self):
         self.view = p.computeViewMatrix(self.eye, self.target, self.up)
-        self.proj = p.computeProjectionMatrixFOV(self.fov_deg, 1.0, 0.05, 5.0)
+        self.proj = p.computeProjectionMatrixFOV(self.fov_deg, 1.0, self.near, 5.0)
         gl_view = np.array(self.view).reshape(4, 4).T                     # PyBullet's matrices are column-major
         self.extrinsics = np.diag([1.0, -1.0, -1.0, 1.0]) @ gl_view       # OpenGL camera (y up, -z ahead) -> OpenCV
         f = self.image_size / (2 * math.tan(math.radians(self.fov_deg) / 2))  # the fov is vertical
@@ -311,26 +301,24 @@ class Camera:
         c = self.image_size / 2
         self.intrinsics = np.array([[f, 0, c + 0.5], [0, f, c - 0.5], [0, 0, 1.0]])
 
-    def render(self, client, background, segmentation=False):
-        return render_view(client, self.image_size, self.view, self.proj, background, segmentation)
+    def render(self, client, background, segmentation=False, pose=None):
+        """(H, W, 3) uint8 rgb, `background` (rgb 0..1) where nothing is drawn; with `segmentation` also the
+        (H, W) body-id mask. pose: None (the camera as built), or the frame its eye, target and up are given in."""
+        view = self.view
+        if pose is not None:
+            eye, target = (p.multiplyTransforms(*pose, v, [0, 0, 0, 1])[0] for v in (self.eye, self.target))
+            view = p.computeViewMatrix(eye, target, p.multiplyTransforms([0, 0, 0], pose[1], self.up, [0, 0, 0, 1])[0])
+        flags, size = 0 if segmentation else p.ER_NO_SEGMENTATION_MASK, (self.image_size, self.image_size)
+        _, _, rgb, depth, seg = p.getCameraImage(*size, view, self.proj, renderer=p.ER_TINY_RENDERER,
+                                                 flags=flags, physicsClientId=client)
+        rgb = np.array(np.reshape(rgb, (*size, 4))[:, :, :3], np.uint8)
+        rgb[np.reshape(depth, size) >= 1.0] = np.round(np.multiply(background[:3], 255))  # the far plane: empty
+        return (rgb, np.reshape(seg, size)) if segmentation else rgb
 
 
-class GripperCamera:
-    """The camera fixed to the hand (CALVIN's rgb_gripper, GR-1's hand camera). In the grasp point's frame (z along
-    the fingers, y the way they close) it sits 8 cm to the side of the fingers and 6 cm behind the grasp point, and
-    looks at a point 3 cm past it: the fingertips at the bottom edge, what lies between them in the centre."""
-    EYE, TARGET, FOV_DEG = (0.08, 0.0, -0.06), (0.0, 0.0, 0.03), 70.0
-
-    def __init__(self, image_size):
-        self.image_size = image_size
-        self.proj = p.computeProjectionMatrixFOV(self.FOV_DEG, 1.0, 0.01, 5.0)
-
-    def render(self, client, background, pos, quat, segmentation=False):
-        """The image from the grasp point's world pose (pos, quat), as Camera.render."""
-        eye, target = (p.multiplyTransforms(pos, quat, local, [0, 0, 0, 1])[0] for local in (self.EYE, self.TARGET))
-        up = p.multiplyTransforms([0, 0, 0], quat, [1, 0, 0], [0, 0, 0, 1])[0]  # away from the fingers: image top
-        return render_view(client, self.image_size, p.computeViewMatrix(eye, target, up), self.proj, background,
-                           segmentation)
+# The hand camera (CALVIN's rgb_gripper, GR-1's), in the grasp point's frame (z along the fingers, y the way they close):
+# 8 cm beside the fingers, 6 cm behind the grasp point, looking 3 cm past it: fingertips at the bottom, the grasp in the centre.
+GRIPPER_CAMERA = dict(eye=(0.08, 0.0, -0.06), target=(0.0, 0.0, 0.03), up=(1.0, 0.0, 0.0), fov_deg=70.0, near=0.01)
 
 
 # 4. the environment -------------------------------------------------------------------------------------
@@ -362,13 +350,12 @@ class TabletopEnv:
             raise ValueError(f"unknown scene {scene!r}; expected one of {SCENES}")
         self.scene, self.image_size, self.gripper_size, self.layout = scene, image_size, gripper_size, SCENE_LAYOUTS[scene]
         self.client = p.connect(p.DIRECT)
-        self.camera, self.gripper_camera = Camera(image_size), GripperCamera(gripper_size)
+        self.camera, self.gripper_camera = Camera(image_size), Camera(gripper_size, **GRIPPER_CAMERA)
         self.urdf = low_poly_panda_urdf()
 
     def close(self):
         p.disconnect(self.client)
 
-    # -- building --
     def reset(self, seed=None, options=None):
         """Rebuild the scene (resetSimulation: in-place resets carry contact history, breaking determinism)
         in the symbolic state options["initial_state"] (default: sample_chain(seed)'s), blocks jittered by seed."""
@@ -432,7 +419,6 @@ class TabletopEnv:
             p.changeDynamics(blocks[colour], -1, lateralFriction=1.0, physicsClientId=c)
         return blocks
 
-    # -- acting --
     def _ik(self, xyz, quat):
         return p.calculateInverseKinematics(self.robot, GRASP_LINK, xyz.tolist(), quat, jointDamping=[0.01] * 9,
                                             physicsClientId=self.client)[:7]
@@ -447,13 +433,11 @@ class TabletopEnv:
 
     def step(self, action):
         a = np.asarray(action, dtype=np.float64)
-        if a.shape != (7,):
-            raise ValueError(f"action must have shape (7,), got {a.shape}")
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"action must be finite, got {a}")
+        if a.shape != (7,) or not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be 7 finite numbers, shape (7,); got shape {a.shape}: {a}")
         a = np.clip(a, -1.0, 1.0)
         # Relative actions are added to the measured pose, as in CALVIN.
-        xyz, euler = self._grasp_pose()
+        xyz, euler = self.grasp_pose()
         target = np.clip(xyz + a[:3] * POS_STEP_M, WORKSPACE_LOW, WORKSPACE_HIGH)
         quat = _quat_mul(Q_DOWN, p.getQuaternionFromEuler(euler + a[3:6] * ROT_STEP_RAD))
         self.gripper_cmd = a[6]
@@ -476,18 +460,14 @@ class TabletopEnv:
                 p.changeVisualShape(self.fixtures[name], -1, rgbaColor=rgba if on else DARK, physicsClientId=self.client)
                 self.shown[name] = on
 
-    # -- observing --
-    def _grasp_pose(self):
+    def grasp_pose(self):
+        """(3,) world xyz of the grasp point (between the finger pads), (3,) its Euler angles from pointing down."""
         s = p.getLinkState(self.robot, GRASP_LINK, physicsClientId=self.client)
         rel = _quat_mul(p.invertTransform([0, 0, 0], Q_DOWN)[1], s[5])
         return np.array(s[4]), np.array(p.getEulerFromQuaternion(rel))
 
-    def ee_position(self):
-        """(3,) world xyz of the grasp point (between the finger pads)."""
-        return self._grasp_pose()[0]
-
     def _obs(self):
-        xyz, euler = self._grasp_pose()
+        xyz, euler = self.grasp_pose()
         opening = sum(p.getJointState(self.robot, j, physicsClientId=self.client)[0] for j in FINGER_JOINTS)
         state = np.concatenate([xyz, euler, [opening]]).astype(np.float32)
         return {"rgb_static": self.render(), "rgb_gripper": self.render_gripper(), "state": state}
@@ -496,8 +476,8 @@ class TabletopEnv:
         return self.camera.render(self.client, self.layout["table"])
 
     def render_gripper(self, segmentation=False):
-        s = p.getLinkState(self.robot, GRASP_LINK, physicsClientId=self.client)
-        return self.gripper_camera.render(self.client, self.layout["table"], s[4], s[5], segmentation)
+        pose = p.getLinkState(self.robot, GRASP_LINK, physicsClientId=self.client)[4:6]
+        return self.gripper_camera.render(self.client, self.layout["table"], segmentation, pose)
 
     def held_block(self):
         """The colour of the block touching both fingers, or None."""
@@ -546,7 +526,7 @@ class Expert:
         self.i, self.waited = 0, 0
 
     def act(self, obs):
-        xyz, euler = self.env._grasp_pose()
+        xyz, euler = self.env.grasp_pose()
         target, grip, hold = self.plan[self.i]
         if np.linalg.norm(target - xyz) < REACHED_M and self.waited >= hold:
             if self.i == len(self.plan) - 1 and not self.looked:
@@ -565,7 +545,7 @@ class Expert:
 
     def _clear_plan(self):
         """Put down a block lifted in the previous subtask, then rise straight up to TRAVEL_Z."""
-        e, plan = self.env.ee_position(), []
+        e, plan = self.env.grasp_pose()[0], []
         held = self.env.held_block() is not None
         if held:
             down = np.array([e[0], e[1], BLOCK_HALF + 0.004])
@@ -624,8 +604,8 @@ class Expert:
 
 
 # 6. the subtask loop, demonstrations --------------------------------------------------------------------
-DEMO_KEYS = ("format_version", "image_size", "gripper_size", "task_names", "rgb_static", "rgb_gripper", "state", "action", "ee_xyz", "seg_start",
-             "seg_end", "seg_task", "seg_instruction", "seg_scene", "seg_chain", "intrinsics", "extrinsics")
+DEMO_KEYS = ("format_version", "image_size", "gripper_size", "task_names", "rgb_static", "rgb_gripper", "state", "action",
+             "ee_xyz", "seg_start", "seg_end", "seg_task", "seg_instruction", "seg_scene", "seg_chain", "intrinsics", "extrinsics")
 
 
 def run_subtask(env, agent, task, instruction, obs, *, step_budget=STEP_BUDGET, record=None):
@@ -637,7 +617,7 @@ def run_subtask(env, agent, task, instruction, obs, *, step_budget=STEP_BUDGET, 
     for step in range(1, step_budget + 1):
         action = agent.act(obs)
         if record is not None:
-            frame = {**obs, "action": action, "ee_xyz": env.ee_position() if "ee_xyz" in record else None}
+            frame = {**obs, "action": action, "ee_xyz": env.grasp_pose()[0] if "ee_xyz" in record else None}
             for key, values in record.items():
                 values.append(frame[key])
         obs, *_ = env.step(action)
@@ -687,20 +667,14 @@ def collect_demonstrations(path, *, n_chains, scenes=("A",), image_size=64, grip
             dt = time.perf_counter() - t0
             print(f"collect: chain {i + 1}/{n_chains}, {len(segs['start'])} segments, {len(frames['state'])} frames, "
                   f"{len(frames['state']) / dt:.0f} frames/s, ETA {dt / (i + 1) * (n_chains - i - 1):.0f} s", flush=True)
-    camera = envs[scenes[0]].camera
-    for env in envs.values():
+    for env in envs.values():  # every scene's static camera is the same
         env.close()
-    data = dict(format_version=np.array(FORMAT_VERSION), image_size=np.array(image_size), task_names=np.array(TASK_NAMES),
-                gripper_size=np.array(gripper_size),
-                rgb_static=np.array(frames["rgb_static"], np.uint8).reshape(-1, image_size, image_size, 3),
-                rgb_gripper=np.array(frames["rgb_gripper"], np.uint8).reshape(-1, gripper_size, gripper_size, 3),
-                state=np.array(frames["state"], np.float32).reshape(-1, 7),
-                action=np.array(frames["action"], np.float32).reshape(-1, 7),
-                ee_xyz=np.array(frames["ee_xyz"], np.float32).reshape(-1, 3),
-                seg_start=np.array(segs["start"], np.int64), seg_end=np.array(segs["end"], np.int64),
-                seg_task=np.array(segs["task"], np.int64), seg_instruction=np.array(segs["instruction"], dtype=str),
-                seg_scene=np.array(segs["scene"], dtype=str), seg_chain=np.array(segs["chain"], np.int64),
-                intrinsics=camera.intrinsics, extrinsics=camera.extrinsics)
+    shapes = {"rgb_static": (image_size, image_size, 3), "rgb_gripper": (gripper_size, gripper_size, 3), "state": (7,),
+              "action": (7,), "ee_xyz": (3,)}
+    data = dict(format_version=np.array(FORMAT_VERSION), image_size=np.array(image_size), gripper_size=np.array(gripper_size),
+                task_names=np.array(TASK_NAMES), intrinsics=env.camera.intrinsics, extrinsics=env.camera.extrinsics,
+                **{k: np.array(v, np.uint8 if k.startswith("rgb") else np.float32).reshape(-1, *shapes[k]) for k, v in frames.items()},
+                **{f"seg_{k}": np.array(v, str if k in ("instruction", "scene") else np.int64) for k, v in segs.items()})
     return atomic_write(path, lambda tmp: np.savez_compressed(tmp, **data))
 
 
@@ -721,7 +695,6 @@ def load_demonstrations(path):
     if missing:
         raise FileError(f"{path} lacks keys {missing}; {again}")
     T = len(data["rgb_static"])
-    if not (len(data["rgb_gripper"]) == len(data["state"]) == len(data["action"]) == len(data["ee_xyz"]) == T) or \
-            (len(data["seg_end"]) and data["seg_end"][-1] != T):
+    if {len(data[k]) for k in ("rgb_gripper", "state", "action", "ee_xyz")} != {T} or data["seg_end"][-1:].sum() not in (0, T):
         raise FileError(f"{path} is inconsistent (frames and segments disagree); {again}")
     return data

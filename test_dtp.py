@@ -371,12 +371,12 @@ def test_inpainting_fixes_the_first_point_and_keeps_the_rest():
 
 
 def test_inpainted_start_is_the_first_label_point():
-    # evaluate.PolicyAgent projects obs["state"][:3]; make_labels projects env.ee_position(): the same pixel.
+    # evaluate.PolicyAgent projects obs["state"][:3]; make_labels projects env.grasp_pose()[0]: the same pixel.
     env = sim.TabletopEnv("A", image_size=64)
     obs, _ = env.reset(seed=0)
     for _ in range(3):
         obs, *_ = env.step(np.array([0.5, -0.3, -0.4, 0, 0, 0, 1.0]))
-    labels = dtm.make_labels(env.ee_position()[None], np.array([0]), np.array([1]), env.camera.intrinsics,
+    labels = dtm.make_labels(env.grasp_pose()[0][None], np.array([0]), np.array([1]), env.camera.intrinsics,
                              env.camera.extrinsics, 64, n_points=4)
     uv = dtm.project_points(obs["state"][:3].astype(np.float64), env.camera.intrinsics, env.camera.extrinsics)
     np.testing.assert_allclose(dtm.normalise_pixels(uv, 64), labels[0, 0], atol=1e-4)
