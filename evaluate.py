@@ -46,6 +46,7 @@ def count_success(results):
 
 # 2. the agents -----------------------------------------------------------------------------------
 PLAN_WINDOW = 4.0  # plan points the gripper may advance along a plan in one step
+OPEN_M = 0.07  # a gripper whose opening (obs["state"][6], 0..0.08 m) is wider than this has not closed on anything
 
 
 class PolicyAgent:
@@ -82,29 +83,43 @@ class PolicyAgent:
                 self.progress = 0.0
                 if self.t == 0 and len(self.generated) < 16:
                     self.generated.append((obs["rgb_static"], self.instruction, self.plan))
-            self.ntraj, self.progress = remaining_plan(self.plan, self.progress, current)
+            self.ntraj, self.progress = remaining_plan(self.plan, self.progress, current, obs["state"][6] > OPEN_M)
         self.t += 1
         return self.runner.act(obs["rgb_static"], obs["rgb_gripper"], obs["state"], traj=self.ntraj)
 
 
-def remaining_plan(plan, progress, current, window=PLAN_WINDOW):
+def remaining_plan(plan, progress, current, gripper_open, window=PLAN_WINDOW):
     """p_{t:T} from a plan made at an earlier step: the rest of the plan from where the gripper is now.
 
     plan (N, 2): normalised pixels, evenly spaced in time as make_labels' are; progress: the fractional
     plan index reached so far; current (2,): the gripper's pixel now. The gripper's place on the plan is
     the point nearest `current` among indices [progress, progress + window]: it only moves forward, so
     a path that comes back over itself (pressing the button: down, then up along the same pixels) is
-    not cut short. From there to the end, the plan is resampled to N points and the first one is
-    `current`, as the label of a recorded path starts at the current pixel.
-    Returns (ntraj (N, 2) float32, the new progress)."""
+    not cut short. While the gripper is open (gripper_open), its place stops where the plan last turns
+    back (`turning_point`), where a lift grasps: a lift's descent and ascent share their pixels, and an open
+    gripper has not grasped yet, so it is never handed the ascent. From its place to the end, the plan is
+    resampled to N points and the first one is `current`, as the label of a recorded path starts at the
+    current pixel. Returns (ntraj (N, 2) float32, the new progress)."""
     plan = np.asarray(plan, dtype=np.float64)
     n = len(plan)
     hi = min(progress + window, n - 1.0)
+    if gripper_open:
+        hi = max(progress, min(hi, turning_point(plan)))
     candidates = np.linspace(progress, hi, int(round((hi - progress) * 8)) + 1)  # 1/8-point steps
     progress = float(candidates[np.argmin(np.linalg.norm(dtm.interpolate_path(plan, candidates) - current, axis=1))])
     rest = dtm.interpolate_path(plan, np.linspace(progress, n - 1.0, n))  # (N, 2)
     rest[0] = current
     return rest.astype(np.float32), progress
+
+
+def turning_point(plan, still=1e-3):
+    """The index of the point where the plan (N, 2) last turns back by more than 90 degrees, ignoring steps shorter
+    than `still` (0.03 px at 64 px), so a pause there counts from its start: a lift's grasp, between its descent and
+    its ascent. N - 1 if it never turns back."""
+    steps = np.diff(plan, axis=0)  # (N-1, 2)
+    moving = np.flatnonzero(np.linalg.norm(steps, axis=1) > still)
+    back = np.flatnonzero(np.einsum("ij,ij->i", steps[moving[:-1]], steps[moving[1:]]) < 0)
+    return float(moving[back[-1]] + 1) if len(back) else len(plan) - 1.0
 
 
 def dtm_planner(model, vocab, steps):

@@ -831,24 +831,47 @@ def test_run_chain_follows_calvin_protocol(monkeypatch):
 
 
 def test_remaining_plan_follows_the_gripper_forward_along_the_plan():
-    from evaluate import remaining_plan
+    from evaluate import remaining_plan, turning_point
     # A straight plan along u, 11 points 0.1 apart; the gripper is 0.03 off it, level with index 2.2.
     line = np.stack([np.linspace(-0.5, 0.5, 11), np.zeros(11)], -1)
-    rest, progress = remaining_plan(line, 0.0, np.array([-0.28, 0.03]))
+    rest, progress = remaining_plan(line, 0.0, np.array([-0.28, 0.03]), False)
     assert progress == pytest.approx(2.25, abs=0.07)  # candidates are 1/8 point apart
     assert rest.shape == (11, 2) and np.allclose(rest[0], [-0.28, 0.03])  # p_t first, as in the labels
     assert np.allclose(rest[-1], [0.5, 0.0]) and np.allclose(rest[1:, 1], 0.0)
     assert np.all(np.diff(rest[1:, 0]) > 0)  # the rest of the plan, in order, evenly spaced in time
     assert np.allclose(np.diff(rest[1:, 0]), (0.5 - rest[1, 0]) / 9, atol=1e-6)
     # The gripper never moves backwards along the plan, even when it is back at the start.
-    _, again = remaining_plan(line, progress, np.array([-0.5, 0.0]))
+    _, again = remaining_plan(line, progress, np.array([-0.5, 0.0]), False)
     assert again == progress
     # Pressing a button: down along v (indices 0-5), then back up over the same pixels (5-10). Near the
     # start, the gripper is on the way down, not almost done (index 9 is as near, but out of the window).
     press = np.stack([np.zeros(11), np.r_[np.linspace(0, 0.5, 6), np.linspace(0.4, 0, 5)]], -1)
-    rest, progress = remaining_plan(press, 0.0, np.array([0.0, 0.1]))
+    rest, progress = remaining_plan(press, 0.0, np.array([0.0, 0.1]), False)
     assert progress == pytest.approx(1.0) and np.allclose(rest[-1], 0.0)
     assert rest[:, 1].max() > 0.4  # the rest still goes down to the button (resampled, so not exactly 0.5)
+    assert turning_point(press) == 5.0 and turning_point(line) == 10.0  # the press turns back at 5; a line never
+
+
+def test_an_open_gripper_is_never_handed_the_ascent_of_a_lift():
+    from evaluate import remaining_plan, turning_point
+    # A lift by hand: across along u (points 0-6), down along v (6-9), held while the fingers close (9-10: the same
+    # pixel), back up over nearly the same pixels (10-13, 0.01 to the side). 0.1 = 3.2 px at 64 px.
+    u = np.r_[np.linspace(-0.6, 0.0, 7), np.zeros(4), np.full(3, 0.01)]
+    v = np.r_[np.zeros(7), 0.1, 0.2, 0.3, 0.3, 0.2, 0.1, 0.0]
+    lift = np.stack([u, v], -1)  # (14, 2)
+    assert turning_point(lift) == 9.0  # where the grasp begins: the path pauses there, then turns back
+    progress, places = 0.0, []
+    for gripper_uv in np.stack([np.r_[np.linspace(-0.6, 0.0, 7), np.zeros(3), np.full(3, 0.01)],  # along, down ...
+                                np.r_[np.zeros(7), 0.05, 0.1, 0.15, 0.2, 0.2, 0.2]], -1):  # ... stuck 0.1 above the grasp
+        rest, progress = remaining_plan(lift, progress, gripper_uv, True)
+        places.append(progress)
+        assert progress <= 9.0 and rest[1:, 1].max() >= 0.29  # the rest always goes down to the grasp first
+    assert places[-1] == pytest.approx(8.0, abs=0.07)  # on the descent, level with the gripper (index 8 is v = 0.2)
+    # The plan point nearest that gripper is on the ascent (index 11): without the gate it would be handed the ascent.
+    assert remaining_plan(lift, 8.0, np.array([0.01, 0.2]), False)[1] == pytest.approx(11.0, abs=0.07)
+    # Closed at the grasp, it is handed the ascent.
+    rest, progress = remaining_plan(lift, 9.0, np.array([0.01, 0.2]), False)
+    assert progress == pytest.approx(11.0, abs=0.07) and np.all(np.diff(rest[1:, 1]) <= 1e-6)  # from there on, only up
 
 
 @pytest.fixture(scope="module")
