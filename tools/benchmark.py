@@ -14,6 +14,7 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import dtm  # noqa: E402
+import evaluate  # noqa: E402
 import sim  # noqa: E402
 from policy import DTPPolicy, PolicyConfig, PolicyRunner  # noqa: E402
 
@@ -42,7 +43,8 @@ def main(argv=None):
         for seed in range(sim.EVAL_SEED_OFFSET, sim.EVAL_SEED_OFFSET + args.chains):
             sim.run_chain(env, sim.sample_chain(seed), sim.Expert(env), seed=seed, record=frames)
         wall, cpu, n = time.perf_counter() - wall, time.process_time() - cpu, len(frames["state"])
-        print(f"expert: {n} control steps, static camera {env.image_size} px and gripper camera {env.gripper_size} px: {n / wall:.0f} steps/s wall clock, {n / cpu:.0f} per CPU second")
+        print(f"expert: {n} control steps, static camera {env.image_size} px and gripper camera {env.gripper_size} px: "
+              f"{n / wall:.0f} steps/s wall clock, {n / cpu:.0f} per CPU second")
     if args.only in (None, "dtm"):  # what evaluate.py pays per plan
         try:
             model, vocab, config, _ = dtm.load_dtm(args.dtm)
@@ -56,15 +58,18 @@ def main(argv=None):
     if args.only in (None, "policy"):  # the tiny-default DTP with a full history; random weights time the same
         vocab = dtm.Vocabulary.build(["open the drawer"])
         config = PolicyConfig(vocab_size=len(vocab), max_len=vocab.max_len)
-        runner, rng = PolicyRunner(DTPPolicy(config), vocab), np.random.default_rng(0)
-        runner.reset("open the drawer")
-        rgb = rng.integers(0, 256, (config.image_size, config.image_size, 3), dtype=np.uint8)
-        state, traj = rng.normal(size=7).astype(np.float32), rng.uniform(-1, 1, (config.n_points, 2))
+        rng, camera = np.random.default_rng(0), sim.Camera(config.image_size)
+        plan = rng.uniform(-1, 1, (config.n_points, 2))
+        agent = evaluate.PolicyAgent(PolicyRunner(DTPPolicy(config), vocab), camera, lambda *_: plan)
+        agent.reset("open_drawer", "open the drawer")
+        obs = {"rgb_static": rng.integers(0, 256, (config.image_size, config.image_size, 3), dtype=np.uint8),
+               "rgb_gripper": rng.integers(0, 256, (config.gripper_size, config.gripper_size, 3), dtype=np.uint8),
+               "state": np.array([0.4, 0.0, 0.1, 0, 0, 0, 0.08], np.float32)}
         for _ in range(config.history):
-            runner.act(rgb, state, traj)
-        med, low = timed(lambda: runner.act(rgb, state, traj), 200)
-        print(f"policy: PolicyRunner.act (DTP, history {config.history}): median {med:.2f} ms, min {low:.2f} ms")
-
+            agent.act(obs)
+        med, low = timed(lambda: agent.act(obs), 200)
+        print(f"policy: PolicyAgent.act (the plan follower and the DTP, both cameras, history {config.history}): "
+              f"median {med:.2f} ms, min {low:.2f} ms")
 
 if __name__ == "__main__":
     main()
