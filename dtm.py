@@ -510,8 +510,9 @@ class DTMConfig:
             raise ValueError(f"DTMConfig.n_points must be >= 2 (a start and an end), got {self.n_points}")
         if self.dim % self.heads or self.dim % 2:
             raise ValueError(f"DTMConfig.dim ({self.dim}) must be even and divisible by heads ({self.heads})")
-        if self.image_size % 8:
-            raise ValueError(f"DTMConfig.image_size must be a multiple of 8 (the image encoder), got {self.image_size}")
+        if self.image_size % 8 or self.gripper_size % 8:
+            raise ValueError(f"DTMConfig.image_size ({self.image_size}) and gripper_size ({self.gripper_size}) must be "
+                             f"multiples of 8 (the image encoders)")
         if self.prediction not in PREDICTIONS:
             raise ValueError(f"DTMConfig.prediction must be one of {PREDICTIONS}, got {self.prediction!r}")
         if not self.scenes or not set(self.scenes) <= set(SCENES):

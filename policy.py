@@ -15,8 +15,8 @@ Token layout of one timestep (GR-1's), S tokens; h timesteps are flattened in or
 
     inputs                                               | queries (nothing attends to them)
     [lang] [state] [static x M] [hand x M] [traj x R]    | [TRAJ x R] [ACT] [OBS x Q]
-                                           ^^^^^^^^^^      ^^^^^^^^^^ only when use_traj (the DTP); the baseline
-                                                                      has neither, and both cameras
+                                           ^^^^^^^^^^      ^^^^^^^^^^ only when use_traj (the DTP): the baseline
+                                                                      has neither; both see both cameras
 
 Attention mask over the flattened sequence (row = query position, column = key position; '#' may attend):
 
@@ -98,6 +98,8 @@ class PolicyConfig:
         if side * side != self.n_obs_queries or self.video_size % side:
             raise ValueError(f"PolicyConfig.n_obs_queries ({self.n_obs_queries}) must be a square whose side "
                              f"divides video_size ({self.video_size}): each [OBS] query predicts one patch")
+        if self.gripper_size % 8:
+            raise ValueError(f"PolicyConfig.gripper_size must be a multiple of 8 (the image encoder), got {self.gripper_size}")
         if self.image_size % self.video_size:
             raise ValueError(f"PolicyConfig.video_size ({self.video_size}) must divide image_size ({self.image_size})")
         if not 0 < self.val_fraction < 1:
@@ -185,7 +187,7 @@ class DTPPolicy(nn.Module):
         self.image_encoder = ImageEncoder(image_size=c.image_size, dim=c.image_dim).requires_grad_(False)
         self.image_proj = nn.Linear(c.image_dim, D)
         # The gripper camera has no stage-1 encoder: its own trains with the policy. Both cameras' tokens go through
-        # one perceiver resampler, as GR-1's do, each camera with its own projection and slots.
+        # one perceiver resampler, as GR-1's do, each camera with its own encoder and slots.
         self.hand_encoder = ImageEncoder(image_size=c.gripper_size, dim=D)
         self.image_resampler = PerceiverResampler(dim=D, n_latents=c.n_img_latents, n_heads=c.n_heads)
         self.text_encoder = TextEncoder(vocab_size=c.vocab_size, dim=D, max_len=c.max_len, heads=c.n_heads)
@@ -325,8 +327,8 @@ def load_policy(path, device="cpu"):
 
 # ---- inference ----
 class PolicyRunner:
-    """Closed-loop use: reset(instruction) at each subtask start (GR-1 clears the history there), then act(rgb, state,
-    traj) once per control step; one step costs two image encodings and one transformer pass (its tokens are cached)."""
+    """Closed-loop use: reset(instruction) at each subtask start (GR-1 clears the history there), then act(rgb, hand,
+    state, traj) once per control step; one step costs two image encodings and one transformer pass (its tokens are cached)."""
 
     def __init__(self, policy, vocab, device="cpu"):
         self.policy, self.vocab, self.device, self.config = policy.eval(), vocab, torch.device(device), policy.config
@@ -345,10 +347,11 @@ class PolicyRunner:
         action (7,) float32, gripper in {-1, +1}."""
         c = self.config
         rgb, hand, state = np.asarray(rgb), np.asarray(hand), np.asarray(state, dtype=np.float32)
-        if rgb.shape != (c.image_size, c.image_size, 3) or hand.shape != (c.gripper_size, c.gripper_size, 3) or \
-                state.shape != (7,):
-            raise ValueError(f"rgb must be ({c.image_size}, {c.image_size}, 3), hand ({c.gripper_size}, {c.gripper_size}, "
-                             f"3) uint8 and state (7,), got {rgb.shape}, {hand.shape} and {state.shape}")
+        for name, image, side in (("rgb", rgb, c.image_size), ("hand", hand, c.gripper_size)):
+            if image.shape != (side, side, 3) or image.dtype != np.uint8:
+                raise ValueError(f"{name} must be ({side}, {side}, 3) uint8, got {image.shape} {image.dtype}")
+        if state.shape != (7,):
+            raise ValueError(f"state must be (7,), got {state.shape}")
         if traj is not None:
             traj = torch.as_tensor(np.asarray(traj, dtype=np.float32))
             if traj.shape != (c.n_points, 2):

@@ -282,7 +282,7 @@ class Camera:
     """A pinhole camera. The static one (the defaults) stands still: its intrinsics K (3x3) and extrinsics (4x4
     world -> camera, OpenCV axes: x right, y down, z forward) give pixel (u, v) = (column, row) with the point drawn
     in rgb[int(v), int(u)]. The gripper camera (GRIPPER_CAMERA) has eye, target and up in the grasp point's frame
-    and moves with the hand: render(..., pose=(xyz, quaternion) of the grasp point)."""
+    and moves with the hand: render(..., pose=(xyz, quaternion) of the grasp point); its extrinsics mean nothing."""
     image_size: int
     eye: tuple = (1.00, 0.0, 1.20)
     target: tuple = (0.50, 0.0, 0.0)

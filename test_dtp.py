@@ -529,7 +529,7 @@ def _tiny_policy(use_traj=True, **overrides):
     from dtm import Vocabulary
     from policy import DTPPolicy, PolicyConfig
     vocab = Vocabulary.build(["open the drawer", "lift the red block"])
-    fields = dict(use_traj=use_traj, image_size=16, gripper_size=16, image_dim=16, vocab_size=len(vocab), max_len=vocab.max_len,
+    fields = dict(use_traj=use_traj, image_size=16, gripper_size=8, image_dim=16, vocab_size=len(vocab), max_len=vocab.max_len,
                   history=3, n_points=8, dim=32, n_layers=2, n_heads=2, n_img_latents=2, n_traj_latents=2,
                   n_obs_queries=4, video_size=8)
     torch.manual_seed(0)
@@ -624,6 +624,7 @@ def test_baseline_ignores_the_trajectory_and_the_dtp_uses_it():
         out_b = policy(patches, hand, state, tokens, -ntraj)
         same = torch.allclose(out_a["arm"], out_b["arm"], atol=1e-6)
         assert same == (not use_traj)
+        assert not torch.allclose(out_a["arm"], policy(patches, 1 - hand, state, tokens, ntraj)["arm"], atol=1e-4)  # both see the hand
     baseline, _ = _tiny_policy(False)
     assert torch.allclose(baseline(patches, hand, state, tokens, None)["arm"],
                           baseline(patches, hand, state, tokens, ntraj)["arm"])
@@ -694,11 +695,13 @@ def test_policy_errors_are_clear(tmp_path):
     hand = np.zeros((c.gripper_size, c.gripper_size, 3), np.uint8)
     with pytest.raises(ValueError, match="needs a trajectory"):
         runner.act(rgb, hand, state)  # the DTP without a trajectory at the first step of a subtask
-    with pytest.raises(ValueError, match="rgb must be"):
+    with pytest.raises(ValueError, match="^rgb must be"):
         runner.act(np.zeros((c.image_size + 8, c.image_size, 3), np.uint8), hand, state, np.zeros((c.n_points, 2)))
-    with pytest.raises(ValueError, match="hand .* uint8"):
+    with pytest.raises(ValueError, match="^hand must be"):
         runner.act(rgb, np.zeros((c.gripper_size + 8, c.gripper_size, 3), np.uint8), state, np.zeros((c.n_points, 2)))
-    with pytest.raises(ValueError, match="state"):
+    with pytest.raises(ValueError, match="^hand must be .* uint8, got .* float32"):
+        runner.act(rgb, hand.astype(np.float32), state, np.zeros((c.n_points, 2)))
+    with pytest.raises(ValueError, match="^state must be"):
         runner.act(rgb, hand, np.zeros(6), np.zeros((c.n_points, 2)))
     with pytest.raises(ValueError, match="traj must be"):
         runner.act(rgb, hand, state, np.zeros((c.n_points + 1, 2)))
@@ -869,6 +872,23 @@ def test_an_open_gripper_is_never_handed_the_ascent_of_a_lift():
     assert places[-1] == pytest.approx(8.0, abs=0.07)  # on the descent, level with the gripper (index 8 is v = 0.2)
     # The plan point nearest that gripper is on the ascent (index 11): without the gate it would be handed the ascent.
     assert remaining_plan(lift, 8.0, np.array([0.01, 0.2]), False)[1] == pytest.approx(11.0, abs=0.07)
+    # PolicyAgent reads the gate from the observed opening: open (0.08 m) holds it, closed on a block (0.05 m) not.
+    from evaluate import PolicyAgent
+
+    class Recorder:
+        def reset(self, instruction):
+            pass
+
+        def act(self, rgb, hand, state, traj=None):
+            self.traj = traj
+    for opening, most in ((0.08, 9.0), (0.05, 13.0)):
+        agent = PolicyAgent(Recorder(), sim.Camera(64), lambda *_: lift)
+        agent.reset("lift_red_block_table", "lift the red block")
+        agent.gripper_pixel = lambda obs: obs["uv"]  # the gripper's pixel, given by hand here
+        for uv in ([0.0, 0.0], [0.0, 0.2], [0.01, 0.2], [0.01, 0.1]):
+            agent.act({"uv": np.array(uv), "rgb_static": None, "rgb_gripper": None,
+                       "state": np.array([0, 0, 0, 0, 0, 0, opening], np.float32)})
+        assert agent.progress <= most and (agent.progress > 9.0) == (opening < 0.07)
     # Closed at the grasp, it is handed the ascent.
     rest, progress = remaining_plan(lift, 9.0, np.array([0.01, 0.2]), False)
     assert progress == pytest.approx(11.0, abs=0.07) and np.all(np.diff(rest[1:, 1]) <= 1e-6)  # from there on, only up

@@ -43,9 +43,11 @@ def save_grasp_png(path, seed=0, moments=6):
     while (action := expert.act(obs))[6] > 0 or len(frames) < 2:
         obs = env.step(action)[0]
         frames.append(obs)
-    grasp = len(frames) - 1
+    grasp = len(frames) - 1  # the frame the expert closes on
     for _ in range(5):
-        frames.append(env.step(expert.act(frames[-1]))[0])
+        obs = env.step(action)[0]
+        frames.append(obs)
+        action = expert.act(obs)
     env.close()
     picks = [round(i * grasp / (moments - 2)) for i in range(moments - 1)] + [len(frames) - 1]
     fig, axes = plt.subplots(2, moments, figsize=(2 * moments, 4.3))
