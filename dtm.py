@@ -495,6 +495,7 @@ class DTMConfig:
     val_fraction: float = 0.15  # fraction of chains (the last ones by seg_chain) held out for validation
     log_every: int = 100  # steps between log lines
     val_every: int = 1000  # steps between validation passes (ADE of DDIM samples)
+    save_every: int = 500  # steps between saves of the whole training state (runs/<stage>_resume.pt, for --resume)
     val_frames: int = 128  # held-out frames per validation pass
     eval_frames: int = 256  # held-out frames in the final ADE/FDE table
     ddim_steps: int = 10  # steps of the DDIM sampler: in validation, in the table and at test time
@@ -503,7 +504,7 @@ class DTMConfig:
 
     def __post_init__(self):
         for name in ("n_chains", "image_size", "gripper_size", "n_points", "dim", "layers", "heads", "K", "steps", "batch_size",
-                     "log_every", "val_every", "val_frames", "eval_frames", "ddim_steps"):
+                     "log_every", "val_every", "save_every", "val_frames", "eval_frames", "ddim_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"DTMConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.n_points < 2:

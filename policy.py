@@ -81,12 +81,13 @@ class PolicyConfig:
     val_fraction: float = 0.1  # fraction of chains held out for the validation action error
     log_every: int = 100  # steps between log lines
     val_every: int = 500  # steps between validation passes
+    save_every: int = 500  # steps between saves of the whole training state (runs/<stage>_resume.pt, for --resume)
     seed: int = 0  # seed of initialisation and batch sampling (the same for DTP and baseline)
 
     def __post_init__(self):
         for name in ("image_size", "gripper_size", "image_dim", "vocab_size", "max_len", "history", "n_points", "dim", "n_layers",
                      "n_heads", "n_img_latents", "n_traj_latents", "n_obs_queries", "video_size", "batch_size",
-                     "steps", "log_every", "val_every"):
+                     "steps", "log_every", "val_every", "save_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"PolicyConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.dim % self.n_heads:

@@ -1023,6 +1023,39 @@ def test_a_non_finite_loss_stops_training_and_keeps_the_checkpoints(tiny_runs, t
     assert {name: (tmp_path / "runs" / name).read_bytes() for name in before} == before  # both checkpoints intact
 
 
+def test_an_interrupted_run_resumes_to_the_same_weights(tiny_runs, tmp_path, monkeypatch):
+    """Stop both stages at step 5 of 6 (the training state was saved after step 4), resume: the final weights equal
+    an uninterrupted run's exactly. A resume with another config is refused."""
+    import shutil
+    import train
+    monkeypatch.chdir(tmp_path)
+    shutil.copytree(tiny_runs / "data", tmp_path / "data")
+    shutil.copytree(tiny_runs / "runs", tmp_path / "runs")
+    dtm_args = ["--stage", "dtm", "--steps=6", "--save_every=2", "--val_every=3", "--log_every=3", "--K=10", "--dim=32",
+                "--heads=2", "--val_frames=4", "--eval_frames=4"]
+    policy_args = ["--stage", "policy", "--steps=6", "--save_every=2", "--val_every=3", "--log_every=3"]
+    check = train.check_finite
+
+    def stop_at_5(step, terms):
+        if step == 5:
+            raise KeyboardInterrupt
+        check(step, terms)
+    for args, final in ((dtm_args, "runs/dtm.pt"), (policy_args, "runs/policy.pt")):
+        train.main(args)
+        whole = torch.load(final, weights_only=False)["model"]
+        monkeypatch.setattr(train, "check_finite", stop_at_5)
+        with pytest.raises(KeyboardInterrupt):
+            train.main(args)
+        trained = []
+        monkeypatch.setattr(train, "check_finite", lambda step, terms: trained.append(step) or check(step, terms))
+        train.main(args + ["--resume"])
+        resumed = torch.load(final, weights_only=False)["model"]
+        assert trained == [5, 6]  # it carried on after step 4 rather than starting again
+        assert all(torch.equal(whole[k], resumed[k]) for k in whole), final
+        monkeypatch.setattr(train, "check_finite", check)
+    assert "steps 6 -> 8" in _one_line_exit(train.main, policy_args[:1] + ["policy", "--steps=8", "--resume"] + policy_args[3:])
+
+
 def test_atomic_write_leaves_the_old_file_when_the_write_fails(tmp_path):
     path = tmp_path / "results.json"
     path.write_text("old")

@@ -45,6 +45,35 @@ def check_finite(step, terms):
                          f"check the data, or lower --lr")
 
 
+RESUME_FORMAT = "dtp-resume-1"  # runs/<stage>_resume.pt: a run's whole training state, for --resume
+
+
+def save_training_state(path, config, step, parts, generator):
+    """Everything a run needs to carry on exactly where it stopped (nanoGPT's init_from='resume'): the config, the
+    step, the state of every module, optimiser and schedule in `parts`, the batch generator's and torch's own random
+    state (the DTM's noise). Written atomically, so an interruption leaves the last complete one."""
+    save_checkpoint({"format": RESUME_FORMAT, "config": dataclasses.asdict(config), "step": step,
+                     "states": {name: part.state_dict() for name, part in parts.items()},
+                     "generator": generator.get_state(), "torch_rng": torch.get_rng_state()}, path)
+
+
+def load_training_state(path, config, parts, generator, command):
+    """Restore what save_training_state wrote into `parts` and `generator`; returns the step it had done. A state
+    written with another config is refused (FileError): resuming it would train a different run."""
+    ckpt = dtm.read_checkpoint(path, RESUME_FORMAT, command)
+    now = dataclasses.asdict(config)
+    changed = [f"{key} {ckpt['config'].get(key)!r} -> {now[key]!r}" for key in now if ckpt["config"].get(key) != now[key]]
+    if changed:
+        raise sim.FileError(f"{path} was written with another config ({', '.join(changed)}); resume with the options it "
+                            f"was started with, or start again with: {command}")
+    for name, part in parts.items():
+        part.load_state_dict(ckpt["states"][name])
+    generator.set_state(ckpt["generator"])
+    torch.set_rng_state(ckpt["torch_rng"])
+    print(f"resuming {path} after step {ckpt['step']}")
+    return ckpt["step"]
+
+
 def apply_overrides(config, overrides, fixed=()):
     """Apply `--key=value` strings to a config dataclass, type-checked; unknown keys, and the `fixed` ones (set by
     the stage itself), raise SystemExit."""
@@ -175,7 +204,7 @@ def recolour_blocks(rgb, tokens, perm, colours, colour_tokens):
     return out, new_tokens
 
 
-def train_dtm(preset, overrides, device):
+def train_dtm(preset, overrides, device, resume=False):
     """Stage 1: label the demonstrations, train the DTM (Eq. 6), compare it with baselines, save it; returns the table."""
     if preset not in dtm.DTM_PRESETS:
         raise SystemExit(f"error: unknown preset {preset!r}; choose one of {', '.join(dtm.DTM_PRESETS)}")
@@ -235,10 +264,13 @@ def train_dtm(preset, overrides, device):
     schedule = torch.optim.lr_scheduler.LambdaLR(optimiser, lambda step: min(1.0, (step + 1) / (config.warmup + 1)) *
                                                  0.5 * (1.0 + math.cos(math.pi * step / config.steps)))
 
-    # 3. train: Eq. (6) on random training frames
+    # 3. train: Eq. (6) on random training frames; the whole training state is saved every save_every steps
     generator = torch.Generator().manual_seed(config.seed)
+    resume_path, parts = os.path.join("runs", "dtm_resume.pt"), {"model": model, "ema": ema_model, "optimiser": optimiser,
+                                                                "schedule": schedule}
+    done = load_training_state(resume_path, config, parts, generator, "python train.py --stage dtm") if resume else 0
     t0, losses = time.time(), []
-    for step in range(1, config.steps + 1):
+    for step in range(done + 1, config.steps + 1):
         rgb, tokens, ntraj = batch(train_idx[torch.randint(len(train_idx), (config.batch_size,), generator=generator)])
         perm = torch.rand((len(rgb), len(colours)), generator=generator).argsort(1).to(device)  # (B, C)
         rgb, tokens = recolour_blocks(rgb, tokens, perm, colours, colour_tokens)  # only the word tells which block
@@ -255,13 +287,15 @@ def train_dtm(preset, overrides, device):
             for p_ema, p in zip(ema_model.parameters(), model.parameters()):
                 p_ema.lerp_(p, 1.0 - decay)
         if step % config.log_every == 0 or step == config.steps:
-            ms = (time.time() - t0) / step * 1000
+            ms = (time.time() - t0) / (step - done) * 1000
             print(f"step {step:5d}/{config.steps}  loss {np.mean(losses[-config.log_every:]):.4f}  "
                   f"{ms:.0f} ms/step  ETA {ms * (config.steps - step) / 1000:.0f} s", flush=True)
         if step % config.val_every == 0 or step == config.steps:
             (ade, fde), _ = dtm_errors(ema_model, *batch(val_pick), method="ddim", steps=config.ddim_steps, seed=config.seed)
             print(f"  validation ({len(val_pick)} held-out frames, DDIM-{config.ddim_steps}): ADE {ade:.2f} px  FDE {fde:.2f} px",
                   flush=True)
+        if step % config.save_every == 0 and step < config.steps:
+            save_training_state(resume_path, config, step, parts, generator)
 
     # 4. evaluate on held-out frames: DDPM-K and DDIM against two baselines that know the task
     left_out = len(val_idx) - len(table_idx)
@@ -346,7 +380,7 @@ def validate_policy(policy, data, frames, config, device, n_batches=8):
     return torch.cat(arm_err).mean().item(), torch.cat(gripper_ok).mean().item()
 
 
-def train_policy(preset, overrides, device, use_traj):
+def train_policy(preset, overrides, device, use_traj, resume=False):
     """Stage 2: train the DTP (use_traj) or the GR-1 baseline (Eq. 7) on runs/dtm.pt's demonstrations; returns the path."""
     # 1. data: the DTM's demonstrations, frozen image encoder and vocabulary (every phrasing of every task), a split by chain
     t_start = time.time()
@@ -386,9 +420,13 @@ def train_policy(preset, overrides, device, use_traj):
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: min(1.0, (step + 1) / max(1, config.warmup)) *
                                                   (0.1 + 0.45 * (1 + math.cos(math.pi * min(1.0, step / config.steps)))))
 
-    # 3. train: L_DTP = w_traj L_traj + w_action L_action + w_video L_video (Eq. 7)
+    # 3. train: L_DTP = w_traj L_traj + w_action L_action + w_video L_video (Eq. 7); the training state every save_every steps
+    resume_path = os.path.join("runs", "policy_resume.pt" if use_traj else "policy_baseline_resume.pt")
+    parts = {"policy": policy, "optimiser": optimizer, "schedule": scheduler}
+    command = f"python train.py --stage policy{'' if use_traj else ' --no-traj'}"
+    done = load_training_state(resume_path, config, parts, generator, command) if resume else 0
     t0, sums = time.time(), {}
-    for step in range(1, config.steps + 1):
+    for step in range(done + 1, config.steps + 1):
         batch = {k: v.to(device) for k, v in sample_windows(data, train_frames, config, generator).items()}
         out = policy(batch["patches"], batch["hand"], batch["state"], batch["tokens"], batch["ntraj"], batch["valid"])
         terms = policy_loss(out, batch["action"], batch["video"], batch["ntraj"], batch["valid"], config)
@@ -400,7 +438,7 @@ def train_policy(preset, overrides, device, use_traj):
         scheduler.step()
         sums = {k: sums.get(k, 0.0) + v.item() for k, v in terms.items()}
         if step % config.log_every == 0 or step == config.steps:
-            ms, n = 1000 * (time.time() - t0) / step, (step - 1) % config.log_every + 1  # n: steps since the last line
+            ms, n = 1000 * (time.time() - t0) / (step - done), (step - 1) % config.log_every + 1  # n: steps since the last line
             losses = "  ".join(f"{k} {v / n:.4f}" for k, v in sums.items())
             print(f"step {step:5d}/{config.steps}  {losses}  {ms:.0f} ms/step  ETA {ms * (config.steps - step) / 1000:.0f} s",
                   flush=True)
@@ -409,6 +447,8 @@ def train_policy(preset, overrides, device, use_traj):
             arm_err, gripper_acc = validate_policy(policy, data, val_frames, config, device)
             print(f"  validation (held-out chains): arm |error| {arm_err:.4f} (action units), gripper accuracy {gripper_acc:.3f}",
                   flush=True)
+        if step % config.save_every == 0 and step < config.steps:
+            save_training_state(resume_path, config, step, parts, generator)
 
     # 4. save: weights with the state normalisation, config and vocabulary (load_policy rebuilds from it)
     path = os.path.join("runs", "policy.pt" if use_traj else "policy_baseline.pt")
@@ -424,13 +464,14 @@ def main(argv=None):
     parser.add_argument("--preset", default="tiny", help="named preset of the stage's config (default: tiny)")
     parser.add_argument("--no-traj", action="store_true", help="stage policy: train the GR-1 baseline without trajectory tokens")
     parser.add_argument("--device", default="auto", help="auto (cuda, mps, cpu), or force one")
+    parser.add_argument("--resume", action="store_true", help="carry on from runs/<stage>_resume.pt (same options)")
     args, overrides = parser.parse_known_args(argv)
     if args.stage == "dtm" and args.no_traj:
         parser.error("--no-traj only applies to --stage policy")
     try:
         if args.stage == "dtm":
-            return train_dtm(args.preset, overrides, dtm.pick_device(args.device))
-        return train_policy(args.preset, overrides, dtm.pick_device(args.device), use_traj=not args.no_traj)
+            return train_dtm(args.preset, overrides, dtm.pick_device(args.device), args.resume)
+        return train_policy(args.preset, overrides, dtm.pick_device(args.device), not args.no_traj, args.resume)
     except sim.FileError as err:  # a missing, stale or corrupt file: one line that says what to do
         raise SystemExit(f"error: {err}") from None
 
