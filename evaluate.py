@@ -96,10 +96,10 @@ def remaining_plan(plan, progress, current, gripper_open, window=PLAN_WINDOW):
     the point nearest `current` among indices [progress, progress + window]: it only moves forward, so
     a path that comes back over itself (pressing the button: down, then up along the same pixels) is
     not cut short. While the gripper is open (gripper_open), its place stops where the plan last turns
-    back (`turning_point`), where a lift grasps: a lift's descent and ascent share their pixels, and an open
-    gripper has not grasped yet, so the rest it is fed never starts on the ascent. From its place to the end, the plan is
-    resampled to N points and the first one is `current`, as the label of a recorded path starts at the
-    current pixel. Returns (ntraj (N, 2) float32, the new progress)."""
+    back (`turning_point`), where a lift grasps: a lift's descent and ascent share their pixels, and an
+    open gripper has not grasped yet, so the rest it is fed never starts on the ascent. From its place to
+    the end, the plan is resampled to N points and the first one is `current`, as the label of a recorded
+    path starts at the current pixel. Returns (ntraj (N, 2) float32, the new progress)."""
     plan = np.asarray(plan, dtype=np.float64)
     n = len(plan)
     hi = min(progress + window, n - 1.0)

@@ -4,9 +4,8 @@ policy network, its loss (Eq. 7), PolicyConfig and presets, the checkpoint loade
     pi(l, o_{t-h:t}, s_{t-h:t}, p_{t:T}) -> a_t                                        (Eq. 1)
 
 In: an instruction l, the last h frames o of both cameras (static and gripper, as GR-1) and robot states s of the
-subtask, and the 2D end-effector
-trajectory p_{t:T} (N pixels in [-1, 1]) from the gripper's pixel on: the rest of the recorded path while training
-(dtm.make_labels), of the DTM's once-per-subtask plan at test time. Out: the action a_t and the predictions of L_traj
+subtask, and the 2D end-effector trajectory p_{t:T} (N pixels in [-1, 1]) from the gripper's pixel on: the rest of
+the recorded path while training (dtm.make_labels), of the DTM's once-per-subtask plan at test time. Out: the action a_t and the predictions of L_traj
 and L_video. use_traj=False drops the trajectory tokens: the GR-1 baseline (no video pre-training).
 
     python train.py --stage policy            # train the DTP -> runs/policy.pt  (--no-traj: the baseline)
@@ -99,8 +98,6 @@ class PolicyConfig:
         if side * side != self.n_obs_queries or self.video_size % side:
             raise ValueError(f"PolicyConfig.n_obs_queries ({self.n_obs_queries}) must be a square whose side "
                              f"divides video_size ({self.video_size}): each [OBS] query predicts one patch")
-        if self.gripper_size % 8:
-            raise ValueError(f"PolicyConfig.gripper_size must be a multiple of 8 (the image encoder), got {self.gripper_size}")
         if self.image_size % self.video_size:
             raise ValueError(f"PolicyConfig.video_size ({self.video_size}) must divide image_size ({self.image_size})")
         if not 0 < self.val_fraction < 1:
@@ -329,7 +326,7 @@ def load_policy(path, device="cpu"):
 # ---- inference ----
 class PolicyRunner:
     """Closed-loop use: reset(instruction) at each subtask start (GR-1 clears the history there), then act(rgb, hand,
-    state, traj) once per control step; one step costs two image encodings and one transformer pass (its tokens are cached)."""
+    state, traj) once per control step; a step costs two image encodings and one transformer pass (tokens cached)."""
 
     def __init__(self, policy, vocab, device="cpu"):
         self.policy, self.vocab, self.device, self.config = policy.eval(), vocab, torch.device(device), policy.config

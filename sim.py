@@ -667,14 +667,14 @@ def collect_demonstrations(path, *, n_chains, scenes=("A",), image_size=64, grip
             dt = time.perf_counter() - t0
             print(f"collect: chain {i + 1}/{n_chains}, {len(segs['start'])} segments, {len(frames['state'])} frames, "
                   f"{len(frames['state']) / dt:.0f} frames/s, ETA {dt / (i + 1) * (n_chains - i - 1):.0f} s", flush=True)
-    for env in envs.values():  # every scene's static camera is the same
+    camera = envs[scenes[0]].camera  # every scene's static camera is the same
+    for env in envs.values():
         env.close()
-    shapes = {"rgb_static": (image_size, image_size, 3), "rgb_gripper": (gripper_size, gripper_size, 3), "state": (7,),
-              "action": (7,), "ee_xyz": (3,)}
+    shapes = dict(rgb_static=(image_size, image_size, 3), rgb_gripper=(gripper_size, gripper_size, 3), state=(7,), action=(7,), ee_xyz=(3,))
+    arrays = {k: np.array(v, np.uint8 if k.startswith("rgb") else np.float32).reshape(-1, *shapes[k]) for k, v in frames.items()}
+    arrays.update({f"seg_{k}": np.array(v, str if k in ("instruction", "scene") else np.int64) for k, v in segs.items()})
     data = dict(format_version=np.array(FORMAT_VERSION), image_size=np.array(image_size), gripper_size=np.array(gripper_size),
-                task_names=np.array(TASK_NAMES), intrinsics=env.camera.intrinsics, extrinsics=env.camera.extrinsics,
-                **{k: np.array(v, np.uint8 if k.startswith("rgb") else np.float32).reshape(-1, *shapes[k]) for k, v in frames.items()},
-                **{f"seg_{k}": np.array(v, str if k in ("instruction", "scene") else np.int64) for k, v in segs.items()})
+                task_names=np.array(TASK_NAMES), intrinsics=camera.intrinsics, extrinsics=camera.extrinsics, **arrays)
     return atomic_write(path, lambda tmp: np.savez_compressed(tmp, **data))
 
 
@@ -695,6 +695,6 @@ def load_demonstrations(path):
     if missing:
         raise FileError(f"{path} lacks keys {missing}; {again}")
     T = len(data["rgb_static"])
-    if {len(data[k]) for k in ("rgb_gripper", "state", "action", "ee_xyz")} != {T} or data["seg_end"][-1:].sum() not in (0, T):
+    if {len(data[k]) for k in ("rgb_gripper", "state", "action", "ee_xyz")} != {T} or (len(data["seg_end"]) and data["seg_end"][-1] != T):
         raise FileError(f"{path} is inconsistent (frames and segments disagree); {again}")
     return data

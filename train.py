@@ -266,8 +266,8 @@ def train_dtm(preset, overrides, device, resume=False):
 
     # 3. train: Eq. (6) on random training frames; the whole training state is saved every save_every steps
     generator = torch.Generator().manual_seed(config.seed)
-    resume_path, parts = os.path.join("runs", "dtm_resume.pt"), {"model": model, "ema": ema_model, "optimiser": optimiser,
-                                                                "schedule": schedule}
+    resume_path = os.path.join("runs", "dtm_resume.pt")
+    parts = {"model": model, "ema": ema_model, "optimiser": optimiser, "schedule": schedule}
     done = load_training_state(resume_path, config, parts, generator, "python train.py --stage dtm") if resume else 0
     t0, losses = time.time(), []
     for step in range(done + 1, config.steps + 1):
@@ -329,8 +329,8 @@ def train_dtm(preset, overrides, device, resume=False):
 # ---- stage 2: policy ----
 def prepare_policy_data(demos, policy, vocab, device):
     """The demonstrations as torch tensors, once: patches (T, P, image_dim) float16, the frozen image encoder's tokens;
-    hand (T, 3, G, G) uint8, the gripper camera's frames;
-    state, action (T, 7); ntraj (T, N, 2) the labels p_{t:T}; video (T, 3, V, V) uint8, the frames area-averaged;
+    hand (T, 3, G, G) uint8, the gripper camera's frames; state, action (T, 7); ntraj (T, N, 2) the labels p_{t:T};
+    video (T, 3, V, V) uint8, the frames area-averaged;
     tokens (T, L) of each frame's instruction; start, end and chain (T,) of each frame's segment."""
     config = policy.config
     ntraj = dtm.make_labels(demos["ee_xyz"], demos["seg_start"], demos["seg_end"], demos["intrinsics"],
@@ -343,7 +343,8 @@ def prepare_policy_data(demos, policy, vocab, device):
     tokens = torch.stack([vocab.encode(text) for text in demos["seg_instruction"]])  # (S, L)
     segment = torch.from_numpy(np.repeat(np.arange(len(tokens)), demos["seg_end"] - demos["seg_start"]))  # (T,) frame -> segment
     per_frame = {key: torch.from_numpy(demos[f"seg_{key}"])[segment] for key in ("start", "end", "chain")}  # (T,) each
-    return {"patches": patches, "hand": torch.from_numpy(demos["rgb_gripper"]).permute(0, 3, 1, 2), "state": torch.from_numpy(demos["state"]), "action": torch.from_numpy(demos["action"]),
+    return {"patches": patches, "hand": torch.from_numpy(demos["rgb_gripper"]).permute(0, 3, 1, 2),
+            "state": torch.from_numpy(demos["state"]), "action": torch.from_numpy(demos["action"]),
             "ntraj": torch.from_numpy(ntraj), "video": video, "tokens": tokens[segment], **per_frame}
 
 
@@ -351,8 +352,8 @@ def sample_windows(data, frames, config, generator):
     """B windows of H frames that end at random frames of `frames` (LongTensor of allowed window ends). The history
     never crosses a subtask segment: steps before the segment start are padding (valid False, filled with the first
     frame), as GR-1 pads. Each step's trajectory input is its label p_{t:T}, the rest of the recorded path (Sec. III-D),
-    also the L_traj target. Returns patches (B, H, P, image_dim), hand (B, H, 3, G, G), state, action (B, H, 7), tokens (B, L), ntraj
-    (B, H, N, 2), valid (B, H) and video (B, H, 3, V, V), the frame video_ahead later (inside the segment)."""
+    also the L_traj target. Returns patches (B, H, P, image_dim), hand (B, H, 3, G, G), state, action (B, H, 7),
+    tokens (B, L), ntraj (B, H, N, 2), valid (B, H) and video (B, H, 3, V, V), the frame video_ahead later."""
     B, H = config.batch_size, config.history
     t = frames[torch.randint(len(frames), (B,), generator=generator)]  # (B,) last frame of each window
     start, end = data["start"][t, None], data["end"][t, None]  # (B, 1)
@@ -360,8 +361,8 @@ def sample_windows(data, frames, config, generator):
     valid, idx = idx >= start, torch.maximum(idx, start)  # (B, H) each: steps before the segment repeat its first frame
     ntraj = data["ntraj"][idx]  # (B, H, N, 2) p_{t:T} of each step
     future = torch.minimum(idx + config.video_ahead, end - 1)  # (B, H) the frame L_video predicts
-    return {"patches": data["patches"][idx].float(), "hand": data["hand"][idx].float() / 255, "state": data["state"][idx], "tokens": data["tokens"][t],
-            "valid": valid, "action": data["action"][idx], "ntraj": ntraj,
+    return {"patches": data["patches"][idx].float(), "hand": data["hand"][idx].float() / 255, "state": data["state"][idx],
+            "tokens": data["tokens"][t], "valid": valid, "action": data["action"][idx], "ntraj": ntraj,
             "video": data["video"][future].float() / 255}
 
 
