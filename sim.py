@@ -43,8 +43,9 @@ WORKSPACE_LOW = np.array([0.15, -0.45, 0.01])    # grasp-point targets are clamp
 WORKSPACE_HIGH = np.array([0.80, 0.45, 0.40])    # the fingertips, 9 mm below, stay off the table
 SCENES = ("A", "B", "C", "D")
 EVAL_SEED_OFFSET = 1_000_000        # evaluation chain i uses seed EVAL_SEED_OFFSET + i
-FORMAT_VERSION = 3                  # of the demonstration file; bump when its keys or the expert change
+FORMAT_VERSION = 4                  # of the demonstration file; bump when its keys or the expert change
 STEP_BUDGET = 160                   # control steps per subtask in evaluation: ~2x the expert's longest
+FOLLOW_THROUGH = 5                  # steps a demonstration goes on past the oracle's success, as the expert's motion does
 
 # Geometry (m). Fixtures sit at fixed places per scene; every one keeps its orientation.
 BLOCK_HALF = 0.025                  # 5 cm cubes: fit the 8 cm gripper opening at any yaw
@@ -608,25 +609,27 @@ DEMO_KEYS = ("format_version", "image_size", "gripper_size", "task_names", "rgb_
              "ee_xyz", "seg_start", "seg_end", "seg_task", "seg_instruction", "seg_scene", "seg_chain", "intrinsics", "extrinsics")
 
 
-def run_subtask(env, agent, task, instruction, obs, *, step_budget=STEP_BUDGET, record=None):
-    """Play one subtask: `agent` (reset(task, instruction), act(obs) -> action) acts until the oracle says success
-    or the budget runs out. record: None, or a dict of lists; each step appends the frame acted on to those of
-    the observation's keys, "action" and "ee_xyz" (grasp point's world xyz) it holds. Returns (success, steps, last obs)."""
-    start = env.scene_state()
+def run_subtask(env, agent, task, instruction, obs, *, step_budget=STEP_BUDGET, record=None, follow_through=0):
+    """Play one subtask: `agent` (reset(task, instruction), act(obs) -> action) acts until the oracle says success or
+    the budget runs out, then `follow_through` steps more (the demonstrations' FOLLOW_THROUGH). record: None, or a dict
+    of lists; each step appends the frame acted on to those of the observation's keys, "action" and "ee_xyz" (grasp
+    point's world xyz) it holds. Returns (success, steps to success, last obs)."""
+    start, done = env.scene_state(), 0  # done: the step after which the oracle said success; 0 before
     agent.reset(task, instruction)
-    for step in range(1, step_budget + 1):
+    for step in range(1, step_budget + follow_through + 1):
         action = agent.act(obs)
         if record is not None:
             frame = {**obs, "action": action, "ee_xyz": env.grasp_pose()[0] if "ee_xyz" in record else None}
             for key, values in record.items():
                 values.append(frame[key])
         obs, *_ = env.step(action)
-        if task_success(task, start, env.scene_state()):
-            return True, step, obs
-    return False, step_budget, obs
+        done = done or (step if task_success(task, start, env.scene_state()) else 0)
+        if (done and step - done >= follow_through) or (not done and step == step_budget):
+            break
+    return bool(done), done or step_budget, obs
 
 
-def run_chain(env, chain, agent, *, seed, step_budget=STEP_BUDGET, record=None):
+def run_chain(env, chain, agent, *, seed, step_budget=STEP_BUDGET, record=None, follow_through=0):
     """One chain with CALVIN's protocol: one reset into the chain's initial state, then its subtasks in order with
     no reset in between (the robot carries on from where the last one left it), the oracle checked after every
     step, stopping at the first failure. Phrasings are drawn from `seed`, so demonstrations and evaluation ask
@@ -635,7 +638,7 @@ def run_chain(env, chain, agent, *, seed, step_budget=STEP_BUDGET, record=None):
     rng, subtasks = np.random.default_rng(seed), []
     for task in chain.tasks:
         instruction = instruction_for(task, rng)
-        ok, steps, obs = run_subtask(env, agent, task, instruction, obs, step_budget=step_budget, record=record)
+        ok, steps, obs = run_subtask(env, agent, task, instruction, obs, step_budget=step_budget, record=record, follow_through=follow_through)
         subtasks.append({"task": task, "instruction": instruction, "success": ok, "steps": steps})
         if not ok:
             break
@@ -654,15 +657,16 @@ def collect_demonstrations(path, *, n_chains, scenes=("A",), image_size=64, grip
     t0 = time.perf_counter()
     for i in range(n_chains):
         env, start = envs[scenes[i % len(scenes)]], len(frames["state"])
-        for sub in run_chain(env, sample_chain(seed + i), Expert(env), seed=seed + i, record=frames):
+        for sub in run_chain(env, sample_chain(seed + i), Expert(env), seed=seed + i, record=frames, follow_through=FOLLOW_THROUGH):
             if not sub["success"]:  # drop the failed subtask's frames; the chain stopped there
                 for values in frames.values():
                     del values[start:]
                 break
-            for key, value in (("start", start), ("end", start + sub["steps"]), ("task", TASK_NAMES.index(sub["task"])),
+            end = start + sub["steps"] + FOLLOW_THROUGH
+            for key, value in (("start", start), ("end", end), ("task", TASK_NAMES.index(sub["task"])),
                                ("instruction", sub["instruction"]), ("scene", env.scene), ("chain", seed + i)):
                 segs[key].append(value)
-            start += sub["steps"]
+            start = end
         if progress and ((i + 1) % 10 == 0 or i + 1 == n_chains):
             dt = time.perf_counter() - t0
             print(f"collect: chain {i + 1}/{n_chains}, {len(segs['start'])} segments, {len(frames['state'])} frames, "

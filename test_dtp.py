@@ -199,11 +199,13 @@ def test_demonstrations_replay_and_bad_files_are_reported(tmp_path):
     open(tmp_path / "cut.npz", "wb").write(raw[: len(raw) // 2])
     with pytest.raises(ValueError, match="truncated"):
         sim.load_demonstrations(str(tmp_path / "cut.npz"))
-    # format 2, before the gripper camera: one "rgb" per frame, no "rgb_gripper"
+    # format 2, before the gripper camera (one "rgb" per frame, no "rgb_gripper"), and 3, whose segments stop at success
     old = {k: v for k, v in d.items() if k not in ("rgb_static", "rgb_gripper", "gripper_size")}
-    np.savez(tmp_path / "old.npz", **{**old, "rgb": d["rgb_static"], "format_version": np.array(2)})
-    with pytest.raises(sim.FileError, match="format version 2, this sim.py writes 3: it is stale"):
-        sim.load_demonstrations(str(tmp_path / "old.npz"))
+    np.savez(tmp_path / "old2.npz", **{**old, "rgb": d["rgb_static"], "format_version": np.array(2)})
+    np.savez(tmp_path / "old3.npz", **{**d, "format_version": np.array(3)})
+    for version in (2, 3):
+        with pytest.raises(sim.FileError, match=f"format version {version}, this sim.py writes 4: it is stale"):
+            sim.load_demonstrations(str(tmp_path / f"old{version}.npz"))
     np.savez(tmp_path / "word.npz", **{**d, "format_version": np.array("two")})  # a version that is no number
     with open(tmp_path / "array.npz", "wb") as f:  # one array, not a demonstrations archive
         np.save(f, np.zeros(3))
@@ -831,13 +833,17 @@ def test_run_chain_follows_calvin_protocol(monkeypatch):
     assert [(s["task"], s["success"], s["steps"]) for s in subtasks] == [("a", True, 3), ("b", True, 2), ("c", False, 20)]
     assert seen == ["do a", "do b", "do c"]
     assert env.resets == 1 and env.steps == 3 + 2 + 20  # one reset per chain, none between subtasks
+    # A demonstration follows through: 2 steps more after each success, counted apart from the steps to success.
+    subtasks = sim.run_chain(env, Chain(), Agent(), seed=0, step_budget=20, follow_through=2)
+    assert [(s["task"], s["success"], s["steps"]) for s in subtasks] == [("a", True, 3), ("b", True, 2), ("c", False, 20)]
+    assert env.resets == 2 and env.steps == 25 + (3 + 2) + (2 + 2) + 20  # no follow-through after a failure
 
 
 def test_remaining_plan_follows_the_gripper_forward_along_the_plan():
     from evaluate import remaining_plan, turning_point
-    # A straight plan along u, 11 points 0.1 apart; the gripper is 0.03 off it, level with index 2.2.
+    # A straight plan along u, 11 points 0.1 apart; the gripper, at index 1 so far, is 0.03 off it, level with index 2.2.
     line = np.stack([np.linspace(-0.5, 0.5, 11), np.zeros(11)], -1)
-    rest, progress = remaining_plan(line, 0.0, np.array([-0.28, 0.03]), False)
+    rest, progress = remaining_plan(line, 1.0, np.array([-0.28, 0.03]), False)
     assert progress == pytest.approx(2.25, abs=0.07)  # candidates are 1/8 point apart
     assert rest.shape == (11, 2) and np.allclose(rest[0], [-0.28, 0.03])  # p_t first, as in the labels
     assert np.allclose(rest[-1], [0.5, 0.0]) and np.allclose(rest[1:, 1], 0.0)
@@ -870,8 +876,9 @@ def test_an_open_gripper_is_never_handed_the_ascent_of_a_lift():
         places.append(progress)
         assert progress <= 9.0 and rest[1:, 1].max() >= 0.29  # the rest always goes down to the grasp first
     assert places[-1] == pytest.approx(8.0, abs=0.07)  # on the descent, level with the gripper (index 8 is v = 0.2)
-    # The plan point nearest that gripper is on the ascent (index 11): without the gate it would be handed the ascent.
-    assert remaining_plan(lift, 8.0, np.array([0.01, 0.2]), False)[1] == pytest.approx(11.0, abs=0.07)
+    # Held at the grasp (index 9), the plan point nearest that gripper is on the ascent (index 11): without the gate
+    # it would be handed the ascent.
+    assert remaining_plan(lift, 9.0, np.array([0.01, 0.2]), False)[1] == pytest.approx(11.0, abs=0.07)
     # PolicyAgent reads the gate from the observed opening: open (0.08 m) holds it, closed on a block (0.05 m) not.
     from evaluate import PolicyAgent
 
@@ -885,13 +892,41 @@ def test_an_open_gripper_is_never_handed_the_ascent_of_a_lift():
         agent = PolicyAgent(Recorder(), sim.Camera(64), lambda *_: lift)
         agent.reset("lift_red_block_table", "lift the red block")
         agent.gripper_pixel = lambda obs: obs["uv"]  # the gripper's pixel, given by hand here
-        for uv in ([0.0, 0.0], [0.0, 0.2], [0.01, 0.2], [0.01, 0.1]):
+        for uv in lift[1:]:  # the gripper goes along the plan, a point per step
             agent.act({"uv": np.array(uv), "rgb_static": None, "rgb_gripper": None,
                        "state": np.array([0, 0, 0, 0, 0, 0, opening], np.float32)})
         assert agent.progress <= most and (agent.progress > 9.0) == (opening < 0.07)
-    # Closed at the grasp, it is handed the ascent.
+    # Closed at the grasp, it is handed the ascent: from there on, only up.
     rest, progress = remaining_plan(lift, 9.0, np.array([0.01, 0.2]), False)
-    assert progress == pytest.approx(11.0, abs=0.07) and np.all(np.diff(rest[1:, 1]) <= 1e-6)  # from there on, only up
+    assert progress == pytest.approx(11.0, abs=0.07) and np.all(np.diff(rest[1:, 1]) <= 1e-6)
+
+
+def test_the_policy_is_fed_at_test_time_what_it_was_trained_on():
+    """An expert's recorded run, as the demonstrations record it: what training feeds the policy at step t (the label
+    p_{t:T}, dtm.make_labels) and what PolicyAgent feeds it at test time in the same state (the plan made at the first
+    step, followed by remaining_plan) agree, for a lift (down, grasp, up), a push and a button press (down, up)."""
+    from evaluate import PolicyAgent
+
+    class Recorder:
+        def reset(self, instruction):
+            self.fed = []
+
+        def act(self, rgb, hand, state, traj=None):
+            self.fed.append(traj)
+    env = sim.TabletopEnv("A")
+    for k, task in enumerate(("lift_red_block_table", "push_blue_block_left", "turn_on_led")):
+        obs, _ = env.reset(seed=k, options={"initial_state": _state_for(task, k)})
+        record = {"rgb_static": [], "rgb_gripper": [], "state": [], "ee_xyz": []}
+        assert sim.run_subtask(env, sim.Expert(env), task, "", obs, record=record, follow_through=sim.FOLLOW_THROUGH)[0]
+        T = len(record["state"])
+        labels = dtm.make_labels(np.array(record["ee_xyz"]), [0], [T], env.camera.intrinsics, env.camera.extrinsics, 64, 16)
+        agent = PolicyAgent(Recorder(), env.camera, lambda *_: labels[0])
+        agent.reset(task, "")
+        for t in range(T):
+            agent.act({key: values[t] for key, values in record.items()})
+        px = np.linalg.norm(np.array(agent.runner.fed) - labels, axis=-1).mean(-1) * 32  # (T,) pixels apart at each step
+        assert px.mean() < 0.25 and px.max() < 1.0, f"{task}: fed {px.mean():.2f} px (at worst {px.max():.2f}) off the label"
+    env.close()
 
 
 @pytest.fixture(scope="module")

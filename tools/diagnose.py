@@ -31,7 +31,8 @@ def expert_plan(env, chain, seed, task, instruction, n_points):
     """The expert's path for the chain's first subtask, from the chain's reset, made into a plan as a label is
     at the subtask's first frame (dtm.make_labels). Returns (plan (N, 2) normalised pixels, the expert's steps)."""
     obs, record = env.reset(seed=seed, options={"initial_state": chain.initial_state})[0], {"ee_xyz": []}
-    _, steps, _ = sim.run_subtask(env, sim.Expert(env), task, instruction, obs, record=record)
+    _, steps, _ = sim.run_subtask(env, sim.Expert(env), task, instruction, obs, record=record,
+                                  follow_through=sim.FOLLOW_THROUGH)
     path = np.array(record["ee_xyz"])
     return dtm.make_labels(path, [0], [len(path)], env.camera.intrinsics, env.camera.extrinsics, env.image_size,
                          n_points)[0], steps
