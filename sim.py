@@ -216,10 +216,8 @@ def _boxes(client, parts):
     """One compound shape from (half_extents, centre, rgba) boxes; returns (collision id, visual id)."""
     half, centre, rgba = map(list, zip(*parts))
     kinds = [p.GEOM_BOX] * len(parts)
-    col = p.createCollisionShapeArray(kinds, halfExtents=half, collisionFramePositions=centre,
-                                      physicsClientId=client)
-    vis = p.createVisualShapeArray(kinds, halfExtents=half, visualFramePositions=centre, rgbaColors=rgba,
-                                   physicsClientId=client)
+    col = p.createCollisionShapeArray(kinds, halfExtents=half, collisionFramePositions=centre, physicsClientId=client)
+    vis = p.createVisualShapeArray(kinds, halfExtents=half, visualFramePositions=centre, rgbaColors=rgba, physicsClientId=client)
     return col, vis
 
 
@@ -231,8 +229,7 @@ def _fixture(client, base_xy, base_parts, link_parts, link_offset, axis, mass=0.
                              linkMasses=[mass], linkCollisionShapeIndices=[lcol], linkVisualShapeIndices=[lvis],
                              linkPositions=[link_offset], linkOrientations=[[0, 0, 0, 1]],
                              linkInertialFramePositions=[[0, 0, 0]], linkInertialFrameOrientations=[[0, 0, 0, 1]],
-                             linkParentIndices=[0], linkJointTypes=[p.JOINT_PRISMATIC], linkJointAxis=[axis],
-                             physicsClientId=client)
+                             linkParentIndices=[0], linkJointTypes=[p.JOINT_PRISMATIC], linkJointAxis=[axis], physicsClientId=client)
 
 
 WOOD, GREY, DARK = (0.55, 0.38, 0.22, 1), (0.6, 0.6, 0.62, 1), (0.2, 0.2, 0.22, 1)
@@ -260,8 +257,7 @@ def build_fixtures(client, layout):
         [((0.02, 0.02, 0.01), (0, 0, 0.04), (0.1, 0.6, 0.1, 1))], [0, 0, 0], [0, 0, -1], mass=0.05)
     ids["switch"] = _fixture(client, layout["switch"], [((0.05, 0.025, 0.01), (0, 0, 0.01), GREY)],
         [((0.012, 0.015, 0.025), (-0.03, 0, 0.045), (0.9, 0.8, 0.2, 1))], [0, 0, 0], [1, 0, 0], mass=0.05)
-    for name, travel in (("drawer", DRAWER_TRAVEL), ("slider", SLIDER_TRAVEL), ("button", BUTTON_TRAVEL),
-                         ("switch", SWITCH_TRAVEL)):
+    for name, travel in (("drawer", DRAWER_TRAVEL), ("slider", SLIDER_TRAVEL), ("button", BUTTON_TRAVEL), ("switch", SWITCH_TRAVEL)):
         p.changeDynamics(ids[name], 0, jointLowerLimit=0.0, jointUpperLimit=travel, physicsClientId=client)
     # Joint friction: a weak velocity motor towards 0. The button's spring: a weak position motor towards 0.
     for name, force in (("drawer", 3.0), ("slider", 3.0), ("switch", 1.0)):
