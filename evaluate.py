@@ -45,7 +45,7 @@ def count_success(results):
 
 
 # 2. the agents -----------------------------------------------------------------------------------
-PLAN_WINDOW = 2.0  # plan points the gripper may advance along a plan in one step (the expert: 0.2-0.3)
+PLAN_WINDOW = 2.0  # plan points the gripper may advance along a plan in one step (the expert: about 0.27, 0.17-0.6)
 OPEN_M = 0.07  # a gripper whose opening (obs["state"][6], 0..0.08 m) is wider than this has not closed on anything
 
 

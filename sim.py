@@ -606,10 +606,10 @@ DEMO_KEYS = ("format_version", "image_size", "gripper_size", "task_names", "rgb_
 
 
 def run_subtask(env, agent, task, instruction, obs, *, step_budget=STEP_BUDGET, record=None, follow_through=0):
-    """Play one subtask: `agent` (reset(task, instruction), act(obs) -> action) acts until the oracle says success or
-    the budget runs out, then `follow_through` steps more (the demonstrations' FOLLOW_THROUGH). record: None, or a dict
-    of lists; each step appends the frame acted on to those of the observation's keys, "action" and "ee_xyz" (grasp
-    point's world xyz) it holds. Returns (success, steps to success, last obs)."""
+    """Play one subtask: `agent` (reset(task, instruction), act(obs) -> action) acts until the oracle says success or the
+    budget runs out, then `follow_through` steps more (demonstrations: FOLLOW_THROUGH). record: None, or a dict of lists;
+    each step appends the frame acted on to those of the observation's keys, "action" and "ee_xyz" (the grasp point's
+    world xyz). Returns (success, steps to success or step_budget, last obs)."""
     start, done = env.scene_state(), 0  # done: the step after which the oracle said success; 0 before
     agent.reset(task, instruction)
     for step in range(1, step_budget + follow_through + 1):
@@ -626,10 +626,10 @@ def run_subtask(env, agent, task, instruction, obs, *, step_budget=STEP_BUDGET, 
 
 
 def run_chain(env, chain, agent, *, seed, step_budget=STEP_BUDGET, record=None, follow_through=0):
-    """One chain with CALVIN's protocol: one reset into the chain's initial state, then its subtasks in order with
-    no reset in between (the robot carries on from where the last one left it), the oracle checked after every
-    step, stopping at the first failure. Phrasings are drawn from `seed`, so demonstrations and evaluation ask
-    alike. Returns one {"task", "instruction", "success", "steps"} dict per subtask attempted."""
+    """One chain with CALVIN's protocol: one reset into the chain's initial state, then its subtasks in order with no reset
+    in between (the robot carries on from where the last one left it, after `follow_through` steps in demonstrations), the
+    oracle checked after every step, stopping at the first failure. Phrasings are drawn from `seed`, so demonstrations and
+    evaluation ask alike. Returns one {"task", "instruction", "success", "steps"} dict per subtask attempted."""
     obs, _ = env.reset(seed=seed, options={"initial_state": chain.initial_state})
     rng, subtasks = np.random.default_rng(seed), []
     for task in chain.tasks:
@@ -642,9 +642,9 @@ def run_chain(env, chain, agent, *, seed, step_budget=STEP_BUDGET, record=None, 
 
 
 def collect_demonstrations(path, *, n_chains, scenes=("A",), image_size=64, gripper_size=32, seed=0, progress=True):
-    """The expert plays n_chains random chains (seeds seed..seed+n_chains-1, all < EVAL_SEED_OFFSET), cycling
-    through `scenes` (CALVIN's play data: no reset between subtasks). Only successful subtasks are kept: where
-    the expert fails, the rest of that chain is dropped. Writes one .npz atomically; returns path."""
+    """The expert plays n_chains random chains (seeds seed..seed+n_chains-1, all < EVAL_SEED_OFFSET), cycling through
+    `scenes` (CALVIN's play data: no reset between subtasks). Each segment: the steps to success, then FOLLOW_THROUGH more;
+    where the expert fails, the rest of that chain is dropped. Writes one .npz atomically; returns path."""
     if seed + n_chains > EVAL_SEED_OFFSET:
         raise ValueError("demonstration seeds must stay below EVAL_SEED_OFFSET (those are the evaluation chains)")
     frames = {k: [] for k in ("rgb_static", "rgb_gripper", "state", "action", "ee_xyz")}

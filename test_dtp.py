@@ -204,7 +204,7 @@ def test_demonstrations_replay_and_bad_files_are_reported(tmp_path):
     np.savez(tmp_path / "old2.npz", **{**old, "rgb": d["rgb_static"], "format_version": np.array(2)})
     np.savez(tmp_path / "old3.npz", **{**d, "format_version": np.array(3)})
     for version in (2, 3):
-        with pytest.raises(sim.FileError, match=f"format version {version}, this sim.py writes 4: it is stale"):
+        with pytest.raises(sim.FileError, match=f"format version {version}, this sim.py writes {sim.FORMAT_VERSION}: it is stale"):
             sim.load_demonstrations(str(tmp_path / f"old{version}.npz"))
     np.savez(tmp_path / "word.npz", **{**d, "format_version": np.array("two")})  # a version that is no number
     with open(tmp_path / "array.npz", "wb") as f:  # one array, not a demonstrations archive
@@ -837,6 +837,11 @@ def test_run_chain_follows_calvin_protocol(monkeypatch):
     subtasks = sim.run_chain(env, Chain(), Agent(), seed=0, step_budget=20, follow_through=2)
     assert [(s["task"], s["success"], s["steps"]) for s in subtasks] == [("a", True, 3), ("b", True, 2), ("c", False, 20)]
     assert env.resets == 2 and env.steps == 25 + (3 + 2) + (2 + 2) + 20  # no follow-through after a failure
+    # Success at the budget's last step still follows through, and every step is recorded.
+    env.need, record = {"a": 20, "b": 1, "c": 10**9, "d": 1, "e": 1}, {"action": []}
+    subtasks = sim.run_chain(env, Chain(), Agent(), seed=0, step_budget=20, record=record, follow_through=5)
+    assert [(s["task"], s["success"], s["steps"]) for s in subtasks] == [("a", True, 20), ("b", True, 1), ("c", False, 20)]
+    assert len(record["action"]) == (20 + 5) + (1 + 5) + 20
 
 
 def test_remaining_plan_follows_the_gripper_forward_along_the_plan():
@@ -849,6 +854,9 @@ def test_remaining_plan_follows_the_gripper_forward_along_the_plan():
     assert np.allclose(rest[-1], [0.5, 0.0]) and np.allclose(rest[1:, 1], 0.0)
     assert np.all(np.diff(rest[1:, 0]) > 0)  # the rest of the plan, in order, evenly spaced in time
     assert np.allclose(np.diff(rest[1:, 0]), (0.5 - rest[1, 0]) / 9, atol=1e-6)
+    # It advances at most PLAN_WINDOW points a step, even when the gripper is level with a point further on.
+    import evaluate
+    assert remaining_plan(line, 0.0, line[8], False)[1] == evaluate.PLAN_WINDOW
     # The gripper never moves backwards along the plan, even when it is back at the start.
     _, again = remaining_plan(line, progress, np.array([-0.5, 0.0]), False)
     assert again == progress
@@ -914,8 +922,12 @@ def test_the_policy_is_fed_at_test_time_what_it_was_trained_on():
         def act(self, rgb, hand, state, traj=None):
             self.fed.append(traj)
     env = sim.TabletopEnv("A")
-    for k, task in enumerate(("lift_red_block_table", "push_blue_block_left", "turn_on_led")):
+    # The last one starts as a chain's next subtask does: it puts the lifted block down and rises over the same pixels.
+    for k, (before, task) in enumerate(((None, "lift_red_block_table"), (None, "push_blue_block_left"), (None, "turn_on_led"),
+                                         ("lift_red_block_table", "push_blue_block_left"))):
         obs, _ = env.reset(seed=k, options={"initial_state": _state_for(task, k)})
+        if before:
+            obs = sim.run_subtask(env, sim.Expert(env), before, "", obs, follow_through=sim.FOLLOW_THROUGH)[2]
         record = {"rgb_static": [], "rgb_gripper": [], "state": [], "ee_xyz": []}
         assert sim.run_subtask(env, sim.Expert(env), task, "", obs, record=record, follow_through=sim.FOLLOW_THROUGH)[0]
         T = len(record["state"])

@@ -28,8 +28,9 @@ VALIDATION_SEED_OFFSET = 800_000  # validation chain i uses seed 800,000 + i: th
 
 
 def expert_plan(env, chain, seed, task, instruction, n_points):
-    """The expert's path for the chain's first subtask, from the chain's reset, made into a plan as a label is
-    at the subtask's first frame (dtm.make_labels). Returns (plan (N, 2) normalised pixels, the expert's steps)."""
+    """The expert's path for the chain's first subtask, from the chain's reset, followed through as the demonstrations
+    are (sim.FOLLOW_THROUGH), made into a plan as a label is at the subtask's first frame (dtm.make_labels).
+    Returns (plan (N, 2) normalised pixels, the expert's steps to success)."""
     obs, record = env.reset(seed=seed, options={"initial_state": chain.initial_state})[0], {"ee_xyz": []}
     _, steps, _ = sim.run_subtask(env, sim.Expert(env), task, instruction, obs, record=record,
                                   follow_through=sim.FOLLOW_THROUGH)
