@@ -5,8 +5,8 @@ policy network, its loss (Eq. 7), PolicyConfig and presets, the checkpoint loade
 
 In: an instruction l, the last h frames o of both cameras (static and gripper, as GR-1) and robot states s of the
 subtask, and the 2D end-effector trajectory p_{t:T} (N pixels in [-1, 1]) from the gripper's pixel on: the rest of
-the recorded path while training (dtm.make_labels), of the DTM's once-per-subtask plan at test time. Out: the action a_t and the predictions of L_traj
-and L_video. use_traj=False drops the trajectory tokens: the GR-1 baseline (no video pre-training).
+the recorded path while training (dtm.make_labels), of the DTM's once-per-subtask plan at test time. Out: the action
+a_t and the predictions of L_traj and L_video. use_traj=False drops the trajectory tokens: the GR-1 baseline (no video pre-training).
 
     python train.py --stage policy            # train the DTP -> runs/policy.pt  (--no-traj: the baseline)
 

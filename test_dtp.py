@@ -844,8 +844,18 @@ def test_run_chain_follows_calvin_protocol(monkeypatch):
     assert len(record["action"]) == (20 + 5) + (1 + 5) + 20
 
 
+class _Recorder:
+    """A stand-in for PolicyRunner: records the trajectory PolicyAgent feeds it at each step."""
+
+    def reset(self, instruction):
+        self.fed = []
+
+    def act(self, rgb, hand, state, traj=None):
+        self.fed.append(traj)
+
+
 def test_remaining_plan_follows_the_gripper_forward_along_the_plan():
-    from evaluate import remaining_plan, turning_point
+    from evaluate import PLAN_WINDOW, remaining_plan, turning_point
     # A straight plan along u, 11 points 0.1 apart; the gripper, at index 1 so far, is 0.03 off it, level with index 2.2.
     line = np.stack([np.linspace(-0.5, 0.5, 11), np.zeros(11)], -1)
     rest, progress = remaining_plan(line, 1.0, np.array([-0.28, 0.03]), False)
@@ -855,8 +865,7 @@ def test_remaining_plan_follows_the_gripper_forward_along_the_plan():
     assert np.all(np.diff(rest[1:, 0]) > 0)  # the rest of the plan, in order, evenly spaced in time
     assert np.allclose(np.diff(rest[1:, 0]), (0.5 - rest[1, 0]) / 9, atol=1e-6)
     # It advances at most PLAN_WINDOW points a step, even when the gripper is level with a point further on.
-    import evaluate
-    assert remaining_plan(line, 0.0, line[8], False)[1] == evaluate.PLAN_WINDOW
+    assert remaining_plan(line, 0.0, line[8], False)[1] == PLAN_WINDOW
     # The gripper never moves backwards along the plan, even when it is back at the start.
     _, again = remaining_plan(line, progress, np.array([-0.5, 0.0]), False)
     assert again == progress
@@ -890,14 +899,8 @@ def test_an_open_gripper_is_never_handed_the_ascent_of_a_lift():
     # PolicyAgent reads the gate from the observed opening: open (0.08 m) holds it, closed on a block (0.05 m) not.
     from evaluate import PolicyAgent
 
-    class Recorder:
-        def reset(self, instruction):
-            pass
-
-        def act(self, rgb, hand, state, traj=None):
-            self.traj = traj
     for opening, most in ((0.08, 9.0), (0.05, 13.0)):
-        agent = PolicyAgent(Recorder(), sim.Camera(64), lambda *_: lift)
+        agent = PolicyAgent(_Recorder(), sim.Camera(64), lambda *_: lift)
         agent.reset("lift_red_block_table", "lift the red block")
         agent.gripper_pixel = lambda obs: obs["uv"]  # the gripper's pixel, given by hand here
         for uv in lift[1:]:  # the gripper goes along the plan, a point per step
@@ -915,12 +918,6 @@ def test_the_policy_is_fed_at_test_time_what_it_was_trained_on():
     step, followed by remaining_plan) agree, for a lift (down, grasp, up), a push and a button press (down, up)."""
     from evaluate import PolicyAgent
 
-    class Recorder:
-        def reset(self, instruction):
-            self.fed = []
-
-        def act(self, rgb, hand, state, traj=None):
-            self.fed.append(traj)
     env = sim.TabletopEnv("A")
     # The last one starts as a chain's next subtask does: it puts the lifted block down and rises over the same pixels.
     for k, (before, task) in enumerate(((None, "lift_red_block_table"), (None, "push_blue_block_left"), (None, "turn_on_led"),
@@ -932,7 +929,7 @@ def test_the_policy_is_fed_at_test_time_what_it_was_trained_on():
         assert sim.run_subtask(env, sim.Expert(env), task, "", obs, record=record, follow_through=sim.FOLLOW_THROUGH)[0]
         T = len(record["state"])
         labels = dtm.make_labels(np.array(record["ee_xyz"]), [0], [T], env.camera.intrinsics, env.camera.extrinsics, 64, 16)
-        agent = PolicyAgent(Recorder(), env.camera, lambda *_: labels[0])
+        agent = PolicyAgent(_Recorder(), env.camera, lambda *_: labels[0])
         agent.reset(task, "")
         for t in range(T):
             agent.act({key: values[t] for key, values in record.items()})
