@@ -224,6 +224,93 @@ def plot_success(runs_dir=RUNS):
     return path
 
 
+# The paper's Table II rows without pre-training (CALVIN, 1000 chains each), quoted beside ours for scale only.
+PAPER_ROWS = [("GR-1 baseline (the paper's)", "ABC -> D", [0.815, 0.651, 0.498, 0.392, 0.297], 2.65),
+              ("DTP (the paper's)", "ABC -> D", [0.869, 0.751, 0.636, 0.549, 0.465], 3.27),
+              ("GR-1 baseline (the paper's)", "10 % ABCD -> D", [0.698, 0.415, 0.223, 0.133, 0.052], 1.52),
+              ("DTP (the paper's)", "10 % ABCD -> D", [0.742, 0.511, 0.372, 0.269, 0.188], 2.08)]
+ROW_ORDER = ("A-A", "ABC-D", "10pct", "expert")  # tools/table2.py's rows, then the expert's
+POLICY_NAMES = {"baseline": "GR-1 baseline (no pre-training)", "dtp": "DTP (no pre-training)",
+                "dtp_expert_path": "DTP given the expert's path (first subtasks)", "expert": "scripted expert (upper bound)"}
+
+
+def load_results(paths):
+    """tools/table2.py's result files -> {(row, policy, eval_scene): [result, one per seed]}, in ROW_ORDER."""
+    groups = {}
+    for path in paths:
+        try:
+            r = json.loads(pathlib.Path(path).read_text())
+            key = (r["row"], r["policy"], r["eval_scene"])
+            if key[0] not in ROW_ORDER or key[1] not in POLICY_NAMES or len(r["success_rates"]) not in (1, 5):
+                raise KeyError("row, policy or success_rates")
+        except (OSError, ValueError, KeyError, TypeError) as err:
+            raise sim.FileError(f"{path} is not a result file of tools/table2.py ({err}); remove it or run its row again")
+        groups.setdefault(key, []).append(r)
+    return dict(sorted(groups.items(), key=lambda kv: (ROW_ORDER.index(kv[0][0]), list(POLICY_NAMES).index(kv[0][1]))))
+
+
+def spread(values, digits):
+    """mean, and (min-max) when there is more than one value: the table's cells."""
+    mean = f"{np.mean(values):.{digits}f}"
+    return mean if len(values) == 1 else f"{mean} ({min(values):.{digits}f}-{max(values):.{digits}f})"
+
+
+def results_table(groups):
+    """The README's results table (markdown) from load_results' groups: tasks completed in a row 1..5 and Avg. Len.,
+    the mean and min-max over seeds; then the DTP/baseline ratio per row, the success per category, the paper's rows."""
+    lines = ["| method | data | seeds | 1 | 2 | 3 | 4 | 5 | Avg. Len. |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for (row, policy, scene), rs in groups.items():
+        rates = np.array([r["success_rates"] for r in rs])  # (seeds, 5), or (seeds, 1): first subtasks only
+        cells = [spread(rates[:, i], 3) if i < rates.shape[1] else "-" for i in range(5)]
+        avg = spread([r["avg_len"] for r in rs], 2) if rs[0]["avg_len"] is not None else "-"
+        data = f"{rs[0]['train_data']} -> {scene}" if row != "expert" else f"-> {scene}"
+        seeds = ", ".join(str(r["seed"]) for r in rs) if rs[0].get("seed") is not None else "-"
+        lines.append(f"| {POLICY_NAMES[policy]} | {data} | {seeds} | {' | '.join(cells)} | {avg} |")
+    lines += [f"| {name} | {setting} | - | {' | '.join(f'{x:.3f}' for x in rates)} | {avg:.2f} |"
+              for name, setting, rates, avg in PAPER_ROWS]
+    for (row, policy, scene), rs in groups.items():
+        if policy == "dtp" and (row, "baseline", scene) in groups:
+            base = np.mean([r["avg_len"] for r in groups[row, "baseline", scene]])
+            dtp = np.mean([r["avg_len"] for r in rs])
+            lines.append(f"\n{row}: DTP Avg. Len. {dtp:.2f} / baseline {base:.2f} = "
+                         + (f"{dtp / base:.2f}x" if base > 0 else "baseline completes nothing"))
+    categories = sorted({c for rs in groups.values() for r in rs for c in r["per_category"]})
+    lines += ["\nsuccess per category (attempted subtasks, mean over seeds):\n",
+              "| method | data | " + " | ".join(categories) + " |", "| --- | --- |" + " --- |" * len(categories)]
+    for (row, policy, scene), rs in groups.items():
+        rate = lambda c: np.mean([r["per_category"][c]["rate"] for r in rs if c in r["per_category"]])  # noqa: E731
+        cells = [f"{rate(c):.2f}" if any(c in r["per_category"] for r in rs) else "-" for c in categories]
+        lines.append(f"| {POLICY_NAMES[policy]} | {row}, {scene} | " + " | ".join(cells) + " |")
+    commits = sorted({r.get("commit", "?") for rs in groups.values() for r in rs})
+    return "\n".join(lines + [f"\ncommits: {', '.join(commits)}"])
+
+
+def plot_table2(groups, path):
+    """SR@1..5 per row, the DTP against the baseline (mean, the seeds' min-max shaded), the expert dashed, the DTP
+    given the expert's path as a star at 1. Returns path."""
+    rows = [row for row in ROW_ORDER[:-1] if any(key[0] == row for key in groups)]
+    fig, axes = plt.subplots(1, max(1, len(rows)), figsize=(3.6 * max(1, len(rows)), 3.3), squeeze=False)
+    for ax, row in zip(axes[0], rows):
+        for (r_row, policy, scene), rs in groups.items():
+            rates = np.array([r["success_rates"] for r in rs])
+            if policy == "expert" and any(k[0] == row and k[2] == scene for k in groups if k[1] != "expert"):
+                ax.plot(range(1, 6), rates.mean(0), "--", color="grey", label="expert")
+            elif r_row == row and policy == "dtp_expert_path":
+                ax.plot([1], [rates.mean()], "*", color="C1", ms=11, label="DTP, expert's path")
+            elif r_row == row:
+                color, x = ("C1" if policy == "dtp" else "C0"), range(1, 6)
+                ax.plot(x, rates.mean(0), "o-", color=color, label=f"{POLICY_NAMES[policy].split(' (')[0]} ({len(rs)} seed{'s' * (len(rs) > 1)})")
+                ax.fill_between(x, rates.min(0), rates.max(0), color=color, alpha=0.2)
+        key = next(k for k in groups if k[0] == row)
+        ax.set(title=f"{row}: {groups[key][0]['train_data']} -> {key[2]}", xticks=range(1, 6),
+               xlabel="tasks completed in a row", ylim=(0, 1.02))
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    axes[0][0].set_ylabel("success rate")
+    save_figure(fig, path)
+    return path
+
+
 def plot_generated(generated, path):
     """PolicyAgent.generated's (rgb, instruction, plan) -> each plan on its frame (start green, end red) at path."""
     rows, cols = (len(generated) + 3) // 4, min(len(generated), 4)
@@ -280,7 +367,19 @@ def main(argv=None):
     parser.add_argument("--gif", default=None, help="save a rollout GIF of the first chain here")
     parser.add_argument("--device", default="auto", help="auto (cuda, mps, cpu), or force one")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1: fastest at batch 1)")
+    parser.add_argument("--table", nargs="+", metavar="JSON", help="instead: print the results table of tools/table2.py's "
+                        "result files (docs/results/*.json)")
+    parser.add_argument("--figure", help="with --table: also draw SR@1..5 per row here (docs/table2.png)")
     args = parser.parse_args(argv)
+    if args.table:
+        try:
+            groups = load_results(args.table)
+        except sim.FileError as err:
+            raise SystemExit(f"error: {err}") from None
+        print(results_table(groups))
+        if args.figure:
+            print(f"wrote {plot_table2(groups, args.figure)}")
+        return groups
     if args.chains < 1 or args.replan < 0:
         parser.error(f"--chains must be >= 1 and --replan >= 0 (got {args.chains} and {args.replan})")
     torch.set_num_threads(args.threads)  # batch 1: a second thread's hand-off costs more than its share of the work

@@ -1149,3 +1149,51 @@ def test_diagnosis_picks_chains_by_their_first_task():
     picked = diagnose.per_category(3, diagnose.VALIDATION_SEED_OFFSET)  # 3 first subtasks of every category
     categories = [sim.TASKS[sim.sample_chain(diagnose.VALIDATION_SEED_OFFSET + i).tasks[0]].category for i in picked]
     assert picked == sorted(picked) and sorted(categories) == sorted(sim.CATEGORIES * 3)
+
+
+def _result(row, policy, seed, rates, avg_len, scene="A"):
+    """A hand-made result file of tools/table2.py: the fields the table reads."""
+    return {"row": row, "preset": "tiny", "policy": policy, "seed": seed, "train_data": "40 chains, A",
+            "eval_scene": scene, "n_chains": 100, "success_rates": rates, "avg_len": avg_len, "commit": "abc1234",
+            "per_category": {"lift": {"attempts": 4, "successes": seed + 1, "rate": (seed + 1) / 4}}}
+
+
+def test_the_results_table_is_built_from_result_files(tmp_path):
+    import json
+    import evaluate
+    files = []
+    for name, r in {"dtp_s0": _result("A-A", "dtp", 0, [0.8, 0.6, 0.4, 0.2, 0.1], 2.1),
+                    "dtp_s1": _result("A-A", "dtp", 1, [0.6, 0.4, 0.2, 0.1, 0.0], 1.3),
+                    "baseline_s0": _result("A-A", "baseline", 0, [0.3, 0.1, 0.0, 0.0, 0.0], 0.4)}.items():
+        files.append(tmp_path / f"{name}.json")
+        files[-1].write_text(json.dumps(r))
+    table = evaluate.results_table(evaluate.load_results(files)).splitlines()
+    # by hand: the mean over the two seeds, their min-max in brackets; a single seed's value alone
+    assert "| DTP (no pre-training) | 40 chains, A -> A | 0, 1 | 0.700 (0.600-0.800) | 0.500 (0.400-0.600) | " \
+           "0.300 (0.200-0.400) | 0.150 (0.100-0.200) | 0.050 (0.000-0.100) | 1.70 (1.30-2.10) |" in table
+    assert "| GR-1 baseline (no pre-training) | 40 chains, A -> A | 0 | 0.300 | 0.100 | 0.000 | 0.000 | 0.000 | 0.40 |" in table
+    assert table.index(next(l for l in table if l.startswith("| GR-1 baseline (no"))) < \
+        table.index(next(l for l in table if l.startswith("| DTP (no")))  # the baseline first, as the paper's table
+    assert "A-A: DTP Avg. Len. 1.70 / baseline 0.40 = 4.25x" in table
+    assert "| DTP (no pre-training) | A-A, A | 0.38 |" in table  # lift: 1/4 and 2/4 -> 0.375
+    assert any(l.startswith("| DTP (the paper's) | ABC -> D | - | 0.869 ") for l in table)  # quoted for scale
+    assert evaluate.main(["--table", *map(str, files), "--figure", str(tmp_path / "t.png")])
+    assert (tmp_path / "t.png").stat().st_size > 0
+    (tmp_path / "bad.json").write_text('{"row": "A-A"}')
+    with pytest.raises(SystemExit, match="bad.json is not a result file"):
+        evaluate.main(["--table", str(tmp_path / "bad.json")])
+
+
+def test_table2_rows_plan_the_papers_settings():
+    table2 = _tool("table2")
+    jobs = {j.name: j for j in table2.plan_jobs("10pct", "tiny", [0, 1], 100, "/w", threads=2)}
+    assert "--n_chains=4" in jobs["dtm"].cmd and jobs["dtm"].threads == 2  # a tenth of the tiny preset's 40 chains
+    assert not any(name.startswith("oracle") for name in jobs)  # the expert's-path row belongs to A-A
+    for s in (0, 1):  # each seed: both policies from the row's DTM, each evaluated after its own training
+        assert jobs[f"dtp_s{s}"].needs == ("dtm",) and f"--seed={s}" in jobs[f"dtp_s{s}"].cmd
+        assert "--no-traj" in jobs[f"baseline_s{s}"].cmd and jobs[f"eval_baseline_s{s}"].needs == (f"baseline_s{s}",)
+        assert jobs[f"eval_dtp_s{s}"].cwd == f"/w/seed{s}"
+    unseen = {j.name: j for j in table2.plan_jobs("ABC-D", "tiny", [0], 100, "/w", threads=2)}
+    assert "--scenes=A,B,C" in unseen["dtm"].cmd and "--n_chains=40" in unseen["dtm"].cmd
+    assert all(j.cmd[j.cmd.index("--scene") + 1] == "D" for j in unseen.values() if "--scene" in j.cmd)
+    assert "oracle_s0" in {j.name for j in table2.plan_jobs("A-A", "tiny", [0], 100, "/w", threads=2)}
