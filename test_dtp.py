@@ -1197,3 +1197,21 @@ def test_table2_rows_plan_the_papers_settings():
     assert "--scenes=A,B,C" in unseen["dtm"].cmd and "--n_chains=40" in unseen["dtm"].cmd
     assert all(j.cmd[j.cmd.index("--scene") + 1] == "D" for j in unseen.values() if "--scene" in j.cmd)
     assert "oracle_s0" in {j.name for j in table2.plan_jobs("A-A", "tiny", [0], 100, "/w", threads=2)}
+
+
+def test_table2_jobs_wait_for_their_needs_skip_what_exists_and_stop_at_a_failure(tmp_path):
+    import sys
+    table2 = _tool("table2")
+    write = lambda name, check="": [sys.executable, "-c", f"import os; assert {check or 'True'}; open('{name}', 'w').write('x')"]  # noqa: E731
+    out = lambda name: str(tmp_path / name)  # noqa: E731
+    (tmp_path / "c").write_text("made by an earlier run")
+    jobs = [table2.Job("a", "dtm", write("a"), str(tmp_path), out("a")),
+            table2.Job("b", "expert", write("b", "os.path.exists('a')"), str(tmp_path), out("b"), needs=("a",)),
+            table2.Job("c", "expert", write("c"), str(tmp_path), out("c"))]
+    done = []
+    table2.run(jobs, 2, {"dtm": 1, "expert": 1}, lambda job, seconds: done.append(job.name))
+    assert done == ["a", "b"] and (tmp_path / "c").read_text() == "made by an earlier run"  # c was skipped
+    failing = [table2.Job("d", "dtm", write("d", "False"), str(tmp_path), out("d"))]
+    with pytest.raises(SystemExit, match="job d failed .*d.log"):
+        table2.run(failing, 1, {"dtm": 1}, lambda job, seconds: None)
+    assert not (tmp_path / "d").exists()

@@ -20,6 +20,7 @@ import dataclasses
 import datetime
 import json
 import os
+import pathlib
 import platform
 import subprocess
 import sys
@@ -119,7 +120,7 @@ def machine():
 
 def write_result(job, row, preset, seconds, results_dir, meta):
     """The job's evaluation JSON -> docs/results/<preset>_<row>_<policy>[_s<seed>].json, without per-chain lists."""
-    r = json.loads(open(job.output).read())
+    r = json.loads(pathlib.Path(job.output).read_text())
     policy, _, seed = job.name.removeprefix("eval_").partition("_s")
     policy = {"oracle": "dtp_expert_path"}.get(policy, policy)
     spec = ROWS[row]
@@ -203,7 +204,7 @@ def main(argv=None):
         elif job.kind == "expert":
             spec = ROWS[args.row]
             out = os.path.join(args.results, f"expert_{spec.eval_scene}.json")
-            r = json.loads(open(job.output).read())
+            r = json.loads(pathlib.Path(job.output).read_text())
             evaluate.write_json({"row": "expert", "policy": "expert", "eval_scene": spec.eval_scene,
                                  "n_chains": r["n_chains"], "success_rates": r["success_rates"], "avg_len": r["avg_len"],
                                  "per_category": r["per_category"], "seconds": {"expert": round(s)}, **meta}, out)
