@@ -1188,7 +1188,7 @@ def test_table2_rows_plan_the_papers_settings():
     table2 = _tool("table2")
     jobs = {j.name: j for j in table2.plan_jobs("10pct", "tiny", [0, 1], 100, "/w", threads=2)}
     assert "--n_chains=4" in jobs["dtm"].cmd and jobs["dtm"].threads == 2  # a tenth of the tiny preset's 40 chains
-    assert not any(name.startswith("oracle") for name in jobs)  # the expert's-path row belongs to A-A
+    assert jobs["oracle_s1"].needs == ("dtp_s1",) and "oracle" in jobs["oracle_s1"].cmd  # the expert's path, same policy
     for s in (0, 1):  # each seed: both policies from the row's DTM, each evaluated after its own training
         assert jobs[f"dtp_s{s}"].needs == ("dtm",) and f"--seed={s}" in jobs[f"dtp_s{s}"].cmd
         assert "--no-traj" in jobs[f"baseline_s{s}"].cmd and jobs[f"eval_baseline_s{s}"].needs == (f"baseline_s{s}",)
@@ -1196,7 +1196,6 @@ def test_table2_rows_plan_the_papers_settings():
     unseen = {j.name: j for j in table2.plan_jobs("ABC-D", "tiny", [0], 100, "/w", threads=2)}
     assert "--scenes=A,B,C" in unseen["dtm"].cmd and "--n_chains=40" in unseen["dtm"].cmd
     assert all(j.cmd[j.cmd.index("--scene") + 1] == "D" for j in unseen.values() if "--scene" in j.cmd)
-    assert "oracle_s0" in {j.name for j in table2.plan_jobs("A-A", "tiny", [0], 100, "/w", threads=2)}
 
 
 def test_table2_jobs_wait_for_their_needs_skip_what_exists_and_stop_at_a_failure(tmp_path):

@@ -9,9 +9,9 @@ expert, and writes the row's numbers to docs/results/ as small JSON files, one p
 
 The rows share one recipe. Collection and the DTM (one per row) come first, with all cores; then the
 DTP and the baseline of every seed, and their 100-chain evaluations, run as one-thread jobs side by side
-(`--jobs`, 2 for a 2-core machine). A-A also plays the DTP with the expert's own path on the same first
-subtasks (tools/diagnose.py's oracle: what the DTM's plans cost), and every row the expert on its
-evaluation scene (the upper bound). Work happens in rows/<preset>/<row>/ (logs in its logs/): a job whose
+(`--jobs`, 2 for a 2-core machine). Each row also plays the DTP with the expert's own path on the same first
+subtasks (tools/diagnose.py's oracle: what the DTM's plans cost) and the expert on its evaluation scene (the
+upper bound). Work happens in rows/<preset>/<row>/ (logs in its logs/): a job whose
 output is there already is skipped, so running the command again after an interruption carries on, a
 killed training job from its last checkpoint (train.py --resume). Delete the folder to start a row again.
 """
@@ -88,11 +88,10 @@ def plan_jobs(row, preset, seeds, chains, work, threads):
                             [py, script("evaluate.py"), "--policy", policy, "--chains", str(chains), "--scene",
                              spec.eval_scene, "--json", f"runs/eval_{policy}.json"], cwd,
                             os.path.join(cwd, "runs", f"eval_{policy}.json"), (f"{policy}_s{s}",)))
-        if row == "A-A":  # the DTM's cost: the same first subtasks given the expert's own path
-            jobs.append(Job(f"oracle_s{s}", "oracle", [py, script("tools/diagnose.py"), "--trajectory", "oracle", "--chains",
-                                                       str(chains), "--scene", spec.eval_scene, "--json",
-                                                       "runs/eval_oracle.json"], cwd,
-                            os.path.join(cwd, "runs", "eval_oracle.json"), (f"dtp_s{s}",)))
+        # the DTM's cost: the same first subtasks given the expert's own path (in A-A's table; in the others, a diagnosis)
+        jobs.append(Job(f"oracle_s{s}", "oracle", [py, script("tools/diagnose.py"), "--trajectory", "oracle", "--chains",
+                                                   str(chains), "--scene", spec.eval_scene, "--json", "runs/eval_oracle.json"],
+                        cwd, os.path.join(cwd, "runs", "eval_oracle.json"), (f"dtp_s{s}",)))
     return jobs
 
 
