@@ -50,6 +50,9 @@ ESTIMATE_S = {"tiny": dict(dtm=600, dtp=220, baseline=160, eval_dtp=300, eval_ba
               "table2": dict(dtm=1800, dtp=1400, baseline=1100, eval_dtp=450, eval_baseline=300, oracle=400, expert=80)}
 
 
+RESULT_KINDS = ("eval_dtp", "eval_baseline", "oracle", "expert")  # the jobs whose numbers go to docs/results/
+
+
 @dataclasses.dataclass
 class Job:
     name: str  # also its log file's name
@@ -117,19 +120,31 @@ def machine():
             f"{'cuda' if torch.cuda.is_available() else 'no GPU'}")
 
 
-def write_result(job, row, preset, seconds, results_dir, meta):
-    """The job's evaluation JSON -> docs/results/<preset>_<row>_<policy>[_s<seed>].json, without per-chain lists."""
-    r = json.loads(pathlib.Path(job.output).read_text())
-    policy, _, seed = job.name.removeprefix("eval_").partition("_s")
+def result_path(job, row, preset, results_dir):
+    """Where an evaluation job's numbers go: docs/results/<preset>_<row>_<policy>_s<seed>.json, expert_<scene>.json.
+    Returns (path, policy, seed)."""
+    if job.kind == "expert":
+        return os.path.join(results_dir, f"expert_{ROWS[row].eval_scene}.json"), "expert", None
+    policy, seed = job.name.removeprefix("eval_").rsplit("_s", 1)
     policy = {"oracle": "dtp_expert_path"}.get(policy, policy)
+    return os.path.join(results_dir, f"{preset}_{row}_{policy}_s{seed}.json"), policy, int(seed)
+
+
+def write_result(job, row, preset, seconds, results_dir, meta):
+    """The job's evaluation JSON -> result_path's small file (no per-chain lists). Returns its path."""
+    r = json.loads(pathlib.Path(job.output).read_text())
+    path, policy, seed = result_path(job, row, preset, results_dir)
     spec = ROWS[row]
-    out = {"row": row, "preset": preset, "policy": policy, "seed": int(seed) if seed else None,
+    if policy == "expert":
+        return evaluate.write_json({"row": "expert", "policy": "expert", "eval_scene": spec.eval_scene,
+                                    "n_chains": r["n_chains"], "success_rates": r["success_rates"], "avg_len": r["avg_len"],
+                                    "per_category": r["per_category"], "seconds": seconds, **meta}, path)
+    out = {"row": row, "preset": preset, "policy": policy, "seed": seed,
            "train_data": f"{n_chains(row, preset)} chains, {''.join(spec.scenes)}", "eval_scene": spec.eval_scene,
            "paper_setting": spec.paper,
            "n_chains": r.get("n_chains", r.get("n")), "success_rates": r.get("success_rates", [r.get("sr1")]),
            "avg_len": r.get("avg_len"), "per_category": r["per_category"], "seconds": seconds, **meta}
-    name = f"{preset}_{row}_{policy}" + (f"_s{seed}" if seed else "") + ".json"
-    return evaluate.write_json(out, os.path.join(results_dir, name))
+    return evaluate.write_json(out, path)
 
 
 def run(jobs, workers, estimate, on_done):
@@ -195,21 +210,17 @@ def main(argv=None):
     seconds, t0 = {}, time.time()
 
     def on_done(job, s):
-        seconds[job.name] = round(s)
-        if job.kind in ("eval_dtp", "eval_baseline", "oracle"):
-            policy, seed = {"oracle": "dtp"}.get(job.kind, job.kind.removeprefix("eval_")), job.name.rsplit("_s", 1)[1]
-            parts = {k: seconds.get(k) for k in ("dtm", f"{policy}_s{seed}", job.name)}  # None: done by an earlier run
+        seconds[job.name] = round(s) if s is not None else None
+        if job.kind in RESULT_KINDS:
+            trained = {"oracle": "dtp", "eval_dtp": "dtp", "eval_baseline": "baseline"}.get(job.kind)
+            names = ["dtm", job.name] + ([f"{trained}_s{job.name.rsplit('_s', 1)[1]}"] if trained else [])
+            parts = {k: seconds.get(k) for k in names}  # None: done by an earlier run of the command
             print(f"  wrote {write_result(job, args.row, args.preset, parts, args.results, meta)}", flush=True)
-        elif job.kind == "expert":
-            spec = ROWS[args.row]
-            out = os.path.join(args.results, f"expert_{spec.eval_scene}.json")
-            r = json.loads(pathlib.Path(job.output).read_text())
-            evaluate.write_json({"row": "expert", "policy": "expert", "eval_scene": spec.eval_scene,
-                                 "n_chains": r["n_chains"], "success_rates": r["success_rates"], "avg_len": r["avg_len"],
-                                 "per_category": r["per_category"], "seconds": {"expert": round(s)}, **meta}, out)
-            print(f"  wrote {out}", flush=True)
 
     run(jobs, args.jobs, ESTIMATE_S[args.preset], on_done)
+    for job in jobs:  # evaluations an earlier run finished but did not write up (interrupted, or results deleted)
+        if job.kind in RESULT_KINDS and not os.path.exists(result_path(job, args.row, args.preset, args.results)[0]):
+            on_done(job, None)
     print(f"row {args.row} done in {(time.time() - t0) / 60:.1f} min; "
           f"python evaluate.py --table {os.path.relpath(args.results)}/*.json")
 
