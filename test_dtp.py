@@ -1214,3 +1214,26 @@ def test_table2_jobs_wait_for_their_needs_skip_what_exists_and_stop_at_a_failure
     with pytest.raises(SystemExit, match="job d failed .*d.log"):
         table2.run(failing, 1, {"dtm": 1}, lambda job, seconds: None)
     assert not (tmp_path / "d").exists()
+
+
+def test_table2_writes_results_the_table_reads(tmp_path):
+    import json
+    import evaluate
+    table2 = _tool("table2")
+    jobs = {j.name: j for j in table2.plan_jobs("ABC-D", "tiny", [1], 100, str(tmp_path), threads=1)}
+    category = {"lift": {"attempts": 2, "successes": 1, "rate": 0.5}}
+    made = {"eval_dtp_s1": {"n_chains": 100, "success_rates": [0.5, 0.2, 0.1, 0.0, 0.0], "avg_len": 0.8},
+            "oracle_s1": {"n": 100, "sr1": 0.7},  # tools/diagnose.py's JSON: first subtasks only
+            "expert": {"n_chains": 100, "success_rates": [1.0] * 5, "avg_len": 5.0}}
+    for name, r in made.items():
+        os.makedirs(os.path.dirname(jobs[name].output), exist_ok=True)
+        open(jobs[name].output, "w").write(json.dumps({**r, "per_category": category, "chains": [0] * 100}))
+    paths = [table2.write_result(jobs[name], "ABC-D", "tiny", {"dtm": 1}, str(tmp_path / "results"), {"commit": "c"})
+             for name in made]
+    assert sorted(os.path.basename(p) for p in paths) == ["expert_D.json", "tiny_ABC-D_dtp_expert_path_s1.json",
+                                                          "tiny_ABC-D_dtp_s1.json"]
+    assert "chains" not in json.loads(open(paths[0]).read())  # small files: no per-chain lists
+    table = evaluate.results_table(evaluate.load_results(paths))
+    assert "| DTP (no pre-training) | 40 chains, ABC -> D | 1 | 0.500 | 0.200 | 0.100 | 0.000 | 0.000 | 0.80 |" in table
+    assert "| DTP given the expert's path (first subtasks) | 40 chains, ABC -> D | 1 | 0.700 | - | - | - | - | - |" in table
+    assert "| scripted expert (upper bound) | -> D | - | 1.000 |" in table
