@@ -257,7 +257,7 @@ def spread(values, digits):
 
 def results_table(groups):
     """The README's results table (markdown) from load_results' groups: tasks completed in a row 1..5 and Avg. Len.,
-    the mean and min-max over seeds; then the DTP/baseline ratio per row, the success per category, the paper's rows."""
+    the mean and min-max over seeds, the paper's rows below for scale."""
     lines = ["| method | data | seeds | 1 | 2 | 3 | 4 | 5 | Avg. Len. |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for (row, policy, scene), rs in groups.items():
         rates = np.array([r["success_rates"] for r in rs])  # (seeds, 5), or (seeds, 1): first subtasks only
@@ -268,11 +268,18 @@ def results_table(groups):
         lines.append(f"| {POLICY_NAMES[policy]} | {data} | {seeds} | {' | '.join(cells)} | {avg} |")
     lines += [f"| {name} | {setting} | - | {' | '.join(f'{x:.3f}' for x in rates)} | {avg:.2f} |"
               for name, setting, rates, avg in PAPER_ROWS]
+    return "\n".join(lines)
+
+
+def results_details(groups):
+    """What the README reads the table with: the DTP/baseline ratio of Avg. Len. per row, the success per category
+    (mean over seeds), the commits the numbers come from."""
+    lines = []
     for (row, policy, scene), rs in groups.items():
         if policy == "dtp" and (row, "baseline", scene) in groups:
             base = np.mean([r["avg_len"] for r in groups[row, "baseline", scene]])
             dtp = np.mean([r["avg_len"] for r in rs])
-            lines.append(f"\n{row}: DTP Avg. Len. {dtp:.2f} / baseline {base:.2f} = "
+            lines.append(f"{row}: DTP Avg. Len. {dtp:.2f} / baseline {base:.2f} = "
                          + (f"{dtp / base:.2f}x" if base > 0 else "baseline completes nothing"))
     categories = sorted({c for rs in groups.values() for r in rs for c in r["per_category"]})
     lines += ["\nsuccess per category (attempted subtasks, mean over seeds):\n",
@@ -376,7 +383,7 @@ def main(argv=None):
             groups = load_results(args.table)
         except sim.FileError as err:
             raise SystemExit(f"error: {err}") from None
-        print(results_table(groups))
+        print(results_table(groups) + "\n\n" + results_details(groups))
         if args.figure:
             print(f"wrote {plot_table2(groups, args.figure)}")
         return groups

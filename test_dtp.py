@@ -1167,7 +1167,8 @@ def test_the_results_table_is_built_from_result_files(tmp_path):
                     "baseline_s0": _result("A-A", "baseline", 0, [0.3, 0.1, 0.0, 0.0, 0.0], 0.4)}.items():
         files.append(tmp_path / f"{name}.json")
         files[-1].write_text(json.dumps(r))
-    table = evaluate.results_table(evaluate.load_results(files)).splitlines()
+    groups = evaluate.load_results(files)
+    table = evaluate.results_table(groups).splitlines() + evaluate.results_details(groups).splitlines()
     # by hand: the mean over the two seeds, their min-max in brackets; a single seed's value alone
     assert "| DTP (no pre-training) | 40 chains, A -> A | 0, 1 | 0.700 (0.600-0.800) | 0.500 (0.400-0.600) | " \
            "0.300 (0.200-0.400) | 0.150 (0.100-0.200) | 0.050 (0.000-0.100) | 1.70 (1.30-2.10) |" in table
