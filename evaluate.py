@@ -246,6 +246,10 @@ def load_results(paths):
         except (OSError, ValueError, KeyError, TypeError) as err:
             raise sim.FileError(f"{path} is not a result file of tools/table2.py ({err}); remove it or run its row again")
         groups.setdefault(key, []).append(r)
+    presets = sorted({r["preset"] for rs in groups.values() for r in rs if r["row"] != "expert"})
+    if len(presets) > 1:
+        raise sim.FileError(f"the files hold rows of the presets {', '.join(presets)}; give one preset's files "
+                            f"(docs/results/{presets[0]}_*.json docs/results/expert_*.json)")
     return dict(sorted(groups.items(), key=lambda kv: (ROW_ORDER.index(kv[0][0]), list(POLICY_NAMES).index(kv[0][1]))))
 
 

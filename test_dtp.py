@@ -1180,6 +1180,9 @@ def test_the_results_table_is_built_from_result_files(tmp_path):
     assert any(l.startswith("| DTP (the paper's) | ABC -> D | - | 0.869 ") for l in table)  # quoted for scale
     assert evaluate.main(["--table", *map(str, files), "--figure", str(tmp_path / "t.png")])
     assert (tmp_path / "t.png").stat().st_size > 0
+    (tmp_path / "other.json").write_text(json.dumps({**_result("A-A", "dtp", 2, [0.5] * 5, 2.5), "preset": "table2"}))
+    with pytest.raises(SystemExit, match="presets table2, tiny; give one preset's files"):
+        evaluate.main(["--table", *map(str, files), str(tmp_path / "other.json")])
     (tmp_path / "bad.json").write_text('{"row": "A-A"}')
     with pytest.raises(SystemExit, match="bad.json is not a result file"):
         evaluate.main(["--table", str(tmp_path / "bad.json")])
