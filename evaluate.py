@@ -240,7 +240,7 @@ def load_results(paths):
     for path in paths:
         try:
             r = json.loads(pathlib.Path(path).read_text())
-            key = (r["row"], r["policy"], r["eval_scene"])
+            key, _ = (r["row"], r["policy"], r["eval_scene"]), r["preset"] if r["row"] != "expert" else None
             if key[0] not in ROW_ORDER or key[1] not in POLICY_NAMES or len(r["success_rates"]) not in (1, 5):
                 raise KeyError("row, policy or success_rates")
         except (OSError, ValueError, KeyError, TypeError) as err:
