@@ -240,12 +240,13 @@ def load_results(paths):
     for path in paths:
         try:
             r = json.loads(pathlib.Path(path).read_text())
-            key, _ = (r["row"], r["policy"], r["eval_scene"]), r["preset"] if r["row"] != "expert" else None
-            if key[0] not in ROW_ORDER or key[1] not in POLICY_NAMES or len(r["success_rates"]) not in (1, 5):
-                raise KeyError("row, policy or success_rates")
-        except (OSError, ValueError, KeyError, TypeError) as err:
+            need = {"row", "policy", "eval_scene", "success_rates", "avg_len", "per_category"}
+            missing = need - r.keys() | ({"preset", "seed", "train_data"} - r.keys() if r.get("row") != "expert" else set())
+            if missing or r["row"] not in ROW_ORDER or r["policy"] not in POLICY_NAMES or len(r["success_rates"]) not in (1, 5):
+                raise ValueError(f"missing {', '.join(sorted(missing))}" if missing else "unknown row, policy or rates")
+        except (OSError, ValueError, TypeError, AttributeError) as err:
             raise sim.FileError(f"{path} is not a result file of tools/table2.py ({err}); remove it or run its row again")
-        groups.setdefault(key, []).append(r)
+        groups.setdefault((r["row"], r["policy"], r["eval_scene"]), []).append(r)
     presets = sorted({r["preset"] for rs in groups.values() for r in rs if r["row"] != "expert"})
     if len(presets) > 1:
         raise sim.FileError(f"the files hold rows of the presets {', '.join(presets)}; give one preset's files "
