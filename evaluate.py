@@ -255,9 +255,9 @@ def load_results(paths):
 
 
 def spread(values, digits):
-    """mean, and (min-max) when there is more than one value: the table's cells."""
-    mean = f"{np.mean(values):.{digits}f}"
-    return mean if len(values) == 1 else f"{mean} ({min(values):.{digits}f}-{max(values):.{digits}f})"
+    """mean, and (min-max) where the values differ: the table's cells."""
+    mean, low, high = (f"{x:.{digits}f}" for x in (np.mean(values), min(values), max(values)))
+    return mean if low == high else f"{mean} ({low}-{high})"
 
 
 def results_table(groups):
@@ -293,6 +293,14 @@ def results_details(groups):
         rate = lambda c: np.mean([r["per_category"][c]["rate"] for r in rs if c in r["per_category"]])  # noqa: E731
         cells = [f"{rate(c):.2f}" if any(c in r["per_category"] for r in rs) else "-" for c in categories]
         lines.append(f"| {POLICY_NAMES[policy]} | {row}, {scene} | " + " | ".join(cells) + " |")
+    lines += ["\nfirst subtasks per category (what SR@1 counts; successes / attempts over all seeds):\n",
+              "| method | data | " + " | ".join(categories) + " |", "| --- | --- |" + " --- |" * len(categories)]
+    for (row, policy, scene), rs in groups.items():
+        firsts = [r.get("first_per_category", r["per_category"] if policy == "dtp_expert_path" else None) for r in rs]
+        if all(firsts) and policy != "expert":
+            count = lambda c, key: sum(f[c][key] for f in firsts if c in f)  # noqa: E731
+            lines.append(f"| {POLICY_NAMES[policy]} | {row}, {scene} | " + " | ".join(
+                f"{count(c, 'successes')}/{count(c, 'attempts')}" for c in categories) + " |")
     commits = sorted({r.get("commit", "?") for rs in groups.values() for r in rs})
     return "\n".join(lines + [f"\ncommits: {', '.join(commits)}"])
 

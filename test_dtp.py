@@ -1231,7 +1231,9 @@ def test_table2_writes_results_the_table_reads(tmp_path):
             "expert": {"n_chains": 100, "success_rates": [1.0] * 5, "avg_len": 5.0}}
     for name, r in made.items():
         os.makedirs(os.path.dirname(jobs[name].output), exist_ok=True)
-        open(jobs[name].output, "w").write(json.dumps({**r, "per_category": category, "chains": [0] * 100}))
+        chains = [{"tasks": ["lift_red_block_table"] * 5, "success": [i < 50] + [False] * 4} for i in range(100)]
+        open(jobs[name].output, "w").write(json.dumps({**r, "per_category": category} |
+                                                      ({"chains": chains} if name != "oracle_s1" else {})))
     paths = [table2.write_result(jobs[name], "ABC-D", "tiny", {"dtm": 1}, str(tmp_path / "results"), {"commit": "c"})
              for name in made]
     assert sorted(os.path.basename(p) for p in paths) == ["expert_D.json", "tiny_ABC-D_dtp_expert_path_s1.json",
@@ -1241,3 +1243,6 @@ def test_table2_writes_results_the_table_reads(tmp_path):
     assert "| DTP (no pre-training) | 40 chains, ABC -> D | 1 | 0.500 | 0.200 | 0.100 | 0.000 | 0.000 | 0.80 |" in table
     assert "| DTP given the expert's path (first subtasks) | 40 chains, ABC -> D | 1 | 0.700 | - | - | - | - | - |" in table
     assert "| scripted expert (upper bound) | -> D | - | 1.000 |" in table
+    first = evaluate.results_details(evaluate.load_results(paths)).splitlines()
+    assert "| DTP (no pre-training) | ABC-D, D | 50/100 |" in first  # the chains' first subtasks: 50 of 100 lifts
+    assert "| DTP given the expert's path (first subtasks) | ABC-D, D | 1/2 |" in first  # its own per_category

@@ -144,6 +144,8 @@ def write_result(job, row, preset, seconds, results_dir, meta):
            "paper_setting": spec.paper,
            "n_chains": r.get("n_chains", r.get("n")), "success_rates": r.get("success_rates", [r.get("sr1")]),
            "avg_len": r.get("avg_len"), "per_category": r["per_category"], "seconds": seconds, **meta}
+    if "chains" in r:  # the chains' first subtasks, comparable with the expert's-path row's (SR@1 per category)
+        out["first_per_category"] = evaluate.success_table((c["tasks"][0], c["success"][0]) for c in r["chains"])[1]
     return evaluate.write_json(out, path)
 
 
