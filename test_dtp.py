@@ -1246,3 +1246,17 @@ def test_table2_writes_results_the_table_reads(tmp_path):
     first = evaluate.results_details(evaluate.load_results(paths)).splitlines()
     assert "| DTP (no pre-training) | ABC-D, D | 50/100 |" in first  # the chains' first subtasks: 50 of 100 lifts
     assert "| DTP given the expert's path (first subtasks) | ABC-D, D | 1/2 |" in first  # its own per_category
+
+
+def test_the_readme_table_is_the_table_command_on_docs_results():
+    import glob
+    import evaluate
+    here = os.path.dirname(os.path.abspath(__file__))
+    readme = open(os.path.join(here, "README.md")).read()
+    start, end = "<!-- table2: python evaluate.py --table docs/results/tiny_*.json docs/results/expert_*.json -->", \
+        "<!-- /table2 -->"
+    assert start in readme and end in readme, "the README's results table lost its markers"
+    shown = readme.split(start)[1].split(end)[0].strip()
+    files = sorted(glob.glob(os.path.join(here, "docs", "results", "tiny_*.json"))) + \
+        sorted(glob.glob(os.path.join(here, "docs", "results", "expert_*.json")))
+    assert shown == evaluate.results_table(evaluate.load_results(files)), "rebuild the README's table from docs/results/"

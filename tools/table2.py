@@ -45,9 +45,10 @@ class Row:
 ROWS = {"A-A": Row(("A",), 1.0, "A", "D -> D"),
         "ABC-D": Row(("A", "B", "C"), 1.0, "D", "ABC -> D"),
         "10pct": Row(("A",), 0.1, "A", "10 % ABCD -> D")}
-# Seconds one job takes on one busy core (the DTM: with all cores), measured on 2 cores; for the time estimate only.
-ESTIMATE_S = {"tiny": dict(dtm=600, dtp=220, baseline=160, eval_dtp=300, eval_baseline=220, oracle=300, expert=80),
-              "table2": dict(dtm=1800, dtp=1400, baseline=1100, eval_dtp=450, eval_baseline=300, oracle=400, expert=80)}
+# Seconds a job takes on 2 busy cores (the DTM alone, with both, collection included); for the time estimate only.
+# tiny: the rows of 2026-12-15; table2: its per-step costs times its steps, the evaluations guessed.
+ESTIMATE_S = {"tiny": dict(dtm=540, dtp=185, baseline=135, eval_dtp=160, eval_baseline=110, oracle=65, expert=100),
+              "table2": dict(dtm=1800, dtp=1330, baseline=1030, eval_dtp=300, eval_baseline=200, oracle=100, expert=100)}
 
 
 RESULT_KINDS = ("eval_dtp", "eval_baseline", "oracle", "expert")  # the jobs whose numbers go to docs/results/
