@@ -287,20 +287,25 @@ def results_details(groups):
             lines.append(f"{row}: DTP Avg. Len. {dtp:.2f} / baseline {base:.2f} = "
                          + (f"{dtp / base:.2f}x" if base > 0 else "baseline completes nothing"))
     categories = sorted({c for rs in groups.values() for r in rs for c in r["per_category"]})
-    lines += ["\nsuccess per category (attempted subtasks, mean over seeds):\n",
-              "| method | data | " + " | ".join(categories) + " |", "| --- | --- |" + " --- |" * len(categories)]
-    for (row, policy, scene), rs in groups.items():
-        rate = lambda c: np.mean([r["per_category"][c]["rate"] for r in rs if c in r["per_category"]])  # noqa: E731
-        cells = [f"{rate(c):.2f}" if any(c in r["per_category"] for r in rs) else "-" for c in categories]
-        lines.append(f"| {POLICY_NAMES[policy]} | {row}, {scene} | " + " | ".join(cells) + " |")
-    lines += ["\nfirst subtasks per category (what SR@1 counts; successes / attempts over all seeds):\n",
-              "| method | data | " + " | ".join(categories) + " |", "| --- | --- |" + " --- |" * len(categories)]
-    for (row, policy, scene), rs in groups.items():
-        firsts = [r.get("first_per_category", r["per_category"] if policy == "dtp_expert_path" else None) for r in rs]
-        if all(firsts) and policy != "expert":
-            count = lambda c, key: sum(f[c][key] for f in firsts if c in f)  # noqa: E731
-            lines.append(f"| {POLICY_NAMES[policy]} | {row}, {scene} | " + " | ".join(
-                f"{count(c, 'successes')}/{count(c, 'attempts')}" for c in categories) + " |")
+
+    def by_category(title, cells):  # cells(policy, results) -> one string per category, or None: no line
+        out = [f"\n{title}:\n", "| method | data | " + " | ".join(categories) + " |", "| --- | --- |" + " --- |" * len(categories)]
+        return out + [f"| {POLICY_NAMES[policy]} | {row}, {scene} | " + " | ".join(c) + " |"
+                      for (row, policy, scene), rs in groups.items() if (c := cells(policy, rs)) is not None]
+
+    def rates(policy, rs):  # the mean over seeds of the success rate of attempted subtasks
+        return [f"{np.mean([r['per_category'][c]['rate'] for r in rs if c in r['per_category']]):.2f}"
+                if any(c in r["per_category"] for r in rs) else "-" for c in categories]
+
+    def firsts(policy, rs):  # successes / attempts of the chains' first subtasks, summed over seeds
+        f = [r.get("first_per_category", r["per_category"] if policy == "dtp_expert_path" else None) for r in rs]
+        if policy == "expert" or not all(f):
+            return None
+        return [f"{sum(x[c]['successes'] for x in f if c in x)}/{sum(x[c]['attempts'] for x in f if c in x)}"
+                for c in categories]
+
+    lines += by_category("success per category (attempted subtasks, mean over seeds)", rates)
+    lines += by_category("first subtasks per category (what SR@1 counts; successes / attempts over all seeds)", firsts)
     commits = sorted({r.get("commit", "?") for rs in groups.values() for r in rs})
     return "\n".join(lines + [f"\ncommits: {', '.join(commits)}"])
 
@@ -319,7 +324,8 @@ def plot_table2(groups, path):
                 ax.plot([1], [rates.mean()], "*", color="C1", ms=11, label="DTP, expert's path")
             elif r_row == row:
                 color, x = ("C1" if policy == "dtp" else "C0"), range(1, 6)
-                ax.plot(x, rates.mean(0), "o-", color=color, label=f"{POLICY_NAMES[policy].split(' (')[0]} ({len(rs)} seed{'s' * (len(rs) > 1)})")
+                label = f"{POLICY_NAMES[policy].split(' (')[0]} ({len(rs)} seed{'s' * (len(rs) > 1)})"
+                ax.plot(x, rates.mean(0), "o-", color=color, label=label)
                 ax.fill_between(x, rates.min(0), rates.max(0), color=color, alpha=0.2)
         key = next(k for k in groups if k[0] == row)
         ax.set(title=f"{row}: {groups[key][0]['train_data']} -> {key[2]}", xticks=range(1, 6),
