@@ -218,7 +218,8 @@ def main(argv=None):
             trained = {"oracle": "dtp", "eval_dtp": "dtp", "eval_baseline": "baseline"}.get(job.kind)
             names = ["dtm", job.name] + ([f"{trained}_s{job.name.rsplit('_s', 1)[1]}"] if trained else [])
             parts = {k: seconds.get(k) for k in names}  # None: done by an earlier run of the command
-            print(f"  wrote {write_result(job, args.row, args.preset, parts, args.results, meta)}", flush=True)
+            elapsed = {"row_elapsed_s": round(time.time() - t0)}  # this command's wall time so far, its jobs included
+            print(f"  wrote {write_result(job, args.row, args.preset, parts, args.results, meta | elapsed)}", flush=True)
 
     run(jobs, args.jobs, ESTIMATE_S[args.preset], on_done)
     for job in jobs:  # evaluations an earlier run finished but did not write up (interrupted, or results deleted)
