@@ -1,19 +1,19 @@
-"""The paper's Table II in miniature (Section IV-B, the rows without pre-training): one command per row runs its
+"""The paper's Table II in miniature (Section IV-C, its ablation: the rows without pre-training): one command per row runs its
 collection, both stages for the DTP and the GR-1 baseline over the policy seeds, the evaluations and the
 expert, and writes the row's numbers to docs/results/ as small JSON files, one per policy and seed.
 
     python tools/table2.py --row A-A                    # 3 policy seeds of DTP and baseline, tiny preset
     python tools/table2.py --row ABC-D --seeds 0        # the unseen scene D, one seed
     python tools/table2.py --row 10pct --seeds 0        # a tenth of A-A's demonstration chains
-    python evaluate.py --table docs/results/*.json --figure docs/table2.png   # the README's table and figure
+    python evaluate.py --table docs/results/tiny_*.json docs/results/expert_*.json --figure docs/table2.png
 
 The rows share one recipe. Collection and the DTM (one per row) come first, with all cores; then the
 DTP and the baseline of every seed, and their 100-chain evaluations, run as one-thread jobs side by side
 (`--jobs`, 2 for a 2-core machine). Each row also plays the DTP with the expert's own path on the same first
 subtasks (tools/diagnose.py's oracle: what the DTM's plans cost) and the expert on its evaluation scene (the
-upper bound). Work happens in rows/<preset>/<row>/ (logs in its logs/): a job whose
-output is there already is skipped, so running the command again after an interruption carries on, a
-killed training job from its last checkpoint (train.py --resume). Delete the folder to start a row again.
+upper bound). Work happens in rows/<preset>/<row>/ (logs in its logs/): a job whose output is there already
+is skipped, so running the command again after an interruption carries on, a killed training job from its
+last checkpoint (train.py --resume). Delete the folder to start a row again.
 """
 import argparse
 import dataclasses
