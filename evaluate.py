@@ -5,6 +5,7 @@ the policy's p_{t:T} at test time, and the results table, JSON and pictures.
     python evaluate.py --chains 20                      # the DTP: runs/dtm.pt + runs/policy.pt
     python evaluate.py --chains 20 --policy baseline    # GR-1 without trajectories: runs/policy_baseline.pt
     python evaluate.py --chains 20 --policy expert      # the scripted expert, the upper bound
+    python evaluate.py --table docs/results/tiny_*.json docs/results/expert_*.json  # Table II (tools/table2.py's rows)
 
 The protocol is CALVIN's `evaluate_policy` (sim.run_chain): a chain of 5 subtasks starts from one reset
 into its sampled initial state, with no reset between subtasks; each subtask has a budget of control
@@ -12,7 +13,8 @@ steps, its task oracle is checked after every step, and the chain stops at the f
 the fraction of chains with at least i subtasks done, Avg. Len. the mean number done (`count_success`).
 
 Writes runs/eval_<policy>.json (the numbers), runs/eval_success.png (SR@1..5 of every policy so far),
-runs/eval_<policy>_trajectories.png (the DTM's plans on their frames) and, with --gif, a rollout GIF.
+runs/eval_<policy>_trajectories.png (the DTM's plans on their frames) and, with --gif, a rollout GIF; --table
+prints the paper's Table II (Sec. IV-C) from result files, mean and min-max over seeds, and --figure draws it.
 """
 import argparse
 import json
