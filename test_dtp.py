@@ -1173,11 +1173,11 @@ def test_the_results_table_is_built_from_result_files(tmp_path):
     assert "| DTP (no pre-training) | 40 chains, A -> A | 0, 1 | 0.700 (0.600-0.800) | 0.500 (0.400-0.600) | " \
            "0.300 (0.200-0.400) | 0.150 (0.100-0.200) | 0.050 (0.000-0.100) | 1.70 (1.30-2.10) |" in table
     assert "| GR-1 baseline (no pre-training) | 40 chains, A -> A | 0 | 0.300 | 0.100 | 0.000 | 0.000 | 0.000 | 0.40 |" in table
-    assert table.index(next(l for l in table if l.startswith("| GR-1 baseline (no"))) < \
-        table.index(next(l for l in table if l.startswith("| DTP (no")))  # the baseline first, as the paper's table
+    first = lambda prefix: next(i for i, line in enumerate(table) if line.startswith(prefix))  # noqa: E731
+    assert first("| GR-1 baseline (no") < first("| DTP (no")  # the baseline first, as in the paper's table
     assert "A-A: DTP Avg. Len. 1.70 / baseline 0.40 = 4.25x" in table
     assert "| DTP (no pre-training) | A-A, A | 0.38 |" in table  # lift: 1/4 and 2/4 -> 0.375
-    assert any(l.startswith("| DTP (the paper's) | ABC -> D | - | 0.869 ") for l in table)  # quoted for scale
+    assert any(line.startswith("| DTP (the paper's) | ABC -> D | - | 0.869 ") for line in table)  # quoted for scale
     assert evaluate.main(["--table", *map(str, files), "--figure", str(tmp_path / "t.png")])
     assert (tmp_path / "t.png").stat().st_size > 0
     (tmp_path / "other.json").write_text(json.dumps({**_result("A-A", "dtp", 2, [0.5] * 5, 2.5), "preset": "table2"}))
@@ -1205,7 +1205,8 @@ def test_table2_rows_plan_the_papers_settings():
 def test_table2_jobs_wait_for_their_needs_skip_what_exists_and_stop_at_a_failure(tmp_path):
     import sys
     table2 = _tool("table2")
-    write = lambda name, check="": [sys.executable, "-c", f"import os; assert {check or 'True'}; open('{name}', 'w').write('x')"]  # noqa: E731
+    def write(name, check="True"):  # a job that asserts `check`, then makes its output
+        return [sys.executable, "-c", f"import os; assert {check}; open('{name}', 'w').write('x')"]
     out = lambda name: str(tmp_path / name)  # noqa: E731
     (tmp_path / "c").write_text("made by an earlier run")
     jobs = [table2.Job("a", "dtm", write("a"), str(tmp_path), out("a")),
