@@ -169,11 +169,14 @@ def success_table(attempts):
 
 
 def summarise(chains, **extra):
-    """chains: {"n_done", "tasks", "success"} each; extra: fields to record beside them. Returns the results dict."""
+    """chains: {"n_done", "tasks", "success"} each; extra: fields to record beside them. Returns the results dict:
+    success per task and per category of the attempted subtasks, and per category of the first ones (what SR@1 counts)."""
     n_done = [c["n_done"] for c in chains]
     per_task, per_category = success_table((task, ok) for c in chains for task, ok in zip(c["tasks"], c["success"]))
+    first_per_category = success_table((c["tasks"][0], c["success"][0]) for c in chains)[1]
     return {"success_rates": count_success(n_done), "avg_len": float(np.mean(n_done)), "per_task": per_task,
-            "per_category": per_category, "n_chains": len(chains), **extra, "chains": chains}
+            "per_category": per_category, "first_per_category": first_per_category, "n_chains": len(chains), **extra,
+            "chains": chains}
 
 
 # 4. reporting ------------------------------------------------------------------------------------
@@ -300,8 +303,8 @@ def results_details(groups):
                 if any(c in r["per_category"] for r in rs) else "-" for c in categories]
 
     def firsts(policy, rs):  # successes / attempts of the chains' first subtasks, summed over seeds
-        f = [r.get("first_per_category", r["per_category"] if policy == "dtp_expert_path" else None) for r in rs]
-        if policy == "expert" or not all(f):
+        f = [r.get("first_per_category") for r in rs]
+        if not all(f):
             return None
         return [f"{sum(x[c]['successes'] for x in f if c in x)}/{sum(x[c]['attempts'] for x in f if c in x)}"
                 for c in categories]

@@ -1213,11 +1213,11 @@ def test_table2_jobs_wait_for_their_needs_skip_what_exists_and_stop_at_a_failure
             table2.Job("b", "expert", write("b", "os.path.exists('a')"), str(tmp_path), out("b"), needs=("a",)),
             table2.Job("c", "expert", write("c"), str(tmp_path), out("c"))]
     done = []
-    table2.run(jobs, 2, {"dtm": 1, "expert": 1}, lambda job, seconds: done.append(job.name))
+    table2.run(jobs, 2, {"dtm": 1, "expert": 1}, lambda job, seconds: done.append(job.name), str(tmp_path / "logs"))
     assert done == ["a", "b"] and (tmp_path / "c").read_text() == "made by an earlier run"  # c was skipped
     failing = [table2.Job("d", "dtm", write("d", "False"), str(tmp_path), out("d"))]
     with pytest.raises(SystemExit, match="job d failed .*d.log"):
-        table2.run(failing, 1, {"dtm": 1}, lambda job, seconds: None)
+        table2.run(failing, 1, {"dtm": 1}, lambda job, seconds: None, str(tmp_path / "logs"))
     assert not (tmp_path / "d").exists()
 
 
@@ -1227,14 +1227,15 @@ def test_table2_writes_results_the_table_reads(tmp_path):
     table2 = _tool("table2")
     jobs = {j.name: j for j in table2.plan_jobs("ABC-D", "tiny", [1], 100, str(tmp_path), threads=1)}
     category = {"lift": {"attempts": 2, "successes": 1, "rate": 0.5}}
-    made = {"eval_dtp_s1": {"n_chains": 100, "success_rates": [0.5, 0.2, 0.1, 0.0, 0.0], "avg_len": 0.8},
-            "oracle_s1": {"n": 100, "sr1": 0.7},  # tools/diagnose.py's JSON: first subtasks only
-            "expert": {"n_chains": 100, "success_rates": [1.0] * 5, "avg_len": 5.0}}
+    n_done = [3] * 10 + [2] * 10 + [1] * 30 + [0] * 50  # SR@1..5 0.5, 0.2, 0.1, 0, 0; Avg. Len. 0.8
+    chains = [{"n_done": n, "tasks": ["lift_red_block_table"] * 5, "success": [True] * n + [False]} for n in n_done]
+    made = {"eval_dtp_s1": evaluate.summarise(chains),  # evaluate.py's JSON
+            "oracle_s1": {"n_chains": 100, "success_rates": [0.7], "per_category": category,  # tools/diagnose.py's
+                          "first_per_category": category},
+            "expert": {"n_chains": 100, "success_rates": [1.0] * 5, "avg_len": 5.0, "per_category": category}}
     for name, r in made.items():
         os.makedirs(os.path.dirname(jobs[name].output), exist_ok=True)
-        chains = [{"tasks": ["lift_red_block_table"] * 5, "success": [i < 50] + [False] * 4} for i in range(100)]
-        open(jobs[name].output, "w").write(json.dumps({**r, "per_category": category} |
-                                                      ({"chains": chains} if name != "oracle_s1" else {})))
+        open(jobs[name].output, "w").write(json.dumps(r))
     paths = [table2.write_result(jobs[name], "ABC-D", "tiny", {"dtm": 1}, str(tmp_path / "results"), {"commit": "c"})
              for name in made]
     assert sorted(os.path.basename(p) for p in paths) == ["expert_D.json", "tiny_ABC-D_dtp_expert_path_s1.json",

@@ -142,9 +142,10 @@ def main(argv=None):
     evaluate.print_success(per_cat, "first subtasks per category")
     print(f"trajectory={args.trajectory} replan={args.replan}: first subtask done in {rate:.2f} of {len(attempts)} "
           f"chains (SR@1), {'validation' if args.validation else 'evaluation'} seeds")
-    if args.json:
+    if args.json:  # evaluate.py's keys: SR@1 only, and every subtask here is a first one
         evaluate.write_json({"trajectory": args.trajectory, "replan": args.replan, "seed_offset": offset,
-                             "sr1": rate, "n": len(attempts), "per_category": per_cat, "per_task": per_task}, args.json)
+                             "success_rates": [rate], "n_chains": len(attempts), "per_category": per_cat,
+                             "first_per_category": per_cat, "per_task": per_task}, args.json)
 
 
 if __name__ == "__main__":

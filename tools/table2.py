@@ -51,9 +51,6 @@ ESTIMATE_S = {"tiny": dict(dtm=540, dtp=185, baseline=135, eval_dtp=160, eval_ba
               "table2": dict(dtm=1800, dtp=1330, baseline=1030, eval_dtp=300, eval_baseline=200, oracle=100, expert=100)}
 
 
-RESULT_KINDS = ("eval_dtp", "eval_baseline", "oracle", "expert")  # the jobs whose numbers go to docs/results/
-
-
 @dataclasses.dataclass
 class Job:
     name: str  # also its log file's name
@@ -61,8 +58,11 @@ class Job:
     cmd: list  # argv, run in cwd
     cwd: str
     output: str  # the file the job makes: it is skipped when this exists
-    needs: tuple = ()  # names of jobs that must end first
+    needs: tuple = ()  # names of jobs that must end first (an evaluation's: the training it evaluates)
     threads: int = 1
+    seed: int = None  # a policy seed: cwd is work/seed<s>/, linked to the row's data and DTM (link_seed_folder)
+    result: str = ""  # the policy its numbers go to docs/results/ under ("": none)
+    resume: str = ""  # a training job's resume checkpoint: when it exists, the job carries on from it
 
 
 def n_chains(row, preset):
@@ -75,33 +75,32 @@ def plan_jobs(row, preset, seeds, chains, work, threads):
     data/ and runs/dtm.pt, so its two policies and evaluations find them as train.py and evaluate.py expect."""
     spec, py = ROWS[row], sys.executable
     script = lambda name: os.path.join(ROOT, name)  # noqa: E731
-    preset_args = ["--preset", preset]
-    jobs = [Job("dtm", "dtm", [py, script("train.py"), "--stage", "dtm", *preset_args, f"--n_chains={n_chains(row, preset)}",
-                               f"--scenes={','.join(spec.scenes)}"], work, os.path.join(work, "runs", "dtm.pt"),
-                threads=threads),
-            Job("expert", "expert", [py, script("evaluate.py"), "--policy", "expert", "--chains", str(chains), "--scene",
-                                     spec.eval_scene, "--runs", "runs", "--json", "runs/eval_expert.json"],
-                work, os.path.join(work, "runs", "eval_expert.json"), needs=("dtm",))]
+    on_chains = ["--chains", str(chains), "--scene", spec.eval_scene]  # the row's evaluation chains
+    runs = lambda cwd, name: os.path.join(cwd, "runs", name)  # noqa: E731
+    jobs = [Job("dtm", "dtm", [py, script("train.py"), "--stage", "dtm", "--preset", preset,
+                               f"--n_chains={n_chains(row, preset)}", f"--scenes={','.join(spec.scenes)}"], work,
+                runs(work, "dtm.pt"), threads=threads, resume=runs(work, "dtm_resume.pt")),
+            Job("expert", "expert", [py, script("evaluate.py"), "--policy", "expert", *on_chains, "--json",
+                                     "runs/eval_expert.json"], work, runs(work, "eval_expert.json"), ("dtm",),
+                result="expert")]
     for s in seeds:
         cwd = os.path.join(work, f"seed{s}")
-        for policy, flags in (("dtp", []), ("baseline", ["--no-traj"])):
-            checkpoint = "policy.pt" if policy == "dtp" else "policy_baseline.pt"
-            jobs.append(Job(f"{policy}_s{s}", policy, [py, script("train.py"), "--stage", "policy", *preset_args, *flags,
-                                                       f"--seed={s}"], cwd, os.path.join(cwd, "runs", checkpoint), ("dtm",)))
-            jobs.append(Job(f"eval_{policy}_s{s}", f"eval_{policy}",
-                            [py, script("evaluate.py"), "--policy", policy, "--chains", str(chains), "--scene",
-                             spec.eval_scene, "--json", f"runs/eval_{policy}.json"], cwd,
-                            os.path.join(cwd, "runs", f"eval_{policy}.json"), (f"{policy}_s{s}",)))
+        for policy, flags, checkpoint in (("dtp", [], "policy"), ("baseline", ["--no-traj"], "policy_baseline")):
+            jobs.append(Job(f"{policy}_s{s}", policy, [py, script("train.py"), "--stage", "policy", "--preset", preset,
+                                                       *flags, f"--seed={s}"], cwd, runs(cwd, f"{checkpoint}.pt"),
+                            ("dtm",), seed=s, resume=runs(cwd, f"{checkpoint}_resume.pt")))
+            jobs.append(Job(f"eval_{policy}_s{s}", f"eval_{policy}", [py, script("evaluate.py"), "--policy", policy,
+                                                                      *on_chains, "--json", f"runs/eval_{policy}.json"],
+                            cwd, runs(cwd, f"eval_{policy}.json"), (f"{policy}_s{s}",), seed=s, result=policy))
         # the DTM's cost: the same first subtasks given the expert's own path (in A-A's table; in the others, a diagnosis)
-        jobs.append(Job(f"oracle_s{s}", "oracle", [py, script("tools/diagnose.py"), "--trajectory", "oracle", "--chains",
-                                                   str(chains), "--scene", spec.eval_scene, "--json", "runs/eval_oracle.json"],
-                        cwd, os.path.join(cwd, "runs", "eval_oracle.json"), (f"dtp_s{s}",)))
+        jobs.append(Job(f"oracle_s{s}", "oracle", [py, script("tools/diagnose.py"), "--trajectory", "oracle", *on_chains,
+                                                   "--json", "runs/eval_oracle.json"], cwd, runs(cwd, "eval_oracle.json"),
+                        (f"dtp_s{s}",), seed=s, result="dtp_expert_path"))
     return jobs
 
 
-def link_seed_folder(work, seed):
-    """work/seed<s>/data -> ../data and work/seed<s>/runs/dtm.pt -> the row's, made once the DTM exists."""
-    cwd = os.path.join(work, f"seed{seed}")
+def link_seed_folder(cwd):
+    """A seed's folder cwd: cwd/data -> ../data and cwd/runs/dtm.pt -> the row's, made once the DTM exists."""
     os.makedirs(os.path.join(cwd, "runs"), exist_ok=True)
     for link, target in ((os.path.join(cwd, "data"), os.path.join("..", "data")),
                          (os.path.join(cwd, "runs", "dtm.pt"), os.path.join("..", "..", "runs", "dtm.pt"))):
@@ -122,53 +121,40 @@ def machine():
 
 
 def result_path(job, row, preset, results_dir):
-    """Where an evaluation job's numbers go: docs/results/<preset>_<row>_<policy>_s<seed>.json, expert_<scene>.json.
-    Returns (path, policy, seed)."""
-    if job.kind == "expert":
-        return os.path.join(results_dir, f"expert_{ROWS[row].eval_scene}.json"), "expert", None
-    policy, seed = job.name.removeprefix("eval_").rsplit("_s", 1)
-    policy = {"oracle": "dtp_expert_path"}.get(policy, policy)
-    return os.path.join(results_dir, f"{preset}_{row}_{policy}_s{seed}.json"), policy, int(seed)
+    """Where an evaluation job's numbers go: docs/results/<preset>_<row>_<policy>_s<seed>.json, or expert_<scene>.json."""
+    name = f"expert_{ROWS[row].eval_scene}" if job.result == "expert" else f"{preset}_{row}_{job.result}_s{job.seed}"
+    return os.path.join(results_dir, f"{name}.json")
 
 
 def write_result(job, row, preset, seconds, results_dir, meta):
-    """The job's evaluation JSON -> result_path's small file (no per-chain lists). Returns its path."""
-    r = json.loads(pathlib.Path(job.output).read_text())
-    path, policy, seed = result_path(job, row, preset, results_dir)
-    spec = ROWS[row]
-    if policy == "expert":
-        return evaluate.write_json({"row": "expert", "policy": "expert", "eval_scene": spec.eval_scene,
-                                    "n_chains": r["n_chains"], "success_rates": r["success_rates"], "avg_len": r["avg_len"],
-                                    "per_category": r["per_category"], "seconds": seconds, **meta}, path)
-    out = {"row": row, "preset": preset, "policy": policy, "seed": seed,
-           "train_data": f"{n_chains(row, preset)} chains, {''.join(spec.scenes)}", "eval_scene": spec.eval_scene,
-           "paper_setting": spec.paper,
-           "n_chains": r.get("n_chains", r.get("n")), "success_rates": r.get("success_rates", [r.get("sr1")]),
-           "avg_len": r.get("avg_len"), "per_category": r["per_category"], "seconds": seconds, **meta}
-    if "chains" in r:  # the chains' first subtasks, comparable with the expert's-path row's (SR@1 per category)
-        out["first_per_category"] = evaluate.success_table((c["tasks"][0], c["success"][0]) for c in r["chains"])[1]
-    return evaluate.write_json(out, path)
+    """The job's evaluation JSON (evaluate.py's or tools/diagnose.py's) -> result_path's small file, the numbers the
+    table reads without the per-chain lists. Returns its path."""
+    r, spec = json.loads(pathlib.Path(job.output).read_text()), ROWS[row]
+    out = {"row": "expert"} if job.result == "expert" else {
+        "row": row, "preset": preset, "seed": job.seed, "train_data": f"{n_chains(row, preset)} chains, "
+        f"{''.join(spec.scenes)}", "paper_setting": spec.paper}
+    out |= {"policy": job.result, "eval_scene": spec.eval_scene, "seconds": seconds, **meta,
+            **{k: r.get(k) for k in ("n_chains", "success_rates", "avg_len", "per_category", "first_per_category")}}
+    return evaluate.write_json(out, result_path(job, row, preset, results_dir))
 
 
-def run(jobs, workers, estimate, on_done):
-    """Run jobs with their needs met, at most `workers` at once, each with its threads; jobs whose output exists are
-    skipped. on_done(job, seconds) after each. Stops at the first failure, naming its log."""
+def run(jobs, workers, estimate, on_done, log_dir):
+    """Run jobs with their needs met, at most `workers` at once, each with its threads, logging to log_dir/<name>.log;
+    jobs whose output exists are skipped. on_done(job, seconds) after each. Stops at the first failure, naming its log."""
     left = [j for j in jobs if not os.path.exists(j.output)]
     for j in jobs:
         if os.path.exists(j.output):
             print(f"  skip {j.name}: {os.path.relpath(j.output, ROOT)} exists", flush=True)
     running, done, t0 = {}, {j.name for j in jobs if os.path.exists(j.output)}, time.time()
+    os.makedirs(log_dir, exist_ok=True)
     while left or running:
-        for j in [j for j in left if set(j.needs) <= done and len(running) < workers]:
+        for j in [j for j in left if set(j.needs) <= done]:
             if len(running) >= workers:
                 break
-            if j.kind in ("dtp", "baseline", "eval_dtp", "eval_baseline", "oracle"):
-                link_seed_folder(os.path.dirname(j.cwd), int(j.name.rsplit("_s", 1)[1]))
+            if j.seed is not None:
+                link_seed_folder(j.cwd)
             os.makedirs(os.path.join(j.cwd, "runs"), exist_ok=True)
-            log_dir = os.path.join(os.path.dirname(j.cwd) if "seed" in os.path.basename(j.cwd) else j.cwd, "logs")
-            os.makedirs(log_dir, exist_ok=True)
-            resume = os.path.join(j.cwd, "runs", os.path.basename(j.output).replace(".pt", "_resume.pt"))
-            cmd = j.cmd + (["--resume"] if j.kind in ("dtm", "dtp", "baseline") and os.path.exists(resume) else [])
+            cmd = j.cmd + (["--resume"] if j.resume and os.path.exists(j.resume) else [])
             env = dict(os.environ, OMP_NUM_THREADS=str(j.threads), MKL_NUM_THREADS=str(j.threads))
             log = open(os.path.join(log_dir, f"{j.name}.log"), "w")
             running[j.name] = (j, subprocess.Popen(cmd, cwd=j.cwd, env=env, stdout=log, stderr=subprocess.STDOUT), time.time(), log)
@@ -214,16 +200,14 @@ def main(argv=None):
 
     def on_done(job, s):
         seconds[job.name] = round(s) if s is not None else None
-        if job.kind in RESULT_KINDS:
-            trained = {"oracle": "dtp", "eval_dtp": "dtp", "eval_baseline": "baseline"}.get(job.kind)
-            names = ["dtm", job.name] + ([f"{trained}_s{job.name.rsplit('_s', 1)[1]}"] if trained else [])
-            parts = {k: seconds.get(k) for k in names}  # None: done by an earlier run of the command
+        if job.result:
+            parts = {k: seconds.get(k) for k in ("dtm", *job.needs, job.name)}  # None: done by an earlier run
             elapsed = {"row_elapsed_s": round(time.time() - t0)}  # this command's wall time so far, its jobs included
             print(f"  wrote {write_result(job, args.row, args.preset, parts, args.results, meta | elapsed)}", flush=True)
 
-    run(jobs, args.jobs, ESTIMATE_S[args.preset], on_done)
+    run(jobs, args.jobs, ESTIMATE_S[args.preset], on_done, os.path.join(work, "logs"))
     for job in jobs:  # evaluations an earlier run finished but did not write up (interrupted, or results deleted)
-        if job.kind in RESULT_KINDS and not os.path.exists(result_path(job, args.row, args.preset, args.results)[0]):
+        if job.result and not os.path.exists(result_path(job, args.row, args.preset, args.results)):
             on_done(job, None)
     print(f"row {args.row} done in {(time.time() - t0) / 60:.1f} min; "
           f"python evaluate.py --table {os.path.relpath(args.results)}/*.json")
