@@ -464,6 +464,23 @@ def test_recolouring_matches_pybullets_render_of_the_recoloured_scene():
     assert new_tokens.tolist() == [[7, 3, 1, 2, 0]]                          # red -> pink, blue -> red, pink -> blue
 
 
+def test_table_repainting_matches_pybullets_render_on_another_table():
+    """train.repaint_table on a rendered frame of each scene against PyBullet's own render of the same state with
+    another table colour: the same image, exactly, and the table is most of it."""
+    import train
+    paint = torch.tensor([[0.25, 0.80, 0.40]])
+    for scene in ("A", "D"):
+        env = sim.TabletopEnv(scene)
+        obs, _ = env.reset(seed=5)
+        truth = torch.from_numpy(env.camera.render(env.client, paint[0].tolist())).permute(2, 0, 1).float()  # (3, H, W)
+        env.close()
+        rgb = torch.from_numpy(obs["rgb_static"]).permute(2, 0, 1)[None].float() / 255
+        table = torch.tensor([sim.SCENE_LAYOUTS[scene]["table"][:3]])
+        out = train.repaint_table(rgb, table, paint)
+        assert torch.equal((out[0] * 255).round(), truth)                   # exactly PyBullet's pixels
+        assert (truth != rgb[0] * 255).any(0).float().mean() > 0.5           # the table top is most of the frame
+
+
 def test_overfitting_one_batch():
     torch.manual_seed(0)
     model = small_dtm()

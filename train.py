@@ -204,6 +204,17 @@ def recolour_blocks(rgb, tokens, perm, colours, colour_tokens):
     return out, new_tokens
 
 
+def repaint_table(rgb, table, paint):
+    """The DTM's second training augmentation (ours, not the paper's): the table top repainted in a random colour per
+    frame, so that the planner cannot tell the scene, and so where its fixtures stand, by the table's colour (trained
+    on A, B and C, it keyed D's layout on D's table and sent D's drawer plans to where A's drawer is). sim.py draws the
+    table as the background colour, exactly, wherever nothing else is. rgb (B, 3, I, I) in [0, 1]; table (B, 3) each
+    frame's table rgb in 0..1 as sim.SCENE_LAYOUTS gives it; paint (B, 3) the new colours in [0, 1] -> the new rgb."""
+    table = (table * 255).round().view(-1, 3, 1, 1)                       # (B, 3, 1, 1) the drawn uint8 value
+    is_table = ((rgb * 255).round() == table).all(1, keepdim=True)        # (B, 1, I, I)
+    return torch.where(is_table, paint.view(-1, 3, 1, 1).expand_as(rgb), rgb)
+
+
 def train_dtm(preset, overrides, device, resume=False):
     """Stage 1: label the demonstrations, train the DTM (Eq. 6), compare it with baselines, save it; returns the table."""
     if preset not in dtm.DTM_PRESETS:
@@ -231,6 +242,7 @@ def train_dtm(preset, overrides, device, resume=False):
     colours = torch.tensor([rgba[:3] for rgba in sim.BLOCK_COLOURS.values()], device=device)  # (C, 3)
     colour_tokens = torch.stack([vocab.encode(c)[0] for c in sim.BLOCK_COLOURS]).to(device)   # (C,) the words' ids
     rgb_all = torch.from_numpy(demos["rgb_static"]).permute(0, 3, 1, 2).to(device)  # (T, 3, I, I) uint8
+    table_of = torch.tensor([sim.SCENE_LAYOUTS[str(s)]["table"][:3] for s in demos["seg_scene"]], device=device)  # (S, 3)
     tokens_seg = torch.stack([vocab.encode(str(s)) for s in demos["seg_instruction"]]).to(device)  # (S, L)
     ntraj_t, frame_seg_t = torch.from_numpy(ntraj_all).to(device), torch.from_numpy(frame_seg).to(device)  # (T, N, 2), (T,)
     print(f"data: {path}: {len(ntraj_all)} frames, {len(seg_start)} segments, {len(chains)} chains; train {len(train_idx)} "
@@ -271,9 +283,12 @@ def train_dtm(preset, overrides, device, resume=False):
     done = load_training_state(resume_path, config, parts, generator, "python train.py --stage dtm") if resume else 0
     t0, losses = time.time(), []
     for step in range(done + 1, config.steps + 1):
-        rgb, tokens, ntraj = batch(train_idx[torch.randint(len(train_idx), (config.batch_size,), generator=generator)])
+        idx = train_idx[torch.randint(len(train_idx), (config.batch_size,), generator=generator)]
+        rgb, tokens, ntraj = batch(idx)
         perm = torch.rand((len(rgb), len(colours)), generator=generator).argsort(1).to(device)  # (B, C)
         rgb, tokens = recolour_blocks(rgb, tokens, perm, colours, colour_tokens)  # only the word tells which block
+        paint = (0.2 + 0.7 * torch.rand((len(rgb), 3), generator=generator)).to(device)  # (B, 3)
+        rgb = repaint_table(rgb, table_of[frame_seg_t[torch.as_tensor(idx, device=device)]], paint)  # nor the table which scene
         loss = model.loss(rgb, tokens, ntraj)
         check_finite(step, {"loss": loss})
         optimiser.zero_grad(set_to_none=True)
