@@ -1238,6 +1238,25 @@ def test_table2_jobs_wait_for_their_needs_skip_what_exists_and_stop_at_a_failure
     assert not (tmp_path / "d").exists()
 
 
+def test_table2_marks_a_commit_dirty_for_code_changes_not_for_its_own_results(tmp_path, monkeypatch):
+    import subprocess
+    table2 = _tool("table2")
+    git = lambda *a: subprocess.run(["git", "-c", "user.name=t", "-c", "user.email=t@t", *a], cwd=tmp_path,  # noqa: E731
+                                    check=True, capture_output=True, text=True).stdout.strip()
+    git("init", "-q")
+    (tmp_path / "docs" / "results").mkdir(parents=True)
+    for name in ("train.py", "docs/results/expert_A.json"):
+        (tmp_path / name).write_text("1\n")
+    git("add", "-A")
+    git("commit", "-qm", "first")
+    monkeypatch.setattr(table2, "ROOT", str(tmp_path))
+    commit = git("rev-parse", "--short", "HEAD")
+    (tmp_path / "docs" / "results" / "expert_A.json").write_text("2\n")   # a row wrote its results
+    assert table2.git_commit() == commit
+    (tmp_path / "train.py").write_text("2\n")                             # the code changed
+    assert table2.git_commit() == commit + "+dirty"
+
+
 def test_table2_writes_results_the_table_reads(tmp_path):
     import json
     import evaluate

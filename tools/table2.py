@@ -109,10 +109,10 @@ def link_seed_folder(cwd):
 
 
 def git_commit():
-    """The code's commit, marked +dirty when tracked files differ from it."""
+    """The code's commit, marked +dirty when tracked files other than docs/results/ (what rows write) differ from it."""
     run = lambda *a: subprocess.run(["git", *a], cwd=ROOT, capture_output=True, text=True).stdout.strip()  # noqa: E731
     commit = run("rev-parse", "--short", "HEAD") or "unknown"
-    return commit + ("+dirty" if run("status", "--porcelain", "--untracked-files=no") else "")
+    return commit + ("+dirty" if run("status", "--porcelain", "--untracked-files=no", "--", ".", ":!docs/results") else "")
 
 
 def machine():
