@@ -465,20 +465,23 @@ def test_recolouring_matches_pybullets_render_of_the_recoloured_scene():
 
 
 def test_table_repainting_matches_pybullets_render_on_another_table():
-    """train.repaint_table on a rendered frame of each scene against PyBullet's own render of the same state with
-    another table colour: the same image, exactly, and the table is most of it."""
+    """train.repaint_table on one batch of rendered frames of all four scenes, each given its own paint, against
+    PyBullet's own render of the same states with those table colours: the same images, exactly, and the table is
+    most of each."""
     import train
-    paint = torch.tensor([[0.25, 0.80, 0.40]])
-    for scene in ("A", "D"):
+    paint = torch.tensor([[64, 204, 102], [230, 51, 153], [77, 77, 217], [153, 140, 51]]) / 255  # (4, 3), whole uint8 steps
+    rgb, truth = [], []
+    for scene, colour in zip(sim.SCENES, paint):
         env = sim.TabletopEnv(scene)
         obs, _ = env.reset(seed=5)
-        truth = torch.from_numpy(env.camera.render(env.client, paint[0].tolist())).permute(2, 0, 1).float()  # (3, H, W)
+        rgb.append(torch.from_numpy(obs["rgb_static"]).permute(2, 0, 1).float() / 255)
+        truth.append(torch.from_numpy(env.camera.render(env.client, colour.tolist())).permute(2, 0, 1).float())
         env.close()
-        rgb = torch.from_numpy(obs["rgb_static"]).permute(2, 0, 1)[None].float() / 255
-        table = torch.tensor([sim.SCENE_LAYOUTS[scene]["table"][:3]])
-        out = train.repaint_table(rgb, table, paint)
-        assert torch.equal((out[0] * 255).round(), truth)                   # exactly PyBullet's pixels
-        assert (truth != rgb[0] * 255).any(0).float().mean() > 0.5           # the table top is most of the frame
+    rgb, truth = torch.stack(rgb), torch.stack(truth)                            # (4, 3, H, W)
+    table = torch.tensor([sim.SCENE_LAYOUTS[scene]["table"][:3] for scene in sim.SCENES])
+    out = train.repaint_table(rgb, table, paint)
+    assert torch.equal((out * 255).round(), truth)                              # exactly PyBullet's pixels
+    assert ((truth != rgb * 255).any(1).float().mean((1, 2)) > 0.5).all()       # the table top is most of each frame
 
 
 def test_overfitting_one_batch():
@@ -1241,8 +1244,8 @@ def test_table2_jobs_wait_for_their_needs_skip_what_exists_and_stop_at_a_failure
 def test_table2_marks_a_commit_dirty_for_code_changes_not_for_its_own_results(tmp_path, monkeypatch):
     import subprocess
     table2 = _tool("table2")
-    git = lambda *a: subprocess.run(["git", "-c", "user.name=t", "-c", "user.email=t@t", *a], cwd=tmp_path,  # noqa: E731
-                                    check=True, capture_output=True, text=True).stdout.strip()
+    git = lambda *a: subprocess.run(["git", "-c", "user.name=t", "-c", "user.email=t@t", "-c", "commit.gpgsign=false", *a],  # noqa: E731
+                                    cwd=tmp_path, check=True, capture_output=True, text=True).stdout.strip()
     git("init", "-q")
     (tmp_path / "docs" / "results").mkdir(parents=True)
     for name in ("train.py", "docs/results/expert_A.json"):
