@@ -283,12 +283,12 @@ def train_dtm(preset, overrides, device, resume=False):
     done = load_training_state(resume_path, config, parts, generator, "python train.py --stage dtm") if resume else 0
     t0, losses = time.time(), []
     for step in range(done + 1, config.steps + 1):
-        idx = train_idx[torch.randint(len(train_idx), (config.batch_size,), generator=generator)]
+        idx = torch.as_tensor(train_idx[torch.randint(len(train_idx), (config.batch_size,), generator=generator)], device=device)
         rgb, tokens, ntraj = batch(idx)
         perm = torch.rand((len(rgb), len(colours)), generator=generator).argsort(1).to(device)  # (B, C)
         rgb, tokens = recolour_blocks(rgb, tokens, perm, colours, colour_tokens)  # only the word tells which block
         paint = (0.2 + 0.7 * torch.rand((len(rgb), 3), generator=generator)).to(device)  # (B, 3)
-        rgb = repaint_table(rgb, table_of[frame_seg_t[torch.as_tensor(idx, device=device)]], paint)  # nor the table which scene
+        rgb = repaint_table(rgb, table_of[frame_seg_t[idx]], paint)  # nor the table which scene
         loss = model.loss(rgb, tokens, ntraj)
         check_finite(step, {"loss": loss})
         optimiser.zero_grad(set_to_none=True)
