@@ -81,6 +81,9 @@ def grounding(runs, scene, seeds=4):
     for kind, e in ((kind, e_right[kinds == kind]) for kind in ("push", "lift", "fixture")):
         print(f"{kind:8s} {len(e):3d} subtasks: FDE {e.mean():5.2f} px (median {np.median(e):.2f}), "
               f"within 2 px {np.mean(e < 2):.2f}")
+    for colour in colours:  # a colour filter that never formed shows as one colour far off (log entry 39)
+        e = e_right[[f" {colour} " in f" {t} " for t in right]]
+        print(f"{colour:8s} {len(e):3d} subtasks: FDE {e.mean():5.2f} px (median {np.median(e):.2f})")
     print(f"block tasks told the wrong colour: FDE {e_wrong[kinds != 'fixture'].mean():5.2f} px from the right block's "
           f"end (told the right colour: {e_right[kinds != 'fixture'].mean():.2f} px)")
 
