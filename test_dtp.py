@@ -1172,6 +1172,15 @@ def test_diagnosis_picks_chains_by_their_first_task():
     assert picked == sorted(picked) and sorted(categories) == sorted(sim.CATEGORIES * 3)
 
 
+def test_diagnosis_draws_the_plans_and_where_the_gripper_went(tiny_runs, monkeypatch):
+    """tools/diagnose.py --figure on the miniature pipeline's checkpoints: one panel per subtask, a readable PNG."""
+    from PIL import Image
+    monkeypatch.chdir(tiny_runs)
+    _tool("diagnose").main(["--trajectory", "oracle", "--chains", "2", "--device", "cpu", "--figure", "runs/diag.png"])
+    with Image.open(tiny_runs / "runs" / "diag.png") as image:
+        assert image.size[0] > 500 and image.size[1] > 200
+
+
 def _result(row, policy, seed, rates, avg_len, scene="A"):
     """A hand-made result file of tools/table2.py: the fields the table reads."""
     return {"row": row, "preset": "tiny", "policy": policy, "seed": seed, "train_data": "40 chains, A",

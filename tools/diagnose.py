@@ -9,6 +9,7 @@ row is what perfect plans reach. Each step also compares the xyz action with the
     python tools/diagnose.py --trajectory oracle --only lift   # the first 20 chains that start with a lift
     python tools/diagnose.py --per-category 20 --validation    # 20 first subtasks of each category, validation seeds
     python tools/diagnose.py --grounding                       # the DTM alone: does it find the block it is told?
+    python tools/diagnose.py --only push --validation --figure runs/push.png   # the plans, the paths, the gripper
 """
 import argparse
 import itertools
@@ -40,7 +41,8 @@ def expert_plan(env, chain, seed, task, instruction, n_points):
 
 
 class ComparedAgent:
-    """An agent that also asks the expert what it would do in the same state: |agent - expert| per step."""
+    """An agent that also asks the expert what it would do in the same state: |agent - expert| per step; and
+    records the gripper's pixel at every step (where it went, to draw beside the plan it was given)."""
 
     def __init__(self, agent, env):
         self.agent, self.expert = agent, sim.Expert(env)
@@ -48,9 +50,10 @@ class ComparedAgent:
     def reset(self, task, instruction):
         self.agent.reset(task, instruction)
         self.expert.reset(task, instruction)
-        self.errors = []
+        self.errors, self.pixels = [], []
 
     def act(self, obs):
+        self.pixels.append(self.agent.gripper_pixel(obs))
         action = self.agent.act(obs)
         self.errors.append(np.abs(action[:3] - self.expert.act(obs)[:3]).mean())
         return action
@@ -111,6 +114,7 @@ def main(argv=None):
     parser.add_argument("--replan", type=int, default=0, help="DTM: a new plan every K steps (default 0: once per subtask)")
     parser.add_argument("--scene", choices=sim.SCENES, default="A")
     parser.add_argument("--json", help="write the success rates (overall, per category, per task) here")
+    parser.add_argument("--figure", help="draw the first 16 subtasks here: the expert's path, the plan, the gripper's path")
     parser.add_argument("--grounding", action="store_true", help="the DTM alone: does it read the colour word?")
     parser.add_argument("--device", default="auto", help="auto (cuda, mps, cpu), or force one")
     args = parser.parse_args(argv)
@@ -125,6 +129,7 @@ def main(argv=None):
     except sim.FileError as err:
         raise SystemExit(f"error: {err}") from None
     offset, runner, attempts = VALIDATION_SEED_OFFSET if args.validation else sim.EVAL_SEED_OFFSET, dtm_agent.runner, []
+    shown = []  # (first frame, title, the expert's path, [the plan, the gripper's path]) for --figure
     for i in (per_category(args.per_category, offset) if args.per_category
               else first_tasks(args.only, args.chains, offset)):
         chain = sim.sample_chain(offset + i)
@@ -135,8 +140,12 @@ def main(argv=None):
         agent = ComparedAgent(dtm_agent if args.trajectory == "dtm" else
                               evaluate.PolicyAgent(runner, env.camera, lambda *_, plan=oracle: plan), env)
         obs, _ = env.reset(seed=offset + i, options={"initial_state": chain.initial_state})
+        first_frame = obs["rgb_static"]
         ok, steps, _ = sim.run_subtask(env, agent, task, instruction, obs)
         attempts.append((task, ok))
+        if args.figure and len(shown) < 16:
+            shown.append((first_frame, f"{i} {task} {'done' if ok else 'fail'}", oracle,
+                          [agent.agent.plan, np.array(agent.pixels)]))
         e = np.array(agent.errors)
         late = f"{e[20:].mean():.2f}" if len(e) > 20 else "  - "
         print(f"{i:4d} {task:24s} {'done' if ok else 'fail'} in {steps:3d} steps (expert {expert_steps:3d}); "
@@ -145,6 +154,12 @@ def main(argv=None):
     evaluate.print_success(per_cat, "first subtasks per category")
     print(f"trajectory={args.trajectory} replan={args.replan}: first subtask done in {rate:.2f} of {len(attempts)} "
           f"chains (SR@1), {'validation' if args.validation else 'evaluation'} seeds")
+    if args.figure and shown:
+        frames, titles, paths, drawn = zip(*shown)
+        train.save_trajectory_grid(args.figure, np.stack(frames), titles, np.stack(paths), drawn,
+                                   f"white: the expert's path; yellow: the plan fed ({args.trajectory}); cyan: the "
+                                   f"gripper's path as run")
+        print(f"wrote {args.figure}")
     if args.json:  # evaluate.py's keys: SR@1 only, and every subtask here is a first one
         evaluate.write_json({"trajectory": args.trajectory, "replan": args.replan, "seed_offset": offset,
                              "success_rates": [rate], "n_chains": len(attempts), "per_category": per_cat,
