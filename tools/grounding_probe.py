@@ -1,8 +1,8 @@
 """Does WordGrounding learn to find each block? Trains the DTM's grounding alone, in two minutes instead of ten.
 
 Trains only what the DTM's predicted end depends on (dtm.WordGrounding, the text encoder, end_offset), on the end loss
-MSE(end_hat, p_T) of dtm.DiffusionTrajectoryModel.loss, with train_dtm's augmentations (the blocks recoloured, the table
-repainted unless --no-repaint), then prints how far end_hat lands from the label's end at the subtask starts of
+MSE(end_hat, p_T) of dtm.DiffusionTrajectoryModel.loss (AdamW at DTMConfig's lr, no schedule, no EMA), with train_dtm's
+augmentations (the blocks recoloured, the table repainted unless --no-repaint), then prints how far end_hat lands from the label's end at the subtask starts of
 data/grounding_<scene>.npz (tools/diagnose.py --grounding's chains), per kind of task and per block colour. No
 denoiser and no sampling: this is the grounding branch alone, which decides where a block plan ends (log entry 39).
 
