@@ -1056,7 +1056,7 @@ def test_bad_files_get_a_one_line_error_in_every_command(tiny_runs, tmp_path, mo
     demos = data.read_bytes()
     data.write_bytes(demos[: len(demos) // 3])
     assert "truncated" in _one_line_exit(train.main, ["--stage", "dtm"])
-    assert "truncated" in _one_line_exit(_tool("grounding_probe").main, [])
+    assert "truncated" in _one_line_exit(_tool("diagnose").main, ["--grounding", "--probe"])
     d = dict(np.load(tiny_runs / "data" / "demos_tiny.npz"))
     np.savez(data, **{**d, "format_version": np.array(sim.FORMAT_VERSION - 1)})
     assert "stale" in _one_line_exit(train.main, ["--stage", "dtm"])

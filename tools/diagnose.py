@@ -9,6 +9,7 @@ row is what perfect plans reach. Each step also compares the xyz action with the
     python tools/diagnose.py --trajectory oracle --only lift   # the first 20 chains that start with a lift
     python tools/diagnose.py --per-category 20 --validation    # 20 first subtasks of each category, validation seeds
     python tools/diagnose.py --grounding                       # the DTM alone: does it find the block it is told?
+    python tools/diagnose.py --grounding --probe [--no-repaint] --seed 1   # WordGrounding trained alone, 2 minutes
     python tools/diagnose.py --only push --validation --figure runs/push.png   # the plans, the paths, the gripper
 """
 import argparse
@@ -59,17 +60,34 @@ class ComparedAgent:
         return action
 
 
-def grounding(runs, scene, seeds=4):
-    """The DTM alone, sampled as evaluate.py does at the first frame of each subtask of 40 fresh chains (seeds
-    900,000.., kept in data/grounding_<scene>.npz). Prints the end-point error (FDE, pixels, mean of `seeds` samples)
-    per kind of task, then for block tasks told another block's colour: far off if the DTM reads the colour word."""
-    model, vocab, config, _ = dtm.load_dtm(os.path.join(runs, "dtm.pt"))
+def grounding_chains(scene, config):
+    """The subtask starts of 40 fresh chains of the scene (seeds 900,000.., kept in data/grounding_<scene>.npz): frames
+    (S, 3, H, W) in [0, 1], labels p_{t:T} (S, N, 2), instructions (S,), kinds (S,) push / lift / fixture."""
     d = train.load_or_collect_demos(os.path.join("data", f"grounding_{scene}.npz"), n_chains=40, scenes=(scene,),
                                     image_size=config.image_size, gripper_size=config.gripper_size, seed=900_000)
     labels = torch.from_numpy(dtm.make_labels(d["ee_xyz"], d["seg_start"], d["seg_end"], d["intrinsics"], d["extrinsics"],
                                             config.image_size, config.n_points)[d["seg_start"]])  # (S, N, 2) at starts
     rgb = torch.from_numpy(d["rgb_static"][d["seg_start"]]).permute(0, 3, 1, 2).float() / 255  # (S, 3, H, W)
     kinds = np.array([n[:4] if n[:4] in ("push", "lift") else "fixture" for n in d["task_names"][d["seg_task"]]])
+    return rgb, labels, [str(text) for text in d["seg_instruction"]], kinds
+
+
+def print_end_errors(error, instructions, kinds, what):
+    """error (S,) pixels from the label's end, per kind of task and per block colour named: a colour filter that
+    never formed shows as one colour far off (log entry 39)."""
+    groups = {kind: kinds == kind for kind in ("push", "lift", "fixture")}
+    groups |= {colour: np.array([f" {colour} " in f" {t} " for t in instructions]) for colour in sim.BLOCK_COLOURS}
+    for name, m in groups.items():
+        print(f"{name:8s} {m.sum():3d} subtasks: {what} {error[m].mean():5.2f} px (median {np.median(error[m]):.2f}), "
+              f"within 2 px {np.mean(error[m] < 2):.2f}")
+
+
+def grounding(runs, scene, seeds=4):
+    """The DTM alone, sampled as evaluate.py does at the first frame of each subtask of `grounding_chains`. Prints the
+    end-point error (FDE, pixels, mean of `seeds` samples) per kind of task and per colour, then for block tasks told
+    another block's colour: far off if the DTM reads the colour word."""
+    model, vocab, config, _ = dtm.load_dtm(os.path.join(runs, "dtm.pt"))
+    rgb, labels, right, kinds = grounding_chains(scene, config)
 
     def fde(instructions):  # (S,) mean over `seeds` noise seeds of the end point's distance to the label's
         tokens = torch.stack([vocab.encode(text) for text in instructions])  # (S, L)
@@ -77,18 +95,63 @@ def grounding(runs, scene, seeds=4):
                              generator=torch.Generator().manual_seed(seed))[:, -1] for seed in range(seeds)]
         return np.mean([((e - labels[:, -1]).norm(dim=-1) * config.image_size / 2).numpy() for e in ends], 0)
 
-    right, colours = [str(text) for text in d["seg_instruction"]], list(sim.BLOCK_COLOURS)
+    colours = list(sim.BLOCK_COLOURS)
     wrong = [next((t.replace(c, n) for c, n in zip(colours, colours[1:] + colours[:1]) if f" {c} " in f" {t} "), t)
              for t in right]  # each block colour told as the next one: red -> blue -> pink -> red
     e_right, e_wrong = fde(right), fde(wrong)
-    for kind, e in ((kind, e_right[kinds == kind]) for kind in ("push", "lift", "fixture")):
-        print(f"{kind:8s} {len(e):3d} subtasks: FDE {e.mean():5.2f} px (median {np.median(e):.2f}), "
-              f"within 2 px {np.mean(e < 2):.2f}")
-    for colour in colours:  # a colour filter that never formed shows as one colour far off (log entry 39)
-        e = e_right[[f" {colour} " in f" {t} " for t in right]]
-        print(f"{colour:8s} {len(e):3d} subtasks: FDE {e.mean():5.2f} px (median {np.median(e):.2f})")
+    print_end_errors(e_right, right, kinds, "FDE")
     print(f"block tasks told the wrong colour: FDE {e_wrong[kinds != 'fixture'].mean():5.2f} px from the right block's "
           f"end (told the right colour: {e_right[kinds != 'fixture'].mean():.2f} px)")
+
+
+def probe_grounding(scene, steps, seed, repaint):
+    """Does WordGrounding learn to find each block? Trains only what the DTM's predicted end depends on (WordGrounding,
+    the text encoder, end_offset) on data/demos_tiny.npz, on the end loss of dtm.DiffusionTrajectoryModel.loss (AdamW at
+    DTMConfig's lr, no schedule, no EMA), with train_dtm's augmentations (the blocks recoloured; the table repainted
+    if `repaint`), in about 2 minutes where a DTM takes 10. Then prints how far end_hat lands from the label's end at
+    `grounding_chains`' starts: the grounding branch alone, no denoiser, no sampling (log entry 39)."""
+    torch.manual_seed(seed)
+    config = dtm.DTMConfig()
+    d = train.load_or_collect_demos(os.path.join("data", "demos_tiny.npz"), n_chains=config.n_chains,
+                                    scenes=config.scenes, image_size=config.image_size, gripper_size=config.gripper_size)
+    rgb_eval, labels, instructions, kinds = grounding_chains(scene, config)
+    vocab = dtm.Vocabulary.build([str(s) for s in d["seg_instruction"]] +
+                                 [text for task in sim.TASKS.values() for text in task.instructions])
+    colours = torch.tensor([rgba[:3] for rgba in sim.BLOCK_COLOURS.values()])               # (C, 3)
+    colour_tokens = torch.stack([vocab.encode(c)[0] for c in sim.BLOCK_COLOURS])            # (C,)
+    ends = torch.from_numpy(dtm.make_labels(d["ee_xyz"], d["seg_start"], d["seg_end"], d["intrinsics"],
+                                            d["extrinsics"], config.image_size, config.n_points)[:, -1])  # (T, 2)
+    frame_seg = np.repeat(np.arange(len(d["seg_start"])), d["seg_end"] - d["seg_start"])    # (T,)
+    tokens_seg = torch.stack([vocab.encode(str(s)) for s in d["seg_instruction"]])          # (S, L)
+    table_of = torch.tensor([sim.SCENE_LAYOUTS[str(s)]["table"][:3] for s in d["seg_scene"]])  # (S, 3)
+    rgb_all = torch.from_numpy(d["rgb_static"]).permute(0, 3, 1, 2)                          # (T, 3, I, I) uint8
+    model = dtm.DiffusionTrajectoryModel(image_size=config.image_size, vocab_size=len(vocab), max_len=vocab.max_len,
+                                         n_points=config.n_points, dim=config.dim, layers=config.layers,
+                                         heads=config.heads, K=config.K, prediction=config.prediction)
+
+    def end_hat(rgb, tokens):  # DiffusionTrajectoryModel.condition's predicted end, without the image tokens
+        words, keep = model.text_encoder.words(tokens)
+        return model.grounding(rgb, tokens)[0] + model.end_offset(model.text_encoder.mean(words, keep))
+
+    params = {id(p): p for m in (model.grounding, model.text_encoder, model.end_offset) for p in m.parameters()}
+    optimiser = torch.optim.AdamW(params.values(), lr=config.lr, weight_decay=config.weight_decay)
+    generator = torch.Generator().manual_seed(seed)
+    for _ in range(steps):
+        idx = torch.randint(len(frame_seg), (config.batch_size,), generator=generator)
+        seg = torch.from_numpy(frame_seg[idx.numpy()])
+        perm = torch.rand((len(idx), len(colours)), generator=generator).argsort(1)
+        rgb, tokens = train.recolour_blocks(rgb_all[idx].float() / 255.0, tokens_seg[seg], perm, colours, colour_tokens)
+        paint = 0.2 + 0.7 * torch.rand((len(idx), 3), generator=generator)                 # as train_dtm draws it
+        if repaint:
+            rgb = train.repaint_table(rgb, table_of[seg], paint)
+        loss = torch.nn.functional.mse_loss(end_hat(rgb, tokens), ends[idx])
+        optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        optimiser.step()
+    print(f"{steps} steps, last loss {loss.item():.4f} ({'tables repainted' if repaint else 'own tables'}, seed {seed})")
+    with torch.no_grad():
+        error = (end_hat(rgb_eval, torch.stack([vocab.encode(t) for t in instructions])) - labels[:, -1]).norm(dim=-1)
+    print_end_errors(error.numpy() * config.image_size / 2, instructions, kinds, "end_hat")
 
 
 def first_tasks(prefix, n, offset=sim.EVAL_SEED_OFFSET):
@@ -116,6 +179,10 @@ def main(argv=None):
     parser.add_argument("--json", help="write the success rates (overall, per category, per task) here")
     parser.add_argument("--figure", help="draw the first 16 subtasks here: the expert's path, the plan, the gripper's path")
     parser.add_argument("--grounding", action="store_true", help="the DTM alone: does it read the colour word?")
+    parser.add_argument("--probe", action="store_true", help="with --grounding: train WordGrounding alone (2 minutes)")
+    parser.add_argument("--no-repaint", action="store_true", help="with --probe: keep every frame's own table colour")
+    parser.add_argument("--seed", type=int, default=0, help="with --probe: its initialisation and batches")
+    parser.add_argument("--steps", type=int, default=1500, help="with --probe: optimiser steps")
     parser.add_argument("--device", default="auto", help="auto (cuda, mps, cpu), or force one")
     args = parser.parse_args(argv)
     if not any(name.startswith(args.only) for name in sim.TASK_NAMES):
@@ -123,6 +190,8 @@ def main(argv=None):
     torch.set_num_threads(1)
     device = dtm.pick_device(args.device)
     try:
+        if args.grounding and args.probe:
+            return probe_grounding(args.scene, args.steps, args.seed, repaint=not args.no_repaint)
         if args.grounding:
             return grounding(args.runs, args.scene)
         env, dtm_agent = evaluate.make_agent("dtp", scene=args.scene, runs_dir=args.runs, device=device, replan=args.replan)
