@@ -5,8 +5,9 @@ the DTM, its config `DTMConfig` and presets, the checkpoint reader and loader (`
 
     python train.py --stage dtm          # collect demos if needed, train, evaluate -> runs/dtm.pt, runs/dtm_samples.png
 
-In:  the static-camera image o_t, the instruction l.   Out: p_{t:T}, N future end-effector pixels (normalised).
-  1. labels (III-C-1): end-effector world xyz --(intrinsics, extrinsics)--> pixels (u, v) --> p_{t:T} per frame, N points
+In:  the static-camera image o_t, the instruction l.   Out: p_{t:T}, N future end-effector points (normalised).
+  1. labels (III-C-1): end-effector world xyz --(intrinsics, extrinsics)--> pixels (u, v) --> p_{t:T} per frame, N points;
+     each point also carries the end effector's height h (not in the paper: see make_labels)
   2. encoders: image -> P patch tokens, instruction -> one token per word; WordGrounding -> the keypoint g of
      the thing the instruction names, moved to the predicted end of the path (not in the paper)
   3. DDPM (III-C-2, Eq. (4)-(6)): noise schedule, forward noising, reverse step, K-step and DDIM samplers
@@ -16,7 +17,7 @@ Token layout of the denoiser (Diffusion Policy's TransformerForDiffusion, "causa
 
     memory (keys/values):  [step k] [word_1 ... word_L] [end] [img_1 ... img_P]  (1 + L + 1 + P; padding masked)
     queries (decoder):     [p^k_1] [p^k_2] ... [p^k_N]                (causal: point i sees points <= i)
-    output:                eps_1 ... eps_N  or  p^0_1 ... p^0_N       (the noise in each point, or the clean point, (N, 2))
+    output:                eps_1 ... eps_N  or  p^0_1 ... p^0_N       (the noise in each point, or the clean point, (N, 3))
 
 Shape letters: B batch, T frames, S segments, N trajectory points, P image patch tokens, L instruction
 tokens, D model width, K diffusion steps, H x W image size (H = W = image_size).
@@ -51,27 +52,43 @@ def normalise_pixels(uv, image_size):
 
 
 def denormalise_pixels(n, image_size):
-    """The inverse of normalise_pixels: [-1, 1] -> pixels (u, v). Works on numpy arrays and torch tensors."""
-    return (n + 1.0) * (image_size / 2.0)
+    """The inverse of normalise_pixels: plan points (..., 2 or 3) in [-1, 1] -> pixels (u, v) (..., 2); a point's
+    height, if any, is dropped. Works on numpy arrays and torch tensors."""
+    return (n[..., :2] + 1.0) * (image_size / 2.0)
+
+
+# Not in the paper: every point of p_{t:T} is (u_n, v_n, h_n), the pixel and the grasp point's height above the table,
+# h_n = 2 z / HEIGHT_RANGE - 1 (RT-Trajectory draws height into its 2-D trajectories). At 64 px a drawer handle's
+# 4 cm descent moves the pixel by about 1 px; without h the DTM's plans smoothed it away, and the policy, following
+# them, stopped above the handle (log entry 40).
+POINT_DIM = 3  # numbers per trajectory point: u_n, v_n, h_n
+HEIGHT_RANGE = 0.25  # m: heights 0 .. HEIGHT_RANGE above the table map to h_n = -1 .. 1
+
+
+def plan_points(xyz, intrinsics, extrinsics, image_size):
+    """World points (..., 3) -> trajectory points (..., 3): the normalised pixel (u_n, v_n) and height h_n."""
+    uv = normalise_pixels(project_points(xyz, intrinsics, extrinsics), image_size)  # (..., 2)
+    h = 2.0 * np.asarray(xyz, np.float64)[..., 2:3] / HEIGHT_RANGE - 1.0                # (..., 1)
+    return np.concatenate([uv, h], -1)
 
 
 def make_labels(ee_xyz, seg_start, seg_end, intrinsics, extrinsics, image_size, n_points):
-    """The labels p_{t:T} for every frame t: the end-effector pixels from t to its segment's end, resampled.
+    """The labels p_{t:T} for every frame t: the end-effector points from t to its segment's end, resampled.
     ee_xyz (T, 3) end-effector world xyz per frame; seg_start, seg_end (S,) frame ranges [start, end). Returns
-    ntraj (T, N, 2) float32, in [-1, 1] while in view; frames outside every segment stay NaN (sim.py has none).
-    The end - t remaining frames are resampled to N points on the frame index: first = current pixel, last = end."""
-    uv = project_points(ee_xyz, intrinsics, extrinsics)                         # (T, 2) pixels
-    ntraj = np.full((len(ee_xyz), n_points, 2), np.nan, np.float32)             # (T, N, 2)
+    ntraj (T, N, 3) float32 (plan_points), in [-1, 1] while in view; frames outside every segment stay NaN (sim.py
+    has none). The end - t remaining frames are resampled to N points on the frame index: first = current, last = end."""
+    points = plan_points(ee_xyz, intrinsics, extrinsics, image_size)             # (T, 3)
+    ntraj = np.full((len(ee_xyz), n_points, POINT_DIM), np.nan, np.float32)      # (T, N, 3)
     for start, end in zip(seg_start, seg_end):
         for t in range(start, end):
-            path = uv[t:end]                                                     # (end - t, 2)
+            path = points[t:end]                                                 # (end - t, 3)
             index = np.linspace(0.0, len(path) - 1, n_points)                   # (N,) fractional frame index
-            ntraj[t] = normalise_pixels(interpolate_path(path, index), image_size)
+            ntraj[t] = interpolate_path(path, index)
     return ntraj
 
 
 def interpolate_path(path, index):
-    """Points of a polyline at fractional indices: path (P, 2), index (M,) in [0, P - 1] -> (M, 2), linear
+    """Points of a polyline at fractional indices: path (P, C), index (M,) in [0, P - 1] -> (M, C), linear
     between neighbouring points. Resamples the labels here and a DTM plan in evaluate.remaining_plan."""
     return np.stack([np.interp(index, np.arange(len(path)), path[:, c]) for c in range(path.shape[1])], -1)
 
@@ -343,25 +360,25 @@ class TrajectoryDenoiser(nn.Module):
 
     def __init__(self, *, n_points, n_memory, K, dim, layers, heads):
         super().__init__()
-        self.point_in = nn.Linear(2, dim)
+        self.point_in = nn.Linear(POINT_DIM, dim)
         self.point_pos = nn.Parameter(torch.zeros(1, n_points, dim))
         self.memory_pos = nn.Parameter(torch.zeros(1, n_memory, dim))              # tells step, words, end, image apart
         self.register_buffer("step_table", sinusoidal_table(K, dim), persistent=False)  # (K, D)
         self.blocks = nn.ModuleList([DecoderBlock(dim, heads) for _ in range(layers)])
         self.norm = nn.LayerNorm(dim)
-        self.head = nn.Linear(dim, 2)
+        self.head = nn.Linear(dim, POINT_DIM)
         for p in (self.point_pos, self.memory_pos):
             nn.init.normal_(p, std=0.02)
 
     def forward(self, nx_k, k, cond, cond_mask):
-        """nx_k (B, N, 2) noisy normalised points; k (B,) long; cond (B, L + 1 + P, D) = [word tokens, end, img tokens]
-        and cond_mask (B, L + 1 + P) bool, False at padding words. Returns eps (B, N, 2), or p^0 (prediction "sample")."""
+        """nx_k (B, N, 3) noisy normalised points; k (B,) long; cond (B, L + 1 + P, D) = [word tokens, end, img tokens]
+        and cond_mask (B, L + 1 + P) bool, False at padding words. Returns eps (B, N, 3), or p^0 (prediction "sample")."""
         memory = torch.cat([self.step_table[k][:, None], cond], 1) + self.memory_pos  # (B, 1 + L + 1 + P, D)
         mask = torch.cat([torch.ones_like(cond_mask[:, :1]), cond_mask], 1)         # (B, 1 + L + 1 + P): the step is real
         x = self.point_in(nx_k) + self.point_pos                                    # (B, N, D)
         for block in self.blocks:
             x = block(x, memory, mask)                                              # (B, N, D)
-        return self.head(self.norm(x))                                              # (B, N, 2)
+        return self.head(self.norm(x))                                              # (B, N, 3)
 
 
 # While training, the end token is the label's last point p_T plus this much Gaussian noise (normalised units:
@@ -383,36 +400,36 @@ class DiffusionTrajectoryModel(nn.Module):
         self.image_encoder = ImageEncoder(image_size=image_size, dim=dim)
         self.text_encoder = TextEncoder(vocab_size=vocab_size, dim=dim, max_len=max_len, heads=heads)
         self.grounding = WordGrounding(word_embedding=self.text_encoder.word, image_size=image_size)
-        self.end_offset = nn.Linear(dim, 2)                                         # g -> where the path ends
-        self.ground_in = nn.Linear(2, dim)                                          # that end -> its memory token
+        self.end_offset = nn.Linear(dim, POINT_DIM)                                 # g -> where the path ends, its height
+        self.ground_in = nn.Linear(POINT_DIM, dim)                                  # that end -> its memory token
         self.denoiser = TrajectoryDenoiser(n_points=n_points, n_memory=1 + max_len + 1 + self.image_encoder.n_patches,
                                            K=K, dim=dim, layers=layers, heads=heads)
         self.scheduler = NoiseScheduler(K)
 
     def condition(self, rgb, tokens, end=None):
-        """rgb (B, 3, H, W) in [0, 1], tokens (B, L), end (B, 2) or None -> cond (B, L + 1 + P, D) = [words, end token,
-        img], its mask (B, L + 1 + P), False at padding words, and the predicted end (B, 2): WordGrounding's g moved
-        by what the task does there (push it left, lift it). The end token carries `end` if given (training), else
+        """rgb (B, 3, H, W) in [0, 1], tokens (B, L), end (B, 3) or None -> cond (B, L + 1 + P, D) = [words, end token,
+        img], its mask (B, L + 1 + P), False at padding words, and the predicted end (B, 3): WordGrounding's g moved
+        by what the task does there (push it left, lift it), and the height it ends at. The end token carries `end` if given (training), else
         the prediction. One token per word, not one pooled: pooled, "lift the red/blue block" came out nearly alike."""
         words, keep = self.text_encoder.words(tokens)                              # (B, L, D), (B, L)
         g, _ = self.grounding(rgb, tokens)                                          # (B, 2)
         sentence = self.text_encoder.mean(words, keep)                              # (B, D)
         img = self.image_encoder(rgb)                                               # (B, P, D)
-        predicted = g + self.end_offset(sentence)                                   # (B, 2)
+        predicted = F.pad(g, (0, 1)) + self.end_offset(sentence)                    # (B, 3)
         token = predicted if end is None else end                                   # training: the label's end
         cond = torch.cat([words, self.ground_in(token)[:, None], img], 1)           # (B, L + 1 + P, D)
         return cond, torch.cat([keep, keep.new_ones(len(rgb), 1 + img.shape[1])], 1), predicted
 
     def loss(self, rgb, tokens, ntraj):
-        """rgb (B, 3, H, W), tokens (B, L), ntraj (B, N, 2) labels in [-1, 1] -> a scalar. Eq. (6) ("epsilon"):
+        """rgb (B, 3, H, W), tokens (B, L), ntraj (B, N, 3) labels in [-1, 1] -> a scalar. Eq. (6) ("epsilon"):
         L_DTM = MSE(eps_k, eps_theta(o_t, l, p^k, k)), p^k the label noised to a random step k. "sample" regresses
         MSE(p^0, x_theta(...)), Eq. (6) weighted by step k's SNR, which lowered the held-out error: eps-MSE weights
         least the noisiest steps, where image and instruction decide the path. Not in the paper: + MSE(end_hat, p_T)."""
         k = torch.randint(0, self.scheduler.K, (len(ntraj),), device=ntraj.device)  # (B,)
-        eps = torch.randn_like(ntraj)                                               # (B, N, 2)
-        nx_k = self.scheduler.add_noise(ntraj, eps, k)                              # (B, N, 2)
+        eps = torch.randn_like(ntraj)                                               # (B, N, 3)
+        nx_k = self.scheduler.add_noise(ntraj, eps, k)                              # (B, N, 3)
         target = eps if self.prediction == "epsilon" else ntraj
-        end = ntraj[:, -1] + END_NOISE * torch.randn_like(ntraj[:, -1])           # (B, 2) the label's end, jittered
+        end = ntraj[:, -1] + END_NOISE * torch.randn_like(ntraj[:, -1])           # (B, 3) the label's end, jittered
         cond, cond_mask, predicted = self.condition(rgb, tokens, end=end)
         return F.mse_loss(self.denoiser(nx_k, k, cond, cond_mask), target) + F.mse_loss(predicted, ntraj[:, -1])
 
@@ -425,15 +442,16 @@ class DiffusionTrajectoryModel(nn.Module):
         return self.scheduler.clip_eps(out, k, nx_k)
 
     def sample(self, rgb, tokens, method="ddim", steps=None, generator=None, start=None):
-        """Generate p_{t:T}: rgb (B, 3, H, W) in [0, 1], tokens (B, L) -> (B, N, 2) normalised trajectories.
+        """Generate p_{t:T}: rgb (B, 3, H, W) in [0, 1], tokens (B, L) -> (B, N, 3) normalised trajectories.
         method "ddpm": the K-step chain of Eq. (5); "ddim": `steps` deterministic DDIM steps (DTMConfig.ddim_steps).
-        start (B, 2) or None: the current end-effector pixel p_t, inpainted (Diffuser, Janner et al. 2022): after each
+        start (B, 3) or None: the current end-effector point p_t, inpainted (Diffuser, Janner et al. 2022): after each
         reverse step the first point := p_t noised to the new level, so the causal denoiser starts from the true p_t."""
-        if start is not None and tuple(start.shape) != (len(rgb), 2):
-            raise ValueError(f"start must be (B, 2) = ({len(rgb)}, 2) normalised pixels, got {tuple(start.shape)}")
+        if start is not None and tuple(start.shape) != (len(rgb), POINT_DIM):
+            raise ValueError(f"start must be (B, {POINT_DIM}) = ({len(rgb)}, {POINT_DIM}) normalised points, "
+                             f"got {tuple(start.shape)}")
         # inference_mode skips autograd bookkeeping; the clone outside it is an ordinary tensor callers may modify
         with torch.inference_mode():
-            nx = self._reverse_process(rgb, tokens, method, steps, generator, start)  # (B, N, 2)
+            nx = self._reverse_process(rgb, tokens, method, steps, generator, start)  # (B, N, 3)
         return nx.clone()
 
     def _reverse_process(self, rgb, tokens, method, steps, generator, start=None):
@@ -443,12 +461,12 @@ class DiffusionTrajectoryModel(nn.Module):
         def inpaint(nx, k):  # the first point := p_t at noise level k (-1: clean)
             if start is None:
                 return nx
-            z = torch.randn(start.shape, generator=generator, device=rgb.device)   # (B, 2)
-            first = sched.add_noise(start, z, k) if k >= 0 else start               # (B, 2)
-            return torch.cat([first[:, None], nx[:, 1:]], 1)                        # (B, N, 2)
+            z = torch.randn(start.shape, generator=generator, device=rgb.device)   # (B, 3)
+            first = sched.add_noise(start, z, k) if k >= 0 else start               # (B, 3)
+            return torch.cat([first[:, None], nx[:, 1:]], 1)                        # (B, N, 3)
 
         # 1. start from pure noise p^K ~ N(0, I)
-        nx = torch.randn((B, self.n_points, 2), generator=generator, device=rgb.device)  # (B, N, 2)
+        nx = torch.randn((B, self.n_points, POINT_DIM), generator=generator, device=rgb.device)  # (B, N, 3)
         if method == "ddpm":
             if steps not in (None, sched.K):
                 raise ValueError(f"DDPM sampling runs all K={sched.K} steps; got steps={steps} (use method='ddim')")
@@ -531,7 +549,7 @@ DTM_PRESETS = {
     "table2": dict(n_chains=120, dim=96, layers=3, steps=8000, lr=1e-3, warmup=200, val_every=1000, log_every=200,
                    eval_frames=512),
 }
-CHECKPOINT_FORMAT = "dtp-dtm-5"  # bump when the model or the checkpoint layout changes
+CHECKPOINT_FORMAT = "dtp-dtm-6"  # bump when the model or the checkpoint layout changes
 
 
 def pick_device(name="auto"):

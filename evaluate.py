@@ -56,9 +56,9 @@ class PolicyAgent:
     only the instruction, never the task name. With a planner (the DTP), the plan p_{0:T} is made from the
     subtask's first observation (Sec. III-C: "initial visual observations") and, when replan > 0, again every
     `replan` steps; at every step the policy gets p_{t:T}, the rest of the plan from where the gripper is now
-    (`remaining_plan`). planner(rgb, instruction, start, seed) -> plan (N, 2): the DTM's sample
+    (`remaining_plan`). planner(rgb, instruction, start, seed) -> plan (N, 3): the DTM's sample
     (`dtm_planner`) in evaluation, the expert's own path in tools/diagnose.py's oracle, both followed alike.
-    start is the current gripper pixel p_t (the robot state projected as the labels are); the seed counts
+    start is the gripper's point p_t (the robot state made a point as the labels are); the seed counts
     subtasks, so runs are repeatable. Without a planner (the baseline) it only runs the policy."""
 
     def __init__(self, runner, camera, planner=None, *, replan=0):
@@ -72,16 +72,15 @@ class PolicyAgent:
         self.plan, self.progress = None, 0.0
         self.n_subtasks += 1
 
-    def gripper_pixel(self, obs):
-        """p_t: the grasp point obs["state"][:3] seen by the static camera, normalised as the labels (2,)."""
-        uv = dtm.project_points(obs["state"][:3].astype(np.float64), self.camera.intrinsics, self.camera.extrinsics)
-        return dtm.normalise_pixels(uv, obs["rgb_static"].shape[0])
+    def gripper_point(self, obs):
+        """p_t: the grasp point obs["state"][:3] as a label's point (dtm.plan_points): its pixel and height (3,)."""
+        return dtm.plan_points(obs["state"][:3], self.camera.intrinsics, self.camera.extrinsics, obs["rgb_static"].shape[0])
 
     def act(self, obs):
         if self.planner is not None:
-            current = self.gripper_pixel(obs)
+            current = self.gripper_point(obs)
             if self.t == 0 or (self.replan > 0 and self.t % self.replan == 0):
-                self.plan = self.planner(obs["rgb_static"], self.instruction, current, self.n_subtasks)  # (N, 2)
+                self.plan = self.planner(obs["rgb_static"], self.instruction, current, self.n_subtasks)  # (N, 3)
                 self.progress = 0.0
                 if self.t == 0 and len(self.generated) < 16:
                     self.generated.append((obs["rgb_static"], self.instruction, self.plan))
@@ -93,46 +92,36 @@ class PolicyAgent:
 def remaining_plan(plan, progress, current, gripper_open, window=PLAN_WINDOW):
     """p_{t:T} from a plan made at an earlier step: the rest of the plan from where the gripper is now.
 
-    plan (N, 2): normalised pixels, evenly spaced in time as make_labels' are; progress: the fractional
-    plan index reached so far; current (2,): the gripper's pixel now. The gripper's place on the plan is
-    the point nearest `current` among indices [progress, progress + window]: it only moves forward, so
-    a path that comes back over itself (pressing the button: down, then up along the same pixels) is
-    not cut short. While the gripper is open (gripper_open), its place stops where the plan last turns
-    back (`turning_point`), where a lift grasps: a lift's descent and ascent share their pixels, and an
-    open gripper has not grasped yet, so the rest it is fed never starts on the ascent. From its place to
-    the end, the plan is resampled to N points and the first one is `current`, as the label of a recorded
-    path starts at the current pixel. Returns (ntraj (N, 2) float32, the new progress)."""
+    plan (N, 3): normalised points (pixel, height), evenly spaced in time as make_labels' are; progress: the
+    fractional plan index reached so far; current (3,): the gripper's point now. The gripper's place on the
+    plan is the point nearest `current` among indices [progress, progress + window]: it only moves forward,
+    so a path that comes back over itself (pressing the button: down, then up through the same points) is
+    not cut short. While the gripper is open (gripper_open), its place stops at the plan's lowest point,
+    where a lift grasps: a lift's descent and ascent pass through the same points, and an open gripper has
+    not grasped yet, so the rest it is fed never starts on the ascent. From its place to the end, the plan
+    is resampled to N points and the first one is `current`, as the label of a recorded path starts at the
+    current point. Returns (ntraj (N, 3) float32, the new progress)."""
     plan = np.asarray(plan, dtype=np.float64)
     n = len(plan)
     hi = min(progress + window, n - 1.0)
     if gripper_open:
-        hi = max(progress, min(hi, turning_point(plan)))
+        hi = max(progress, min(hi, float(np.argmin(plan[:, 2]))))  # the lowest point: a lift's grasp
     candidates = np.linspace(progress, hi, int(round((hi - progress) * 8)) + 1)  # 1/8-point steps
     progress = float(candidates[np.argmin(np.linalg.norm(dtm.interpolate_path(plan, candidates) - current, axis=1))])
-    rest = dtm.interpolate_path(plan, np.linspace(progress, n - 1.0, n))  # (N, 2)
+    rest = dtm.interpolate_path(plan, np.linspace(progress, n - 1.0, n))  # (N, 3)
     rest[0] = current
     return rest.astype(np.float32), progress
 
 
-def turning_point(plan, still=1e-3):
-    """The index of the point where the plan (N, 2) last turns back by more than 90 degrees, ignoring steps shorter
-    than `still` (0.03 px at 64 px), so a pause there counts from its start: a lift's grasp, between its descent and
-    its ascent. N - 1 if it never turns back."""
-    steps = np.diff(plan, axis=0)  # (N-1, 2)
-    moving = np.flatnonzero(np.linalg.norm(steps, axis=1) > still)
-    back = np.flatnonzero(np.einsum("ij,ij->i", steps[moving[:-1]], steps[moving[1:]]) < 0)
-    return float(moving[back[-1]] + 1) if len(back) else len(plan) - 1.0
-
-
 def dtm_planner(model, vocab, steps):
-    """The DTM as PolicyAgent's planner: one DDIM sample p_{t:T} for one frame, (H, W, 3) uint8 -> (N, 2)
-    normalised pixels, with the known first point `start` (2,) inpainted and the initial noise from `seed`."""
+    """The DTM as PolicyAgent's planner: one DDIM sample p_{t:T} for one frame, (H, W, 3) uint8 -> (N, 3)
+    normalised points, with the known first point `start` (3,) inpainted and the initial noise from `seed`."""
     device = next(model.parameters()).device
 
     def plan(rgb, instruction, start, seed):
         x = torch.from_numpy(rgb).to(device).permute(2, 0, 1)[None].float() / 255.0  # (1, 3, H, W)
         tokens = vocab.encode(instruction)[None].to(device)  # (1, L)
-        p_t = torch.as_tensor(np.asarray(start, dtype=np.float32), device=device).reshape(1, 2)  # (1, 2)
+        p_t = torch.as_tensor(np.asarray(start, dtype=np.float32), device=device).reshape(1, dtm.POINT_DIM)  # (1, 3)
         generator = torch.Generator(device=device).manual_seed(seed)
         return model.sample(x, tokens, method="ddim", steps=steps, generator=generator, start=p_t)[0].cpu().numpy()
 

@@ -4,7 +4,7 @@ policy network, its loss (Eq. 7), PolicyConfig and presets, the checkpoint loade
     pi(l, o_{t-h:t}, s_{t-h:t}, p_{t:T}) -> a_t                                        (Eq. 1)
 
 In: an instruction l, the last h frames o of both cameras (static and gripper, as GR-1) and robot states s of the
-subtask, and the 2D end-effector trajectory p_{t:T} (N pixels in [-1, 1]) from the gripper's pixel on: the rest of
+subtask, and the end-effector trajectory p_{t:T} (N points (u, v, h) in [-1, 1]: pixel and height) from the gripper's point on: the rest of
 the recorded path while training (dtm.make_labels), of the DTM's once-per-subtask plan at test time. Out: the action
 a_t and the predictions of L_traj and L_video. use_traj=False drops the trajectory tokens: the GR-1 baseline (no video pre-training).
 
@@ -42,10 +42,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from dtm import Attention, Block, ImageEncoder, TextEncoder, Vocabulary, mlp, read_checkpoint
+from dtm import POINT_DIM, Attention, Block, ImageEncoder, TextEncoder, Vocabulary, mlp, read_checkpoint
 from sim import FileError
 
-CHECKPOINT_FORMAT = "dtp-policy-4"  # bump when the checkpoint layout changes; load_policy refuses other versions
+CHECKPOINT_FORMAT = "dtp-policy-5"  # bump when the checkpoint layout changes; load_policy refuses other versions
 STATE_FEATURES = 10  # xyz, sin and cos of the 3 Euler angles, gripper opening (see state_features)
 STD_FLOOR = 0.05  # smallest std the state normalisation divides by (StateEncoder.set_stats)
 
@@ -138,17 +138,17 @@ class PerceiverResampler(nn.Module):
 
 class TrajectoryResampler(nn.Module):
     """The diffusion trajectory resampler (Sec. III-D): N point tokens of p_{t:T} -> R latents. The paper does not
-    say how points are embedded; each also sees its offset from the first (the gripper's pixel): where to move next."""
+    say how points are embedded; each also sees its offset from the first (the gripper's point): where to move next."""
 
     def __init__(self, *, dim, n_points, n_latents, n_heads):
         super().__init__()
-        self.point = nn.Linear(4, dim)
+        self.point = nn.Linear(2 * POINT_DIM, dim)
         self.pos = nn.Parameter(0.02 * torch.randn(n_points, dim))  # which of the N points (time along the path)
         self.resampler = PerceiverResampler(dim=dim, n_latents=n_latents, n_heads=n_heads)
 
     def forward(self, ntraj):
-        """ntraj (B, N, 2) normalised pixels -> (B, R, D)."""
-        points = torch.cat([ntraj, 4.0 * (ntraj - ntraj[:, :1])], -1)  # (B, N, 4); x4: displacements are small
+        """ntraj (B, N, 3) normalised points -> (B, R, D)."""
+        points = torch.cat([ntraj, 4.0 * (ntraj - ntraj[:, :1])], -1)  # (B, N, 6); x4: displacements are small
         return self.resampler(self.point(points) + self.pos)  # (B, R, D)
 
 
@@ -196,7 +196,7 @@ class DTPPolicy(nn.Module):
         if c.use_traj:
             self.traj_resampler = TrajectoryResampler(dim=D, n_points=c.n_points, n_latents=R, n_heads=c.n_heads)
             self.traj_queries = nn.Parameter(0.02 * torch.randn(R, D))
-            self.traj_head = nn.Linear(D, 2 * c.n_points // R)  # each [TRAJ] query -> N / R points
+            self.traj_head = nn.Linear(D, POINT_DIM * c.n_points // R)  # each [TRAJ] query -> N / R points
         self.n_inputs = 2 + 2 * c.n_img_latents + R  # slots [lang] [state] [static x M] [hand x M] [traj x R], queries
         self.traj_slots = slice(self.n_inputs, self.n_inputs + R)
         self.act_slot = self.n_inputs + R
@@ -226,7 +226,7 @@ class DTPPolicy(nn.Module):
     def embed_steps(self, patches, hand, state, lang, ntraj=None):
         """The S tokens of each timestep, before time/slot embeddings (PolicyRunner caches them).
         patches (B, H, P, image_dim) = encode_images(static rgb); hand (B, H, 3, G, G) float in [0, 1], the gripper
-        camera; state (B, H, 7) raw; lang (B, D) = text_encoder(tokens); ntraj (B, H, N, 2) normalised p_{t:T} of
+        camera; state (B, H, 7) raw; lang (B, D) = text_encoder(tokens); ntraj (B, H, N, 3) normalised p_{t:T} of
         each timestep (ignored by the baseline). Returns (B, H, S, D)."""
         (B, H), D = patches.shape[:2], self.config.dim
         img = self.image_resampler(self.image_proj(patches.flatten(0, 1))).view(B, H, -1, D)  # (B, H, M, D)
@@ -238,7 +238,7 @@ class DTPPolicy(nn.Module):
         # ==== the DTP / baseline switch: the only place trajectory tokens and [TRAJ] queries are added ====
         if self.config.use_traj:
             if ntraj is None:
-                raise ValueError("the DTP (use_traj=True) needs the trajectory ntraj (B, H, N, 2)")
+                raise ValueError("the DTP (use_traj=True) needs the trajectory ntraj (B, H, N, 3)")
             traj = self.traj_resampler(ntraj.flatten(0, 1)).view(B, H, -1, D)  # (B, H, R, D)
             traj_q = self.traj_queries.expand(B, H, -1, D)  # (B, H, R, D)
             steps = [lang, state, img, hand, traj, traj_q, act, obs]
@@ -262,7 +262,7 @@ class DTPPolicy(nn.Module):
 
     def heads(self, hidden):
         """hidden (B, H, S, D) -> dict: "arm" (B, H, 6) in [-1, 1], "gripper_logit" (B, H) (> 0: open),
-        "video" (B, H, 3, V, V) in [0, 1], and for the DTP "ntraj" (B, H, N, 2)."""
+        "video" (B, H, 3, V, V) in [0, 1], and for the DTP "ntraj" (B, H, N, 3)."""
         B, H = hidden.shape[:2]
         c, side = self.config, math.isqrt(self.config.n_obs_queries)
         action = self.action_head(hidden[:, :, self.act_slot])  # (B, H, 7)
@@ -271,7 +271,7 @@ class DTPPolicy(nn.Module):
         out = {"arm": torch.tanh(action[..., :6]), "gripper_logit": action[..., 6],
                "video": video.reshape(B, H, 3, c.video_size, c.video_size)}  # (B, H, 3, V, V)
         if c.use_traj:
-            out["ntraj"] = self.traj_head(hidden[:, :, self.traj_slots]).reshape(B, H, c.n_points, 2)  # (B, H, N, 2)
+            out["ntraj"] = self.traj_head(hidden[:, :, self.traj_slots]).reshape(B, H, c.n_points, POINT_DIM)  # (B, H, N, 3)
         return out
 
     def forward(self, patches, hand, state, tokens, ntraj=None, valid=None):
@@ -283,7 +283,7 @@ class DTPPolicy(nn.Module):
 def policy_loss(out, action, video, ntraj, valid, config):
     """Eq. (7): L_DTP = w_traj L_traj + w_action L_action + w_video L_video, averaged over valid timesteps.
     out: the dict of DTPPolicy.forward; action (B, H, 7) with the gripper in {-1, +1}; video (B, H, 3, V, V)
-    the static frame video_ahead steps later; ntraj (B, H, N, 2) the labels p_{t:T}; valid (B, H) bool.
+    the static frame video_ahead steps later; ntraj (B, H, N, 3) the labels p_{t:T}; valid (B, H) bool.
     Returns a dict of scalars: "loss", "action", "arm", "gripper", "video", and "traj" for the DTP."""
     if action.shape[-1] != 7 or action.shape[:2] != out["arm"].shape[:2]:
         raise ValueError(f"action must be (B, H, 7) to match the predictions {tuple(out['arm'].shape[:2])}, got {tuple(action.shape)}")
@@ -340,7 +340,7 @@ class PolicyRunner:
 
     @torch.inference_mode()
     def act(self, rgb, hand, state, traj=None):
-        """rgb (I, I, 3) and hand (G, G, 3) uint8, the static and gripper cameras; state (7,); traj (N, 2) normalised
+        """rgb (I, I, 3) and hand (G, G, 3) uint8, the static and gripper cameras; state (7,); traj (N, 3) normalised
         p_{t:T} from the DTM, or None to keep the last one of this subtask (the baseline ignores it). Returns the
         action (7,) float32, gripper in {-1, +1}."""
         c = self.config
@@ -352,9 +352,9 @@ class PolicyRunner:
             raise ValueError(f"state must be (7,), got {state.shape}")
         if traj is not None:
             traj = torch.as_tensor(np.asarray(traj, dtype=np.float32))
-            if traj.shape != (c.n_points, 2):
-                raise ValueError(f"traj must be ({c.n_points}, 2) normalised pixels, got {tuple(traj.shape)}")
-            self.ntraj = traj[None, None].to(self.device)  # (1, 1, N, 2)
+            if traj.shape != (c.n_points, POINT_DIM):
+                raise ValueError(f"traj must be ({c.n_points}, {POINT_DIM}) normalised points, got {tuple(traj.shape)}")
+            self.ntraj = traj[None, None].to(self.device)  # (1, 1, N, 3)
         if c.use_traj and self.ntraj is None:
             raise ValueError("the DTP needs a trajectory at the first act() of a subtask (from the DTM)")
         nrgb, nhand = (torch.as_tensor(x, device=self.device).permute(2, 0, 1)[None, None].float() / 255

@@ -123,25 +123,26 @@ def load_or_collect_demos(path, *, n_chains, scenes, image_size, gripper_size, s
 
 def dtm_errors(model, rgb, tokens, ntraj, *, method, steps, seed, chunk=256, inpaint=False):
     """ADE and FDE in pixels of the DTM's samples against the labels: rgb (F, 3, I, I) in [0, 1], tokens (F, L),
-    ntraj (F, N, 2) -> ((ADE, FDE), samples (F, N, 2)). ADE = mean distance over the N points, FDE = distance of the
+    ntraj (F, N, 3) -> ((ADE, FDE), samples (F, N, 3)). ADE = mean distance over the N points, FDE = distance of the
     last point; both averaged. inpaint: give the sampler the true first point p_t (known from the robot state)."""
     generator = torch.Generator(device=rgb.device).manual_seed(seed)
     samples = torch.cat([model.sample(rgb[i:i + chunk], tokens[i:i + chunk], method=method, steps=steps,
                                       generator=generator, start=ntraj[i:i + chunk, 0] if inpaint else None)
-                         for i in range(0, len(rgb), chunk)])  # (F, N, 2)
+                         for i in range(0, len(rgb), chunk)])  # (F, N, 3)
     return pixel_errors(dtm.denormalise_pixels(samples, model.image_size), dtm.denormalise_pixels(ntraj, model.image_size)), samples
 
 
 def pixel_errors(uv, uv_true):
-    """(ADE, FDE) in pixels of trajectories uv (F, N, 2) against uv_true (F, N, 2)."""
+    """(ADE, FDE) in pixels of trajectories uv (F, N, 2) against uv_true (F, N, 2) (the points' pixels only)."""
     dist = (uv - uv_true).norm(dim=-1)  # (F, N)
     return dist.mean().item(), dist[:, -1].mean().item()
 
 
 def save_trajectory_grid(path, rgb, titles, ntraj, samples, suptitle, heat=None, ends=None):
     """Trajectories over their frames (Fig. 6 of the paper in miniature): true p_{t:T} white dashed (dot: the current
-    pixel), generated ones in colours. rgb (F, I, I, 3) uint8; ntraj (F, N, 2) and samples (F, S, N, 2) normalised,
-    S >= 0 per frame. Optional: heat (F, I, I), the DTM's grounding heat map, shaded; ends (F, 2), its end point, a red x."""
+    pixel), generated ones in colours. rgb (F, I, I, 3) uint8; ntraj (F, N, 3) and samples (F, S, N, 3) normalised,
+    S >= 0 per frame (drawn by pixel; heights are not shown). Optional: heat (F, I, I), the DTM's grounding heat map,
+    shaded; ends (F, 3), its end point, a red x."""
     size, rows = rgb.shape[1], math.ceil(len(rgb) / 4)
     fig, axes = plt.subplots(rows, 4, figsize=(2.6 * 4, 2.9 * rows), squeeze=False)
     for ax in axes.flat:
@@ -167,7 +168,7 @@ def save_trajectory_grid(path, rgb, titles, ntraj, samples, suptitle, heat=None,
 
 def dtm_table(model, rgb, tokens, ntraj, task_mean, *, ddim_steps, seed):
     """Print and return {name: {"ade_px", "fde_px"}} of DDPM-K and DDIM samples and of two baselines on held-out frames:
-    rgb (F, 3, I, I) in [0, 1], tokens (F, L), ntraj (F, N, 2) labels, task_mean (F, N, 2) the mean training trajectory
+    rgb (F, 3, I, I) in [0, 1], tokens (F, L), ntraj (F, N, 3) labels, task_mean (F, N, 3) the mean training trajectory
     of each frame's task. Baseline 2: a straight line from the current pixel (known from the robot state) to the task's mean end."""
     rows = []
     for method, steps, inpaint in (("ddpm", None, False), ("ddim", ddim_steps, False), ("ddim", ddim_steps, True)):
@@ -175,8 +176,8 @@ def dtm_table(model, rgb, tokens, ntraj, task_mean, *, ddim_steps, seed):
         (ade, fde), _ = dtm_errors(model, rgb, tokens, ntraj, method=method, steps=steps, seed=seed, inpaint=inpaint)
         name = f"DTM, DDPM-{model.scheduler.K}" if method == "ddpm" else f"DTM, DDIM-{steps}"
         rows.append((name + (", p_t inpainted" if inpaint else ""), ade, fde, (time.time() - t0) / len(rgb) * 1000))
-    start, end = ntraj[:, :1], task_mean[:, -1:]  # (F, 1, 2) each
-    line = start + torch.linspace(0.0, 1.0, ntraj.shape[1], device=ntraj.device)[None, :, None] * (end - start)  # (F, N, 2)
+    start, end = ntraj[:, :1], task_mean[:, -1:]  # (F, 1, 3) each
+    line = start + torch.linspace(0.0, 1.0, ntraj.shape[1], device=ntraj.device)[None, :, None] * (end - start)  # (F, N, 3)
     uv_true = dtm.denormalise_pixels(ntraj, model.image_size)  # (F, N, 2)
     for name, guess in (("mean training trajectory of the task", task_mean), ("straight line to the task's mean end", line)):
         rows.append((name, *pixel_errors(dtm.denormalise_pixels(guess, model.image_size), uv_true), None))
@@ -229,7 +230,7 @@ def train_dtm(preset, overrides, device, resume=False):
                                   gripper_size=config.gripper_size)
     seg_start, seg_end = demos["seg_start"], demos["seg_end"]
     ntraj_all = dtm.make_labels(demos["ee_xyz"], seg_start, seg_end, demos["intrinsics"], demos["extrinsics"],
-                                config.image_size, config.n_points)  # (T, N, 2)
+                                config.image_size, config.n_points)  # (T, N, 3)
     frame_seg = np.repeat(np.arange(len(seg_start)), seg_end - seg_start)  # (T,) segment of each frame
     chains = np.unique(demos["seg_chain"])
     if len(chains) < 2:
@@ -244,13 +245,13 @@ def train_dtm(preset, overrides, device, resume=False):
     rgb_all = torch.from_numpy(demos["rgb_static"]).permute(0, 3, 1, 2).to(device)  # (T, 3, I, I) uint8
     table_of = torch.tensor([sim.SCENE_LAYOUTS[str(s)]["table"][:3] for s in demos["seg_scene"]], device=device)  # (S, 3)
     tokens_seg = torch.stack([vocab.encode(str(s)) for s in demos["seg_instruction"]]).to(device)  # (S, L)
-    ntraj_t, frame_seg_t = torch.from_numpy(ntraj_all).to(device), torch.from_numpy(frame_seg).to(device)  # (T, N, 2), (T,)
+    ntraj_t, frame_seg_t = torch.from_numpy(ntraj_all).to(device), torch.from_numpy(frame_seg).to(device)  # (T, N, 3), (T,)
     print(f"data: {path}: {len(ntraj_all)} frames, {len(seg_start)} segments, {len(chains)} chains; train {len(train_idx)} "
           f"frames, held out {len(val_idx)} frames of {len(val_chains)} chains; vocabulary {len(vocab)} words")
 
     def batch(idx):
         idx = torch.as_tensor(idx, device=device)
-        return rgb_all[idx].float() / 255.0, tokens_seg[frame_seg_t[idx]], ntraj_t[idx]  # (B, 3, I, I) in [0, 1], (B, L), (B, N, 2)
+        return rgb_all[idx].float() / 255.0, tokens_seg[frame_seg_t[idx]], ntraj_t[idx]  # (B, 3, I, I) in [0, 1], (B, L), (B, N, 3)
 
     # The labels of two training segments at four moments each: p_{t:T} shrinks towards the segment's end.
     shown = [int(start + f * (end - 1 - start)) for start, end in zip(seg_start[:2], seg_end[:2]) for f in (0, 0.33, 0.66, 0.9)]
@@ -319,7 +320,7 @@ def train_dtm(preset, overrides, device, resume=False):
           (f" ({left_out} frames of tasks absent from training left out)" if left_out else ""))
     metrics = {}
     if len(eval_pick):
-        task_mean = torch.from_numpy(np.stack([mean_traj[t] for t in frame_task[eval_pick]])).to(device)  # (F, N, 2)
+        task_mean = torch.from_numpy(np.stack([mean_traj[t] for t in frame_task[eval_pick]])).to(device)  # (F, N, 3)
         metrics = dtm_table(ema_model, *batch(eval_pick), task_mean, ddim_steps=config.ddim_steps, seed=config.seed)
 
     # 5. save the checkpoint (everything load_dtm needs) and the picture: three noise seeds per held-out frame
@@ -330,8 +331,8 @@ def train_dtm(preset, overrides, device, resume=False):
     rgb, tokens, ntraj = batch(show)
     samples = torch.stack([ema_model.sample(rgb, tokens, method="ddim", steps=config.ddim_steps,
                                             generator=torch.Generator(device=device).manual_seed(seed))
-                           for seed in range(3)], 1)  # (F, 3, N, 2)
-    heat, ends = ema_model.grounding(rgb, tokens)[1], ema_model.condition(rgb, tokens)[2]  # heat map (F, I, I), end (F, 2)
+                           for seed in range(3)], 1)  # (F, 3, N, 3)
+    heat, ends = ema_model.grounding(rgb, tokens)[1], ema_model.condition(rgb, tokens)[2]  # heat map (F, I, I), end (F, 3)
     save_trajectory_grid(os.path.join("runs", "dtm_samples.png"), demos["rgb_static"][show],
                          [str(demos["seg_instruction"][frame_seg[t]]) for t in show], ntraj.cpu(), samples.cpu(),
                          "DTM: generated p_{t:T} (DDIM, one colour per noise seed) vs. true (white), held-out frames;\n"
@@ -344,12 +345,12 @@ def train_dtm(preset, overrides, device, resume=False):
 # ---- stage 2: policy ----
 def prepare_policy_data(demos, policy, vocab, device):
     """The demonstrations as torch tensors, once: patches (T, P, image_dim) float16, the frozen image encoder's tokens;
-    hand (T, 3, G, G) uint8, the gripper camera's frames; state, action (T, 7); ntraj (T, N, 2) the labels p_{t:T};
+    hand (T, 3, G, G) uint8, the gripper camera's frames; state, action (T, 7); ntraj (T, N, 3) the labels p_{t:T};
     video (T, 3, V, V) uint8, the frames area-averaged;
     tokens (T, L) of each frame's instruction; start, end and chain (T,) of each frame's segment."""
     config = policy.config
     ntraj = dtm.make_labels(demos["ee_xyz"], demos["seg_start"], demos["seg_end"], demos["intrinsics"],
-                            demos["extrinsics"], int(demos["image_size"]), n_points=config.n_points)  # (T, N, 2)
+                            demos["extrinsics"], int(demos["image_size"]), n_points=config.n_points)  # (T, N, 3)
     rgb = torch.from_numpy(demos["rgb_static"]).permute(0, 3, 1, 2)  # (T, 3, I, I) uint8
     patches = torch.cat([policy.encode_images(chunk.to(device).float() / 255).half().cpu()
                          for chunk in rgb.split(256)])  # (T, P, image_dim) float16: half the memory
@@ -368,13 +369,13 @@ def sample_windows(data, frames, config, generator):
     never crosses a subtask segment: steps before the segment start are padding (valid False, filled with the first
     frame), as GR-1 pads. Each step's trajectory input is its label p_{t:T}, the rest of the recorded path (Sec. III-D),
     also the L_traj target. Returns patches (B, H, P, image_dim), hand (B, H, 3, G, G), state, action (B, H, 7),
-    tokens (B, L), ntraj (B, H, N, 2), valid (B, H) and video (B, H, 3, V, V), the frame video_ahead later."""
+    tokens (B, L), ntraj (B, H, N, 3), valid (B, H) and video (B, H, 3, V, V), the frame video_ahead later."""
     B, H = config.batch_size, config.history
     t = frames[torch.randint(len(frames), (B,), generator=generator)]  # (B,) last frame of each window
     start, end = data["start"][t, None], data["end"][t, None]  # (B, 1)
     idx = t[:, None] - H + 1 + torch.arange(H)  # (B, H) frame of each step
     valid, idx = idx >= start, torch.maximum(idx, start)  # (B, H) each: steps before the segment repeat its first frame
-    ntraj = data["ntraj"][idx]  # (B, H, N, 2) p_{t:T} of each step
+    ntraj = data["ntraj"][idx]  # (B, H, N, 3) p_{t:T} of each step
     future = torch.minimum(idx + config.video_ahead, end - 1)  # (B, H) the frame L_video predicts
     return {"patches": data["patches"][idx].float(), "hand": data["hand"][idx].float() / 255, "state": data["state"][idx],
             "tokens": data["tokens"][t], "valid": valid, "action": data["action"][idx], "ntraj": ntraj,

@@ -50,7 +50,7 @@ def main(argv=None):
             model, vocab, config, _ = dtm.load_dtm(args.dtm)
         except sim.FileError as err:
             raise SystemExit(f"error: {err}") from None
-        rgb, start = torch.rand(1, 3, config.image_size, config.image_size), torch.zeros(1, 2)  # (1, 3, H, W), (1, 2)
+        rgb, start = torch.rand(1, 3, config.image_size, config.image_size), torch.zeros(1, dtm.POINT_DIM)  # (1, 3, H, W), (1, 3)
         tokens = vocab.encode(" ".join(vocab.words[1:3]))[None]  # (1, L)
         for method, steps, repeats in (("ddim", config.ddim_steps, 50), ("ddpm", None, 5)):
             med, low = timed(lambda: model.sample(rgb, tokens, method=method, steps=steps, start=start), repeats)
@@ -59,7 +59,7 @@ def main(argv=None):
         vocab = dtm.Vocabulary.build(["open the drawer"])
         config = PolicyConfig(vocab_size=len(vocab), max_len=vocab.max_len)
         rng, camera = np.random.default_rng(0), sim.Camera(config.image_size)
-        plan = rng.uniform(-1, 1, (config.n_points, 2))
+        plan = rng.uniform(-1, 1, (config.n_points, dtm.POINT_DIM))
         agent = evaluate.PolicyAgent(PolicyRunner(DTPPolicy(config), vocab), camera, lambda *_: plan)
         agent.reset("open_drawer", "open the drawer")
         obs = {"rgb_static": rng.integers(0, 256, (config.image_size, config.image_size, 3), dtype=np.uint8),

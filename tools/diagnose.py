@@ -32,7 +32,7 @@ VALIDATION_SEED_OFFSET = 800_000  # validation chain i uses seed 800,000 + i: th
 def expert_plan(env, chain, seed, task, instruction, n_points):
     """The expert's path for the chain's first subtask, from the chain's reset, followed through as the demonstrations
     are (sim.FOLLOW_THROUGH), made into a plan as a label is at the subtask's first frame (dtm.make_labels).
-    Returns (plan (N, 2) normalised pixels, the expert's steps to success)."""
+    Returns (plan (N, 3) normalised points, the expert's steps to success)."""
     obs, record = env.reset(seed=seed, options={"initial_state": chain.initial_state})[0], {"ee_xyz": []}
     _, steps, _ = sim.run_subtask(env, sim.Expert(env), task, instruction, obs, record=record,
                                   follow_through=sim.FOLLOW_THROUGH)
@@ -54,7 +54,7 @@ class ComparedAgent:
         self.errors, self.pixels = [], []
 
     def act(self, obs):
-        self.pixels.append(self.agent.gripper_pixel(obs))
+        self.pixels.append(self.agent.gripper_point(obs))
         action = self.agent.act(obs)
         self.errors.append(np.abs(action[:3] - self.expert.act(obs)[:3]).mean())
         return action
@@ -62,11 +62,11 @@ class ComparedAgent:
 
 def grounding_chains(scene, config):
     """The subtask starts of 40 fresh chains of the scene (seeds 900,000.., kept in data/grounding_<scene>.npz): frames
-    (S, 3, H, W) in [0, 1], labels p_{t:T} (S, N, 2), instructions (S,), kinds (S,) push / lift / fixture."""
+    (S, 3, H, W) in [0, 1], labels p_{t:T} (S, N, 3), instructions (S,), kinds (S,) push / lift / fixture."""
     d = train.load_or_collect_demos(os.path.join("data", f"grounding_{scene}.npz"), n_chains=40, scenes=(scene,),
                                     image_size=config.image_size, gripper_size=config.gripper_size, seed=900_000)
     labels = torch.from_numpy(dtm.make_labels(d["ee_xyz"], d["seg_start"], d["seg_end"], d["intrinsics"], d["extrinsics"],
-                                            config.image_size, config.n_points)[d["seg_start"]])  # (S, N, 2) at starts
+                                            config.image_size, config.n_points)[d["seg_start"]])  # (S, N, 3) at starts
     rgb = torch.from_numpy(d["rgb_static"][d["seg_start"]]).permute(0, 3, 1, 2).float() / 255  # (S, 3, H, W)
     kinds = np.array([n[:4] if n[:4] in ("push", "lift") else "fixture" for n in d["task_names"][d["seg_task"]]])
     return rgb, labels, [str(text) for text in d["seg_instruction"]], kinds
@@ -93,7 +93,7 @@ def grounding(runs, scene, seeds=4):
         tokens = torch.stack([vocab.encode(text) for text in instructions])  # (S, L)
         ends = [model.sample(rgb, tokens, method="ddim", steps=config.ddim_steps, start=labels[:, 0],
                              generator=torch.Generator().manual_seed(seed))[:, -1] for seed in range(seeds)]
-        return np.mean([((e - labels[:, -1]).norm(dim=-1) * config.image_size / 2).numpy() for e in ends], 0)
+        return np.mean([((e - labels[:, -1])[:, :2].norm(dim=-1) * config.image_size / 2).numpy() for e in ends], 0)
 
     colours = list(sim.BLOCK_COLOURS)
     wrong = [next((t.replace(c, n) for c, n in zip(colours, colours[1:] + colours[:1]) if f" {c} " in f" {t} "), t)
@@ -120,7 +120,7 @@ def probe_grounding(scene, steps, seed, repaint):
     colours = torch.tensor([rgba[:3] for rgba in sim.BLOCK_COLOURS.values()])               # (C, 3)
     colour_tokens = torch.stack([vocab.encode(c)[0] for c in sim.BLOCK_COLOURS])            # (C,)
     ends = torch.from_numpy(dtm.make_labels(d["ee_xyz"], d["seg_start"], d["seg_end"], d["intrinsics"],
-                                            d["extrinsics"], config.image_size, config.n_points)[:, -1])  # (T, 2)
+                                            d["extrinsics"], config.image_size, config.n_points)[:, -1, :2])  # (T, 2) pixels
     frame_seg = np.repeat(np.arange(len(d["seg_start"])), d["seg_end"] - d["seg_start"])    # (T,)
     tokens_seg = torch.stack([vocab.encode(str(s)) for s in d["seg_instruction"]])          # (S, L)
     table_of = torch.tensor([sim.SCENE_LAYOUTS[str(s)]["table"][:3] for s in d["seg_scene"]])  # (S, 3)
@@ -129,9 +129,9 @@ def probe_grounding(scene, steps, seed, repaint):
                                          n_points=config.n_points, dim=config.dim, layers=config.layers,
                                          heads=config.heads, K=config.K, prediction=config.prediction)
 
-    def end_hat(rgb, tokens):  # DiffusionTrajectoryModel.condition's predicted end, without the image tokens
+    def end_hat(rgb, tokens):  # the pixel of DiffusionTrajectoryModel.condition's predicted end, without the image tokens
         words, keep = model.text_encoder.words(tokens)
-        return model.grounding(rgb, tokens)[0] + model.end_offset(model.text_encoder.mean(words, keep))
+        return model.grounding(rgb, tokens)[0] + model.end_offset(model.text_encoder.mean(words, keep))[:, :2]
 
     params = {id(p): p for m in (model.grounding, model.text_encoder, model.end_offset) for p in m.parameters()}
     optimiser = torch.optim.AdamW(params.values(), lr=config.lr, weight_decay=config.weight_decay)
@@ -150,7 +150,7 @@ def probe_grounding(scene, steps, seed, repaint):
         optimiser.step()
     print(f"{steps} steps, last loss {loss.item():.4f} ({'tables repainted' if repaint else 'own tables'}, seed {seed})")
     with torch.no_grad():
-        error = (end_hat(rgb_eval, torch.stack([vocab.encode(t) for t in instructions])) - labels[:, -1]).norm(dim=-1)
+        error = (end_hat(rgb_eval, torch.stack([vocab.encode(t) for t in instructions])) - labels[:, -1, :2]).norm(dim=-1)
     print_end_errors(error.numpy() * config.image_size / 2, instructions, kinds, "end_hat")
 
 
