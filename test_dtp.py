@@ -240,8 +240,9 @@ def test_labels_of_a_straight_motion_are_straight_and_ordered():
     s = np.linspace(0, 1, 30) ** 2  # accelerating along it
     ee = np.concatenate([a + s[:, None] * (b - a), np.tile(b, (10, 1))])  # 30 frames of motion, then 10 still
     labels = dtm.make_labels(ee, np.array([0, 30]), np.array([30, 40]), K, E, 64, n_points=8)
-    assert labels.shape == (40, 8, 2) and labels.dtype == np.float32
+    assert labels.shape == (40, 8, 3) and labels.dtype == np.float32
     uv = dtm.denormalise_pixels(labels.astype(np.float64), 64)
+    height = (labels[..., 2].astype(np.float64) + 1.0) * dtm.HEIGHT_RANGE / 2  # h_n back to metres
     pa, pb = dtm.project_points(a, K, E), dtm.project_points(b, K, E)
     direction = (pb - pa) / np.linalg.norm(pb - pa)
     for t in range(29):
@@ -250,6 +251,8 @@ def test_labels_of_a_straight_motion_are_straight_and_ordered():
         off_line = (uv[t] - pa) @ np.array([-direction[1], direction[0]])  # (N,) distance from the image line
         assert np.abs(off_line).max() < 1e-3
         assert np.all(np.diff((uv[t] - pa) @ direction) > 0)  # ordered from the current pixel to the end
+        np.testing.assert_allclose(height[t, [0, -1]], [ee[t, 2], b[2]], atol=1e-6)  # the grasp point's own heights
+        assert np.all(np.diff(height[t]) < 0)  # a descending segment: its heights fall along the path
     np.testing.assert_allclose(uv[30:], np.broadcast_to(pb, (10, 8, 2)), atol=1e-4)  # still segment: one point
 
 
@@ -346,7 +349,7 @@ class OracleSample(torch.nn.Module):
 def test_oracle_eps_makes_both_samplers_return_x0(prediction):
     torch.manual_seed(0)
     model = small_dtm(prediction=prediction).eval()
-    x0 = torch.rand(3, 8, 2) * 1.8 - 0.9  # (B, N, 2) inside [-1, 1]
+    x0 = torch.rand(3, 8, 3) * 1.8 - 0.9  # (B, N, 3) inside [-1, 1]
     model.denoiser = OracleDenoiser(x0, model.scheduler) if prediction == "epsilon" else OracleSample(x0)
     rgb, tokens = torch.rand(3, 3, 16, 16), torch.ones(3, 4, dtype=torch.long)
     np.testing.assert_allclose(model.sample(rgb, tokens, method="ddpm"), x0, atol=1e-4)  # K stochastic steps
@@ -360,20 +363,20 @@ def test_oracle_eps_makes_both_samplers_return_x0(prediction):
 def test_inpainting_fixes_the_first_point_and_keeps_the_rest():
     torch.manual_seed(0)
     model = small_dtm().eval()
-    x0 = torch.rand(3, 8, 2) * 1.8 - 0.9  # (B, N, 2)
+    x0 = torch.rand(3, 8, 3) * 1.8 - 0.9  # (B, N, 3)
     model.denoiser = OracleDenoiser(x0, model.scheduler)
     rgb, tokens = torch.rand(3, 3, 16, 16), torch.ones(3, 4, dtype=torch.long)
-    start = torch.tensor([[0.5, -0.5], [0.0, 0.0], [-0.7, 0.2]])  # not x0's first points
+    start = torch.tensor([[0.5, -0.5, 0.3], [0.0, 0.0, 0.0], [-0.7, 0.2, -0.6]])  # not x0's first points
     for method, steps in (("ddpm", None), ("ddim", 10)):
         out = model.sample(rgb, tokens, method=method, steps=steps, start=start)
         np.testing.assert_allclose(out[:, 0], start, atol=1e-6)  # exactly the known p_t
         np.testing.assert_allclose(out[:, 1:], x0[:, 1:], atol=1e-3)  # the oracle's other points are untouched
     with pytest.raises(ValueError, match="start"):
-        model.sample(rgb, tokens, steps=4, start=torch.zeros(2, 2))
+        model.sample(rgb, tokens, steps=4, start=torch.zeros(3, 2))  # a pixel without its height
 
 
 def test_inpainted_start_is_the_first_label_point():
-    # evaluate.PolicyAgent projects obs["state"][:3]; make_labels projects env.grasp_pose()[0]: the same pixel.
+    # evaluate.PolicyAgent makes obs["state"][:3] a point; make_labels does it with env.grasp_pose()[0]: the same point.
     env = sim.TabletopEnv("A", image_size=64)
     obs, _ = env.reset(seed=0)
     for _ in range(3):
@@ -381,14 +384,18 @@ def test_inpainted_start_is_the_first_label_point():
     labels = dtm.make_labels(env.grasp_pose()[0][None], np.array([0]), np.array([1]), env.camera.intrinsics,
                              env.camera.extrinsics, 64, n_points=4)
     uv = dtm.project_points(obs["state"][:3].astype(np.float64), env.camera.intrinsics, env.camera.extrinsics)
-    np.testing.assert_allclose(dtm.normalise_pixels(uv, 64), labels[0, 0], atol=1e-4)
+    np.testing.assert_allclose(dtm.normalise_pixels(uv, 64), labels[0, 0, :2], atol=1e-4)
+    np.testing.assert_allclose(labels[0, 0, 2], 2 * obs["state"][2] / dtm.HEIGHT_RANGE - 1, atol=1e-4)
+    from evaluate import PolicyAgent
+    agent = PolicyAgent(None, env.camera)
+    np.testing.assert_allclose(agent.gripper_point(obs), labels[0, 0], atol=1e-4)
     env.close()
 
 
 def test_denoiser_is_causal_over_points():
     torch.manual_seed(0)
     den = small_dtm().denoiser.eval()
-    nx, k, cond = torch.randn(2, 8, 2), torch.tensor([3, 40]), torch.randn(2, 4 + 1 + 4, 32)  # L = 4 words, g, P = 4 patches
+    nx, k, cond = torch.randn(2, 8, 3), torch.tensor([3, 40]), torch.randn(2, 4 + 1 + 4, 32)  # L = 4 words, g, P = 4 patches
     mask = torch.ones(2, 9, dtype=torch.bool)
     mask[:, 2:4] = False  # the last two words are padding
     j = 5
@@ -488,7 +495,7 @@ def test_overfitting_one_batch():
     torch.manual_seed(0)
     model = small_dtm()
     rgb, tokens = torch.rand(8, 3, 16, 16), torch.randint(1, 10, (8, 4))
-    ntraj = torch.cumsum(torch.rand(8, 8, 2) * 0.2, 1) - 0.8  # (B, N, 2) monotone paths in [-1, 1]
+    ntraj = torch.cumsum(torch.rand(8, 8, 3) * 0.2, 1) - 0.8  # (B, N, 3) monotone paths in [-1, 1]
     optimiser = torch.optim.Adam(model.parameters(), lr=2e-3)
 
     def loss():
@@ -532,7 +539,7 @@ def test_train_dtm_end_to_end_and_reload(tmp_path, monkeypatch):
     assert (config.K, config.dim, model.n_points) == (20, 32, 16)
     instruction = sim.TASKS[sim.TASK_NAMES[0]].instructions[0]  # every phrasing sim.py can ask is in the vocabulary
     ntraj = model.sample(torch.rand(2, 3, 64, 64), torch.stack([vocab.encode(instruction)] * 2), steps=4)
-    assert ntraj.shape == (2, 16, 2) and ntraj.abs().max() <= 1
+    assert ntraj.shape == (2, 16, 3) and ntraj.abs().max() <= 1
     with pytest.raises(ValueError, match="vocabulary"):
         vocab.encode("fly to the moon")
     with pytest.raises(SystemExit, match="unknown config key"):
@@ -560,14 +567,14 @@ def _tiny_policy(use_traj=True, **overrides):
 
 def _policy_inputs(policy, vocab, B=2, seed=1):
     """Random inputs of DTPPolicy.forward: patches (B, H, P, image_dim), hand (B, H, 3, G, G), state (B, H, 7),
-    tokens (B, L), ntraj (B, H, N, 2)."""
+    tokens (B, L), ntraj (B, H, N, 3)."""
     c = policy.config
     g = torch.Generator().manual_seed(seed)
     rgb = torch.rand(B, c.history, 3, c.image_size, c.image_size, generator=g)  # (B, H, 3, I, I)
     hand = torch.rand(B, c.history, 3, c.gripper_size, c.gripper_size, generator=g)  # (B, H, 3, G, G)
     tokens = torch.stack([vocab.encode("open the drawer"), vocab.encode("lift the red block")][:B])  # (B, L)
     return (policy.encode_images(rgb), hand, torch.randn(B, c.history, 7, generator=g), tokens,
-            torch.rand(B, c.history, c.n_points, 2, generator=g) * 2 - 1)
+            torch.rand(B, c.history, c.n_points, 3, generator=g) * 2 - 1)
 
 
 def test_policy_shapes_match_the_docstrings():
@@ -582,7 +589,7 @@ def test_policy_shapes_match_the_docstrings():
         assert out["gripper_logit"].shape == (2, c.history)
         assert out["video"].shape == (2, c.history, 3, c.video_size, c.video_size)
         assert 0 <= out["video"].min() and out["video"].max() <= 1
-        assert ("ntraj" in out) == use_traj and (not use_traj or out["ntraj"].shape == (2, c.history, c.n_points, 2))
+        assert ("ntraj" in out) == use_traj and (not use_traj or out["ntraj"].shape == (2, c.history, c.n_points, 3))
         action = torch.cat([torch.zeros(2, c.history, 6), torch.ones(2, c.history, 1)], -1)  # (B, H, 7)
         video = torch.rand(2, c.history, 3, c.video_size, c.video_size)
         terms = policy_loss(out, action, video, ntraj, torch.ones(2, c.history, dtype=torch.bool), c)
@@ -694,7 +701,7 @@ def test_policy_runner_and_checkpoint_round_trip(tmp_path):
     for runner in runners:
         runner.reset("open the drawer")
     c = policy.config
-    traj = rng.uniform(-1, 1, (c.n_points, 2)).astype(np.float32)
+    traj = rng.uniform(-1, 1, (c.n_points, 3)).astype(np.float32)
     for t in range(c.history + 2):  # more steps than the history holds
         rgb = rng.integers(0, 256, (c.image_size, c.image_size, 3), dtype=np.uint8)
         hand = rng.integers(0, 256, (c.gripper_size, c.gripper_size, 3), dtype=np.uint8)
@@ -718,15 +725,15 @@ def test_policy_errors_are_clear(tmp_path):
     with pytest.raises(ValueError, match="needs a trajectory"):
         runner.act(rgb, hand, state)  # the DTP without a trajectory at the first step of a subtask
     with pytest.raises(ValueError, match="^rgb must be"):
-        runner.act(np.zeros((c.image_size + 8, c.image_size, 3), np.uint8), hand, state, np.zeros((c.n_points, 2)))
+        runner.act(np.zeros((c.image_size + 8, c.image_size, 3), np.uint8), hand, state, np.zeros((c.n_points, 3)))
     with pytest.raises(ValueError, match="^hand must be"):
-        runner.act(rgb, np.zeros((c.gripper_size + 8, c.gripper_size, 3), np.uint8), state, np.zeros((c.n_points, 2)))
+        runner.act(rgb, np.zeros((c.gripper_size + 8, c.gripper_size, 3), np.uint8), state, np.zeros((c.n_points, 3)))
     with pytest.raises(ValueError, match="^hand must be .* uint8, got .* float32"):
-        runner.act(rgb, hand.astype(np.float32), state, np.zeros((c.n_points, 2)))
+        runner.act(rgb, hand.astype(np.float32), state, np.zeros((c.n_points, 3)))
     with pytest.raises(ValueError, match="^state must be"):
-        runner.act(rgb, hand, np.zeros(6), np.zeros((c.n_points, 2)))
+        runner.act(rgb, hand, np.zeros(6), np.zeros((c.n_points, 3)))
     with pytest.raises(ValueError, match="traj must be"):
-        runner.act(rgb, hand, state, np.zeros((c.n_points + 1, 2)))
+        runner.act(rgb, hand, state, np.zeros((c.n_points, 2)))  # pixels without heights
     patches, hand, state_b, tokens, ntraj = _policy_inputs(policy, vocab)
     out = policy(patches, hand, state_b, tokens, ntraj)
     video = torch.zeros(2, c.history, 3, c.video_size, c.video_size)
@@ -875,61 +882,70 @@ class _Recorder:
 
 
 def test_remaining_plan_follows_the_gripper_forward_along_the_plan():
-    from evaluate import PLAN_WINDOW, remaining_plan, turning_point
-    # A straight plan along u, 11 points 0.1 apart; the gripper, at index 1 so far, is 0.03 off it, level with index 2.2.
-    line = np.stack([np.linspace(-0.5, 0.5, 11), np.zeros(11)], -1)
-    rest, progress = remaining_plan(line, 1.0, np.array([-0.28, 0.03]), False)
+    from evaluate import PLAN_WINDOW, remaining_plan
+    # A straight level plan along u, 11 points 0.1 apart; the gripper, at index 1 so far, is 0.03 off it, level with
+    # index 2.2. Points are (u, v, h): pixel and height.
+    line = np.stack([np.linspace(-0.5, 0.5, 11), np.zeros(11), np.zeros(11)], -1)
+    rest, progress = remaining_plan(line, 1.0, np.array([-0.28, 0.03, 0.0]), False, 0.0)
     assert progress == pytest.approx(2.25, abs=0.07)  # candidates are 1/8 point apart
-    assert rest.shape == (11, 2) and np.allclose(rest[0], [-0.28, 0.03])  # p_t first, as in the labels
-    assert np.allclose(rest[-1], [0.5, 0.0]) and np.allclose(rest[1:, 1], 0.0)
+    assert rest.shape == (11, 3) and np.allclose(rest[0], [-0.28, 0.03, 0.0])  # p_t first, as in the labels
+    assert np.allclose(rest[-1], [0.5, 0.0, 0.0]) and np.allclose(rest[1:, 1:], 0.0)
     assert np.all(np.diff(rest[1:, 0]) > 0)  # the rest of the plan, in order, evenly spaced in time
     assert np.allclose(np.diff(rest[1:, 0]), (0.5 - rest[1, 0]) / 9, atol=1e-6)
     # It advances at most PLAN_WINDOW points a step, even when the gripper is level with a point further on.
-    assert remaining_plan(line, 0.0, line[8], False)[1] == PLAN_WINDOW
+    assert remaining_plan(line, 0.0, line[8], False, 0.0)[1] == PLAN_WINDOW
     # The gripper never moves backwards along the plan, even when it is back at the start.
-    _, again = remaining_plan(line, progress, np.array([-0.5, 0.0]), False)
+    _, again = remaining_plan(line, progress, np.array([-0.5, 0.0, 0.0]), False, 0.0)
     assert again == progress
-    # Pressing a button: down along v (indices 0-5), then back up over the same pixels (5-10). Near the
+    # Pressing a button: straight down (indices 0-5), then back up through the same points (5-10). Near the
     # start, the gripper is on the way down, not almost done (index 9 is as near, but out of the window).
-    press = np.stack([np.zeros(11), np.r_[np.linspace(0, 0.5, 6), np.linspace(0.4, 0, 5)]], -1)
-    rest, progress = remaining_plan(press, 0.0, np.array([0.0, 0.1]), False)
+    press = np.stack([np.zeros(11), np.zeros(11), np.r_[np.linspace(0, -0.5, 6), np.linspace(-0.4, 0, 5)]], -1)
+    rest, progress = remaining_plan(press, 0.0, np.array([0.0, 0.0, -0.1]), False, -0.1)
     assert progress == pytest.approx(1.0) and np.allclose(rest[-1], 0.0)
-    assert rest[:, 1].max() > 0.4  # the rest still goes down to the button (resampled, so not exactly 0.5)
-    assert turning_point(press) == 5.0 and turning_point(line) == 10.0  # the press turns back at 5; a line never
+    assert rest[:, 2].min() < -0.4  # the rest still goes down to the button (resampled, so not exactly -0.5)
+    # Nearly down (h = -0.4), the nearest point in the window is on the way up (index 6): a gripper that has not been
+    # down at the plan's lowest point (index 5) is held before it, and fed the rest of the press.
+    rest, progress = remaining_plan(press, 4.5, np.array([0.0, 0.0, -0.4]), False, -0.4)
+    assert progress <= 5.0 and rest[:, 2].min() < -0.45
+    # Once it has been down there (deepest -0.5), it follows the way back up.
+    assert remaining_plan(press, 5.0, np.array([0.0, 0.0, -0.4]), False, -0.5)[1] == pytest.approx(6.0)
 
 
 def test_an_open_gripper_is_never_handed_the_ascent_of_a_lift():
-    from evaluate import remaining_plan, turning_point
-    # A lift by hand: across along u (points 0-6), down along v (6-9), held while the fingers close (9-10: the same
-    # pixel), back up over nearly the same pixels (10-13, 0.01 to the side). 0.1 = 3.2 px at 64 px.
+    from evaluate import remaining_plan
+    # A lift by hand, points (u, v, h): across along u (points 0-6), down (6-9), held while the fingers close (9-10:
+    # the same point), back up through nearly the same points (10-13, 0.01 to the side). h: 0.1 = 1.25 cm.
     u = np.r_[np.linspace(-0.6, 0.0, 7), np.zeros(4), np.full(3, 0.01)]
-    v = np.r_[np.zeros(7), 0.1, 0.2, 0.3, 0.3, 0.2, 0.1, 0.0]
-    lift = np.stack([u, v], -1)  # (14, 2)
-    assert turning_point(lift) == 9.0  # where the grasp begins: the path pauses there, then turns back
+    h = np.r_[np.zeros(7), -0.1, -0.2, -0.3, -0.3, -0.2, -0.1, 0.0]
+    lift = np.stack([u, np.zeros(14), h], -1)  # (14, 3); its lowest point, the grasp, is index 9
     progress, places = 0.0, []
-    for gripper_uv in np.stack([np.r_[np.linspace(-0.6, 0.0, 7), np.zeros(3), np.full(3, 0.01)],  # along, down ...
-                                np.r_[np.zeros(7), 0.05, 0.1, 0.15, 0.2, 0.2, 0.2]], -1):  # ... stuck 0.1 above the grasp
-        rest, progress = remaining_plan(lift, progress, gripper_uv, True)
+    for gripper in np.stack([np.r_[np.linspace(-0.6, 0.0, 7), np.zeros(3), np.full(3, 0.01)], np.zeros(13),  # along,
+                             np.r_[np.zeros(7), -0.05, -0.1, -0.15, -0.2, -0.2, -0.2]], -1):  # down, stuck 1.25 cm above
+        rest, progress = remaining_plan(lift, progress, gripper, True, gripper[2])
         places.append(progress)
-        assert progress <= 9.0 and rest[1:, 1].max() >= 0.29  # the rest always goes down to the grasp first
-    assert places[-1] == pytest.approx(8.0, abs=0.07)  # on the descent, level with the gripper (index 8 is v = 0.2)
+        assert progress <= 9.0 and rest[1:, 2].min() <= -0.29  # the rest always goes down to the grasp first
+    assert places[-1] == pytest.approx(8.0, abs=0.07)  # on the descent, level with the gripper (index 8 is h = -0.2)
     # Held at the grasp (index 9), the plan point nearest that gripper is on the ascent (index 11): without the gate
     # it would be handed the ascent.
-    assert remaining_plan(lift, 9.0, np.array([0.01, 0.2]), False)[1] == pytest.approx(11.0, abs=0.07)
+    assert remaining_plan(lift, 9.0, np.array([0.01, 0.0, -0.2]), False, -0.3)[1] == pytest.approx(11.0, abs=0.07)
+    # A plan that wiggles back along u at its start (as DTM plans do) still holds an open gripper only at the grasp.
+    wiggle = lift.copy()
+    wiggle[1, 0] = -0.65
+    assert remaining_plan(wiggle, 1.0, lift[3], True, 0.0)[1] == pytest.approx(3.0)
     # PolicyAgent reads the gate from the observed opening: open (0.08 m) holds it, closed on a block (0.05 m) not.
     from evaluate import PolicyAgent
 
     for opening, most in ((0.08, 9.0), (0.05, 13.0)):
         agent = PolicyAgent(_Recorder(), sim.Camera(64), lambda *_: lift)
         agent.reset("lift_red_block_table", "lift the red block")
-        agent.gripper_pixel = lambda obs: obs["uv"]  # the gripper's pixel, given by hand here
-        for uv in lift[1:]:  # the gripper goes along the plan, a point per step
-            agent.act({"uv": np.array(uv), "rgb_static": None, "rgb_gripper": None,
+        agent.gripper_point = lambda obs: obs["point"]  # the gripper's point, given by hand here
+        for point in lift[1:]:  # the gripper goes along the plan, a point per step
+            agent.act({"point": np.array(point), "rgb_static": None, "rgb_gripper": None,
                        "state": np.array([0, 0, 0, 0, 0, 0, opening], np.float32)})
         assert agent.progress <= most and (agent.progress > 9.0) == (opening < 0.07)
     # Closed at the grasp, it is handed the ascent: from there on, only up.
-    rest, progress = remaining_plan(lift, 9.0, np.array([0.01, 0.2]), False)
-    assert progress == pytest.approx(11.0, abs=0.07) and np.all(np.diff(rest[1:, 1]) <= 1e-6)
+    rest, progress = remaining_plan(lift, 9.0, np.array([0.01, 0.0, -0.2]), False, -0.3)
+    assert progress == pytest.approx(11.0, abs=0.07) and np.all(np.diff(rest[1:, 2]) >= -1e-6)
 
 
 def test_the_policy_is_fed_at_test_time_what_it_was_trained_on():
@@ -953,8 +969,11 @@ def test_the_policy_is_fed_at_test_time_what_it_was_trained_on():
         agent.reset(task, "")
         for t in range(T):
             agent.act({key: values[t] for key, values in record.items()})
-        px = np.linalg.norm(np.array(agent.runner.fed) - labels, axis=-1).mean(-1) * 32  # (T,) pixels apart at each step
+        fed = np.array(agent.runner.fed)  # (T, N, 3)
+        px = np.linalg.norm(fed[..., :2] - labels[..., :2], axis=-1).mean(-1) * 32  # (T,) pixels apart at each step
+        cm = np.abs(fed[..., 2] - labels[..., 2]).mean(-1) * dtm.HEIGHT_RANGE / 2 * 100  # (T,) heights apart, cm
         assert px.mean() < 0.25 and px.max() < 1.0, f"{task}: fed {px.mean():.2f} px (at worst {px.max():.2f}) off the label"
+        assert cm.mean() < 0.5 and cm.max() < 2.0, f"{task}: fed {cm.mean():.2f} cm (at worst {cm.max():.2f}) off the label"
     env.close()
 
 

@@ -166,25 +166,33 @@ def save_trajectory_grid(path, rgb, titles, ntraj, samples, suptitle, heat=None,
     plt.close(fig)
 
 
+def height_error(ntraj, ntraj_true):
+    """The mean distance in cm between the heights h of trajectories (F, N, 3) and of the labels (F, N, 3)."""
+    return ((ntraj[..., 2] - ntraj_true[..., 2]).abs().mean() * dtm.HEIGHT_RANGE / 2 * 100).item()
+
+
 def dtm_table(model, rgb, tokens, ntraj, task_mean, *, ddim_steps, seed):
-    """Print and return {name: {"ade_px", "fde_px"}} of DDPM-K and DDIM samples and of two baselines on held-out frames:
+    """Print and return {name: {"ade_px", "fde_px", "height_cm"}} of DDPM-K and DDIM samples and of two baselines on
+    held-out frames:
     rgb (F, 3, I, I) in [0, 1], tokens (F, L), ntraj (F, N, 3) labels, task_mean (F, N, 3) the mean training trajectory
     of each frame's task. Baseline 2: a straight line from the current pixel (known from the robot state) to the task's mean end."""
     rows = []
     for method, steps, inpaint in (("ddpm", None, False), ("ddim", ddim_steps, False), ("ddim", ddim_steps, True)):
         t0 = time.time()
-        (ade, fde), _ = dtm_errors(model, rgb, tokens, ntraj, method=method, steps=steps, seed=seed, inpaint=inpaint)
+        (ade, fde), samples = dtm_errors(model, rgb, tokens, ntraj, method=method, steps=steps, seed=seed, inpaint=inpaint)
         name = f"DTM, DDPM-{model.scheduler.K}" if method == "ddpm" else f"DTM, DDIM-{steps}"
-        rows.append((name + (", p_t inpainted" if inpaint else ""), ade, fde, (time.time() - t0) / len(rgb) * 1000))
+        rows.append((name + (", p_t inpainted" if inpaint else ""), ade, fde, height_error(samples, ntraj),
+                     (time.time() - t0) / len(rgb) * 1000))
     start, end = ntraj[:, :1], task_mean[:, -1:]  # (F, 1, 3) each
     line = start + torch.linspace(0.0, 1.0, ntraj.shape[1], device=ntraj.device)[None, :, None] * (end - start)  # (F, N, 3)
     uv_true = dtm.denormalise_pixels(ntraj, model.image_size)  # (F, N, 2)
     for name, guess in (("mean training trajectory of the task", task_mean), ("straight line to the task's mean end", line)):
-        rows.append((name, *pixel_errors(dtm.denormalise_pixels(guess, model.image_size), uv_true), None))
-    print(f"{'method':40s} {'ADE px':>7s} {'FDE px':>7s} {'ms/frame':>9s}")
-    for name, ade, fde, ms in rows:
-        print(f"{name:40s} {ade:7.2f} {fde:7.2f} " + (f"{ms:9.1f}" if ms is not None else ""))
-    return {name: {"ade_px": ade, "fde_px": fde} for name, ade, fde, _ in rows}
+        rows.append((name, *pixel_errors(dtm.denormalise_pixels(guess, model.image_size), uv_true),
+                     height_error(guess, ntraj), None))
+    print(f"{'method':40s} {'ADE px':>7s} {'FDE px':>7s} {'height cm':>10s} {'ms/frame':>9s}")
+    for name, ade, fde, cm, ms in rows:
+        print(f"{name:40s} {ade:7.2f} {fde:7.2f} {cm:10.2f} " + (f"{ms:9.1f}" if ms is not None else ""))
+    return {name: {"ade_px": ade, "fde_px": fde, "height_cm": cm} for name, ade, fde, cm, _ in rows}
 
 
 def recolour_blocks(rgb, tokens, perm, colours, colour_tokens):
