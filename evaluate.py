@@ -49,7 +49,8 @@ def count_success(results):
 # 2. the agents -----------------------------------------------------------------------------------
 PLAN_WINDOW = 2.0  # plan points the gripper may advance along a plan in one step (the expert: about 0.27, 0.17-0.6)
 OPEN_M = 0.07  # a gripper whose opening (obs["state"][6], 0..0.08 m) is wider than this has not closed on anything
-REACHED_M = 0.004  # a gripper within this of the plan's lowest height has reached it (the LED toggles 9 mm down of 13)
+EMPTY_M = 0.01  # ... and one narrower than this holds nothing; in between it holds a block (about 0.05)
+REACHED_M = 0.002  # a gripper within this of the plan's lowest height has reached it (the LED toggles 9 mm down of 13)
 
 
 class PolicyAgent:
@@ -86,31 +87,31 @@ class PolicyAgent:
                 if self.t == 0 and len(self.generated) < 16:
                     self.generated.append((obs["rgb_static"], self.instruction, self.plan))
             self.deepest = min(self.deepest, current[2])  # the lowest the gripper has been since the plan was made
-            self.ntraj, self.progress = remaining_plan(self.plan, self.progress, current, obs["state"][6] > OPEN_M,
-                                                       self.deepest)
+            self.ntraj, self.progress = remaining_plan(self.plan, self.progress, current, obs["state"][6], self.deepest)
         self.t += 1
         return self.runner.act(obs["rgb_static"], obs["rgb_gripper"], obs["state"], traj=self.ntraj)
 
 
-def remaining_plan(plan, progress, current, gripper_open, deepest, window=PLAN_WINDOW):
+def remaining_plan(plan, progress, current, opening, deepest, window=PLAN_WINDOW):
     """p_{t:T} from a plan made at an earlier step: the rest of the plan from where the gripper is now.
 
     plan (N, 3): normalised points (pixel, height), evenly spaced in time as make_labels' are; progress: the
     fractional plan index reached so far; current (3,): the gripper's point now. The gripper's place on the
     plan is the point nearest `current` among indices [progress, progress + window]: it only moves forward,
     so a path that comes back over itself (pressing the button: down, then up through the same points) is
-    not cut short. Its place stops at the plan's lowest point, where the task acts (a lift grasps, a button
-    is pressed, a handle is held), until the gripper has been down to that height (`deepest`, the lowest h it
-    has reached since the plan was made, within REACHED_M of it) and, for a lift, is closed (gripper_open):
-    descent and ascent pass through the same points, and a gripper that has not yet been down at the button,
-    or is open above the block, is never fed the way back up. From its place to the end,
+    not cut short. Its place stops at the plan's lowest point, where the task acts, until the act is done: a
+    lift's fingers have closed on the block (`opening`, obs["state"][6], between EMPTY_M and OPEN_M), or, for a
+    button, a handle, a push, the gripper has been down at that height (`deepest`, the lowest h since the plan
+    was made, within REACHED_M). Descent and ascent pass through the same points; a gripper still open above
+    the block, or not yet down on the button, is never fed the way back up. From its place to the end,
     the plan is resampled to N points and the first one is `current`, as the label of a recorded path starts
     at the current point. Returns (ntraj (N, 3) float32, the new progress)."""
     plan = np.asarray(plan, dtype=np.float64)
     n, lowest = len(plan), int(np.argmin(plan[:, 2]))
     hi = min(progress + window, n - 1.0)
     not_yet_down = deepest > plan[lowest, 2] + 2.0 * REACHED_M / dtm.HEIGHT_RANGE  # REACHED_M in the units of h
-    if progress <= lowest and (gripper_open or not_yet_down):
+    holding = EMPTY_M < opening <= OPEN_M  # closed on a block
+    if progress <= lowest and (opening > OPEN_M or (not_yet_down and not holding)):
         hi = max(progress, min(hi, float(lowest)))
     candidates = np.linspace(progress, hi, int(round((hi - progress) * 8)) + 1)  # 1/8-point steps
     progress = float(candidates[np.argmin(np.linalg.norm(dtm.interpolate_path(plan, candidates) - current, axis=1))])

@@ -886,29 +886,29 @@ def test_remaining_plan_follows_the_gripper_forward_along_the_plan():
     # A straight level plan along u, 11 points 0.1 apart; the gripper, at index 1 so far, is 0.03 off it, level with
     # index 2.2. Points are (u, v, h): pixel and height.
     line = np.stack([np.linspace(-0.5, 0.5, 11), np.zeros(11), np.zeros(11)], -1)
-    rest, progress = remaining_plan(line, 1.0, np.array([-0.28, 0.03, 0.0]), False, 0.0)
+    rest, progress = remaining_plan(line, 1.0, np.array([-0.28, 0.03, 0.0]), 0.0, 0.0)
     assert progress == pytest.approx(2.25, abs=0.07)  # candidates are 1/8 point apart
     assert rest.shape == (11, 3) and np.allclose(rest[0], [-0.28, 0.03, 0.0])  # p_t first, as in the labels
     assert np.allclose(rest[-1], [0.5, 0.0, 0.0]) and np.allclose(rest[1:, 1:], 0.0)
     assert np.all(np.diff(rest[1:, 0]) > 0)  # the rest of the plan, in order, evenly spaced in time
     assert np.allclose(np.diff(rest[1:, 0]), (0.5 - rest[1, 0]) / 9, atol=1e-6)
     # It advances at most PLAN_WINDOW points a step, even when the gripper is level with a point further on.
-    assert remaining_plan(line, 0.0, line[8], False, 0.0)[1] == PLAN_WINDOW
+    assert remaining_plan(line, 0.0, line[8], 0.0, 0.0)[1] == PLAN_WINDOW
     # The gripper never moves backwards along the plan, even when it is back at the start.
-    _, again = remaining_plan(line, progress, np.array([-0.5, 0.0, 0.0]), False, 0.0)
+    _, again = remaining_plan(line, progress, np.array([-0.5, 0.0, 0.0]), 0.0, 0.0)
     assert again == progress
     # Pressing a button: straight down (indices 0-5), then back up through the same points (5-10). Near the
     # start, the gripper is on the way down, not almost done (index 9 is as near, but out of the window).
     press = np.stack([np.zeros(11), np.zeros(11), np.r_[np.linspace(0, -0.5, 6), np.linspace(-0.4, 0, 5)]], -1)
-    rest, progress = remaining_plan(press, 0.0, np.array([0.0, 0.0, -0.1]), False, -0.1)
+    rest, progress = remaining_plan(press, 0.0, np.array([0.0, 0.0, -0.1]), 0.0, -0.1)
     assert progress == pytest.approx(1.0) and np.allclose(rest[-1], 0.0)
     assert rest[:, 2].min() < -0.4  # the rest still goes down to the button (resampled, so not exactly -0.5)
     # Nearly down (h = -0.4), the nearest point in the window is on the way up (index 6): a gripper that has not been
     # down at the plan's lowest point (index 5) is held before it, and fed the rest of the press.
-    rest, progress = remaining_plan(press, 4.5, np.array([0.0, 0.0, -0.4]), False, -0.4)
+    rest, progress = remaining_plan(press, 4.5, np.array([0.0, 0.0, -0.4]), 0.0, -0.4)
     assert progress <= 5.0 and rest[:, 2].min() < -0.45
     # Once it has been down there (deepest -0.5), it follows the way back up.
-    assert remaining_plan(press, 5.0, np.array([0.0, 0.0, -0.4]), False, -0.5)[1] == pytest.approx(6.0)
+    assert remaining_plan(press, 5.0, np.array([0.0, 0.0, -0.4]), 0.0, -0.5)[1] == pytest.approx(6.0)
 
 
 def test_an_open_gripper_is_never_handed_the_ascent_of_a_lift():
@@ -921,17 +921,21 @@ def test_an_open_gripper_is_never_handed_the_ascent_of_a_lift():
     progress, places = 0.0, []
     for gripper in np.stack([np.r_[np.linspace(-0.6, 0.0, 7), np.zeros(3), np.full(3, 0.01)], np.zeros(13),  # along,
                              np.r_[np.zeros(7), -0.05, -0.1, -0.15, -0.2, -0.2, -0.2]], -1):  # down, stuck 1.25 cm above
-        rest, progress = remaining_plan(lift, progress, gripper, True, gripper[2])
+        rest, progress = remaining_plan(lift, progress, gripper, 0.08, gripper[2])
         places.append(progress)
         assert progress <= 9.0 and rest[1:, 2].min() <= -0.29  # the rest always goes down to the grasp first
     assert places[-1] == pytest.approx(8.0, abs=0.07)  # on the descent, level with the gripper (index 8 is h = -0.2)
     # Held at the grasp (index 9), the plan point nearest that gripper is on the ascent (index 11): without the gate
     # it would be handed the ascent.
-    assert remaining_plan(lift, 9.0, np.array([0.01, 0.0, -0.2]), False, -0.3)[1] == pytest.approx(11.0, abs=0.07)
+    assert remaining_plan(lift, 9.0, np.array([0.01, 0.0, -0.2]), 0.05, -0.3)[1] == pytest.approx(11.0, abs=0.07)
+    # Fingers closed on the block (0.05 m) 1.25 cm above the plan's grasp: the grasp is done, the ascent follows. Closed
+    # on nothing (0.0 m) that high, it has not been down yet: held at the grasp.
+    assert remaining_plan(lift, 9.0, np.array([0.01, 0.0, -0.2]), 0.05, -0.2)[1] == pytest.approx(11.0, abs=0.07)
+    assert remaining_plan(lift, 9.0, np.array([0.01, 0.0, -0.2]), 0.0, -0.2)[1] == 9.0
     # A plan that wiggles back along u at its start (as DTM plans do) still holds an open gripper only at the grasp.
     wiggle = lift.copy()
     wiggle[1, 0] = -0.65
-    assert remaining_plan(wiggle, 1.0, lift[3], True, 0.0)[1] == pytest.approx(3.0)
+    assert remaining_plan(wiggle, 1.0, lift[3], 0.08, 0.0)[1] == pytest.approx(3.0)
     # PolicyAgent reads the gate from the observed opening: open (0.08 m) holds it, closed on a block (0.05 m) not.
     from evaluate import PolicyAgent
 
@@ -944,7 +948,7 @@ def test_an_open_gripper_is_never_handed_the_ascent_of_a_lift():
                        "state": np.array([0, 0, 0, 0, 0, 0, opening], np.float32)})
         assert agent.progress <= most and (agent.progress > 9.0) == (opening < 0.07)
     # Closed at the grasp, it is handed the ascent: from there on, only up.
-    rest, progress = remaining_plan(lift, 9.0, np.array([0.01, 0.0, -0.2]), False, -0.3)
+    rest, progress = remaining_plan(lift, 9.0, np.array([0.01, 0.0, -0.2]), 0.05, -0.3)
     assert progress == pytest.approx(11.0, abs=0.07) and np.all(np.diff(rest[1:, 2]) >= -1e-6)
 
 
