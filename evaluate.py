@@ -50,7 +50,7 @@ def count_success(results):
 PLAN_WINDOW = 2.0  # plan points the gripper may advance along a plan in one step (the expert: about 0.27, 0.17-0.6)
 OPEN_M = 0.07  # a gripper whose opening (obs["state"][6], 0..0.08 m) is wider than this has not closed on anything
 EMPTY_M = 0.01  # ... and one narrower than this holds nothing; in between it holds a block (about 0.05)
-REACHED_M = 0.002  # a gripper within this of the plan's lowest height has reached it (the LED toggles 9 mm down of 13)
+REACHED_M = 0.002  # a gripper within this of the plan's lowest height has reached it (the LED toggles 9 mm down of 14)
 
 
 class PolicyAgent:

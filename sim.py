@@ -576,9 +576,9 @@ class Expert:
             else:
                 start, end = post(s["slider"]) - side - 0.015, post(0.005) - side
             return (x, start, z), [(np.array([x, end, z]), CLOSE, 0)]
-        if name.endswith("_led"):       # press the button (top at z = 0.05) by 13 mm, hold, let it go
+        if name.endswith("_led"):       # press the button (top at z = 0.05) by 14 mm, hold 4 steps, let it go
             (bx, by), top = L["button"], 0.05 + FINGER_TIP_BELOW
-            return (bx, by, top + 0.01), [(np.array([bx, by, top - 0.013]), CLOSE, 2),
+            return (bx, by, top + 0.01), [(np.array([bx, by, top - 0.014]), CLOSE, 4),
                                           (np.array([bx, by, top + 0.03]), CLOSE, 0)]
         if name.endswith("_lightbulb"):
             knob = lambda q: L["switch"][0] + q - 0.03   # the knob's centre x at switch position q
