@@ -6,8 +6,8 @@ the DTM, its config `DTMConfig` and presets, the checkpoint reader and loader (`
     python train.py --stage dtm          # collect demos if needed, train, evaluate -> runs/dtm.pt, runs/dtm_samples.png
 
 In:  the static-camera image o_t, the instruction l.   Out: p_{t:T}, N future end-effector points (normalised).
-  1. labels (III-C-1): end-effector world xyz --(intrinsics, extrinsics)--> pixels (u, v) --> p_{t:T} per frame, N points;
-     each point also carries the end effector's height h (not in the paper: see make_labels)
+  1. labels (III-C-1): end-effector world xyz --(intrinsics, extrinsics)--> pixels (u, v) --> p_{t:T} per frame,
+     N points; each point also carries the end effector's height h (not in the paper: see make_labels)
   2. encoders: image -> P patch tokens, instruction -> one token per word; WordGrounding -> the keypoint g of
      the thing the instruction names, moved to the predicted end of the path (not in the paper)
   3. DDPM (III-C-2, Eq. (4)-(6)): noise schedule, forward noising, reverse step, K-step and DDIM samplers

@@ -4,9 +4,10 @@ policy network, its loss (Eq. 7), PolicyConfig and presets, the checkpoint loade
     pi(l, o_{t-h:t}, s_{t-h:t}, p_{t:T}) -> a_t                                        (Eq. 1)
 
 In: an instruction l, the last h frames o of both cameras (static and gripper, as GR-1) and robot states s of the
-subtask, and the end-effector trajectory p_{t:T} (N points (u, v, h) in [-1, 1]: pixel and height) from the gripper's point on: the rest of
-the recorded path while training (dtm.make_labels), of the DTM's once-per-subtask plan at test time. Out: the action
-a_t and the predictions of L_traj and L_video. use_traj=False drops the trajectory tokens: the GR-1 baseline (no video pre-training).
+subtask, and the end-effector trajectory p_{t:T} (N points (u, v, h) in [-1, 1], pixel and height) from the
+gripper's point on: the rest of the recorded path while training (dtm.make_labels), of the DTM's once-per-subtask
+plan at test time. Out: the action a_t and the predictions of L_traj and L_video. use_traj=False drops the
+trajectory tokens: the GR-1 baseline (no video pre-training).
 
     python train.py --stage policy            # train the DTP -> runs/policy.pt  (--no-traj: the baseline)
 

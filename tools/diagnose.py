@@ -43,7 +43,7 @@ def expert_plan(env, chain, seed, task, instruction, n_points):
 
 class ComparedAgent:
     """An agent that also asks the expert what it would do in the same state: |agent - expert| per step; and
-    records the gripper's pixel at every step (where it went, to draw beside the plan it was given)."""
+    records the gripper's point at every step (where it went, to draw beside the plan it was given)."""
 
     def __init__(self, agent, env):
         self.agent, self.expert = agent, sim.Expert(env)
