@@ -76,7 +76,8 @@ class PolicyAgent:
 
     def gripper_point(self, obs):
         """p_t: the grasp point obs["state"][:3] as a label's point (dtm.plan_points): its pixel and height (3,)."""
-        return dtm.plan_points(obs["state"][:3], self.camera.intrinsics, self.camera.extrinsics, obs["rgb_static"].shape[0])
+        camera = self.camera
+        return dtm.plan_points(obs["state"][:3], camera.intrinsics, camera.extrinsics, obs["rgb_static"].shape[0])
 
     def act(self, obs):
         if self.planner is not None:
