@@ -72,6 +72,11 @@ def plan_points(xyz, intrinsics, extrinsics, image_size):
     return np.concatenate([uv, h], -1)
 
 
+def height_m(h):
+    """The inverse of plan_points' height: h_n -> metres above the table. Works on numbers, arrays and tensors."""
+    return (h + 1.0) * (HEIGHT_RANGE / 2.0)
+
+
 def make_labels(ee_xyz, seg_start, seg_end, intrinsics, extrinsics, image_size, n_points):
     """The labels p_{t:T} for every frame t: the end-effector points from t to its segment's end, resampled.
     ee_xyz (T, 3) end-effector world xyz per frame; seg_start, seg_end (S,) frame ranges [start, end). Returns
@@ -409,16 +414,20 @@ class DiffusionTrajectoryModel(nn.Module):
     def condition(self, rgb, tokens, end=None):
         """rgb (B, 3, H, W) in [0, 1], tokens (B, L), end (B, 3) or None -> cond (B, L + 1 + P, D) = [words, end token,
         img], its mask (B, L + 1 + P), False at padding words, and the predicted end (B, 3): WordGrounding's g moved
-        by what the task does there (push it left, lift it), and the height it ends at. The end token carries `end` if given (training), else
-        the prediction. One token per word, not one pooled: pooled, "lift the red/blue block" came out nearly alike."""
+        by what the task does there (push it left, lift it), and the height it ends at (`predict_end`). The end token
+        carries `end` if given (training), else the prediction. One token per word, not one pooled: pooled, "lift the red/blue block" came out nearly alike."""
         words, keep = self.text_encoder.words(tokens)                              # (B, L, D), (B, L)
-        g, _ = self.grounding(rgb, tokens)                                          # (B, 2)
-        sentence = self.text_encoder.mean(words, keep)                              # (B, D)
         img = self.image_encoder(rgb)                                               # (B, P, D)
-        predicted = F.pad(g, (0, 1)) + self.end_offset(sentence)                    # (B, 3)
+        predicted = self.predict_end(rgb, tokens, words, keep)                      # (B, 3)
         token = predicted if end is None else end                                   # training: the label's end
         cond = torch.cat([words, self.ground_in(token)[:, None], img], 1)           # (B, L + 1 + P, D)
         return cond, torch.cat([keep, keep.new_ones(len(rgb), 1 + img.shape[1])], 1), predicted
+
+    def predict_end(self, rgb, tokens, words, keep):
+        """Where the path ends (B, 3): WordGrounding's g (B, 2), then end_offset of the instruction's mean word
+        (`words`, `keep` from text_encoder.words) moves it and gives the height."""
+        g, _ = self.grounding(rgb, tokens)                                          # (B, 2)
+        return F.pad(g, (0, 1)) + self.end_offset(self.text_encoder.mean(words, keep))  # (B, 3)
 
     def loss(self, rgb, tokens, ntraj):
         """rgb (B, 3, H, W), tokens (B, L), ntraj (B, N, 3) labels in [-1, 1] -> a scalar. Eq. (6) ("epsilon"):

@@ -110,7 +110,7 @@ def remaining_plan(plan, progress, current, opening, deepest, window=PLAN_WINDOW
     plan = np.asarray(plan, dtype=np.float64)
     n, lowest = len(plan), int(np.argmin(plan[:, 2]))
     hi = min(progress + window, n - 1.0)
-    not_yet_down = deepest > plan[lowest, 2] + 2.0 * REACHED_M / dtm.HEIGHT_RANGE  # REACHED_M in the units of h
+    not_yet_down = dtm.height_m(deepest) > dtm.height_m(plan[lowest, 2]) + REACHED_M
     holding = EMPTY_M < opening <= OPEN_M  # closed on a block
     if progress <= lowest and (opening > OPEN_M or (not_yet_down and not holding)):
         hi = max(progress, min(hi, float(lowest)))

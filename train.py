@@ -168,7 +168,7 @@ def save_trajectory_grid(path, rgb, titles, ntraj, samples, suptitle, heat=None,
 
 def height_error(ntraj, ntraj_true):
     """The mean distance in cm between the heights h of trajectories (F, N, 3) and of the labels (F, N, 3)."""
-    return ((ntraj[..., 2] - ntraj_true[..., 2]).abs().mean() * dtm.HEIGHT_RANGE / 2 * 100).item()
+    return ((dtm.height_m(ntraj[..., 2]) - dtm.height_m(ntraj_true[..., 2])).abs().mean() * 100).item()
 
 
 def dtm_table(model, rgb, tokens, ntraj, task_mean, *, ddim_steps, seed):
@@ -224,6 +224,22 @@ def repaint_table(rgb, table, paint):
     return torch.where(is_table, paint.view(-1, 3, 1, 1).expand_as(rgb), rgb)
 
 
+def dtm_vocabulary(demos):
+    """The DTM's Vocabulary: every word of the demonstrations' instructions and of every phrasing sim.py can ask."""
+    return dtm.Vocabulary.build([str(s) for s in demos["seg_instruction"]] +
+                                [text for task in sim.TASKS.values() for text in task.instructions])
+
+
+def augment(rgb, tokens, table, colours, colour_tokens, generator):
+    """train_dtm's augmentations of a batch: the blocks recoloured (`recolour_blocks`), then the table repainted
+    (`repaint_table`, paints uniform in [0.2, 0.9]^3). table (B, 3) each frame's table rgb; the draws come from
+    `generator`. Returns (rgb with the blocks recoloured, that rgb with the table repainted, tokens)."""
+    perm = torch.rand((len(rgb), len(colours)), generator=generator).argsort(1).to(rgb.device)  # (B, C)
+    rgb, tokens = recolour_blocks(rgb, tokens, perm, colours, colour_tokens)  # only the word tells which block
+    paint = (0.2 + 0.7 * torch.rand((len(rgb), 3), generator=generator)).to(rgb.device)  # (B, 3)
+    return rgb, repaint_table(rgb, table, paint), tokens  # nor the table which scene
+
+
 def train_dtm(preset, overrides, device, resume=False):
     """Stage 1: label the demonstrations, train the DTM (Eq. 6), compare it with baselines, save it; returns the table."""
     if preset not in dtm.DTM_PRESETS:
@@ -246,8 +262,7 @@ def train_dtm(preset, overrides, device, resume=False):
     val_chains = chains[-max(1, round(config.val_fraction * len(chains))):]  # the last chains: never trained on
     is_val = np.isin(demos["seg_chain"][frame_seg], val_chains)  # (T,)
     train_idx, val_idx = np.flatnonzero(~is_val), np.flatnonzero(is_val)
-    vocab = dtm.Vocabulary.build([str(s) for s in demos["seg_instruction"]] +  # and every phrasing sim.py can ask
-                                 [text for task in sim.TASKS.values() for text in task.instructions])
+    vocab = dtm_vocabulary(demos)
     colours = torch.tensor([rgba[:3] for rgba in sim.BLOCK_COLOURS.values()], device=device)  # (C, 3)
     colour_tokens = torch.stack([vocab.encode(c)[0] for c in sim.BLOCK_COLOURS]).to(device)   # (C,) the words' ids
     rgb_all = torch.from_numpy(demos["rgb_static"]).permute(0, 3, 1, 2).to(device)  # (T, 3, I, I) uint8
@@ -294,10 +309,7 @@ def train_dtm(preset, overrides, device, resume=False):
     for step in range(done + 1, config.steps + 1):
         idx = torch.as_tensor(train_idx[torch.randint(len(train_idx), (config.batch_size,), generator=generator)], device=device)
         rgb, tokens, ntraj = batch(idx)
-        perm = torch.rand((len(rgb), len(colours)), generator=generator).argsort(1).to(device)  # (B, C)
-        rgb, tokens = recolour_blocks(rgb, tokens, perm, colours, colour_tokens)  # only the word tells which block
-        paint = (0.2 + 0.7 * torch.rand((len(rgb), 3), generator=generator)).to(device)  # (B, 3)
-        rgb = repaint_table(rgb, table_of[frame_seg_t[idx]], paint)  # nor the table which scene
+        _, rgb, tokens = augment(rgb, tokens, table_of[frame_seg_t[idx]], colours, colour_tokens, generator)
         loss = model.loss(rgb, tokens, ntraj)
         check_finite(step, {"loss": loss})
         optimiser.zero_grad(set_to_none=True)

@@ -51,10 +51,10 @@ class ComparedAgent:
     def reset(self, task, instruction):
         self.agent.reset(task, instruction)
         self.expert.reset(task, instruction)
-        self.errors, self.pixels = [], []
+        self.errors, self.points = [], []
 
     def act(self, obs):
-        self.pixels.append(self.agent.gripper_point(obs))
+        self.points.append(self.agent.gripper_point(obs))
         action = self.agent.act(obs)
         self.errors.append(np.abs(action[:3] - self.expert.act(obs)[:3]).mean())
         return action
@@ -115,8 +115,7 @@ def probe_grounding(scene, steps, seed, repaint):
     d = train.load_or_collect_demos(os.path.join("data", "demos_tiny.npz"), n_chains=config.n_chains,
                                     scenes=config.scenes, image_size=config.image_size, gripper_size=config.gripper_size)
     rgb_eval, labels, instructions, kinds = grounding_chains(scene, config)
-    vocab = dtm.Vocabulary.build([str(s) for s in d["seg_instruction"]] +
-                                 [text for task in sim.TASKS.values() for text in task.instructions])
+    vocab = train.dtm_vocabulary(d)
     colours = torch.tensor([rgba[:3] for rgba in sim.BLOCK_COLOURS.values()])               # (C, 3)
     colour_tokens = torch.stack([vocab.encode(c)[0] for c in sim.BLOCK_COLOURS])            # (C,)
     ends = torch.from_numpy(dtm.make_labels(d["ee_xyz"], d["seg_start"], d["seg_end"], d["intrinsics"],
@@ -129,9 +128,8 @@ def probe_grounding(scene, steps, seed, repaint):
                                          n_points=config.n_points, dim=config.dim, layers=config.layers,
                                          heads=config.heads, K=config.K, prediction=config.prediction)
 
-    def end_hat(rgb, tokens):  # the pixel of DiffusionTrajectoryModel.condition's predicted end, without the image tokens
-        words, keep = model.text_encoder.words(tokens)
-        return model.grounding(rgb, tokens)[0] + model.end_offset(model.text_encoder.mean(words, keep))[:, :2]
+    def end_hat(rgb, tokens):  # the pixel of the DTM's predicted end (DiffusionTrajectoryModel.predict_end)
+        return model.predict_end(rgb, tokens, *model.text_encoder.words(tokens))[:, :2]
 
     params = {id(p): p for m in (model.grounding, model.text_encoder, model.end_offset) for p in m.parameters()}
     optimiser = torch.optim.AdamW(params.values(), lr=config.lr, weight_decay=config.weight_decay)
@@ -139,11 +137,9 @@ def probe_grounding(scene, steps, seed, repaint):
     for _ in range(steps):
         idx = torch.randint(len(frame_seg), (config.batch_size,), generator=generator)
         seg = torch.from_numpy(frame_seg[idx.numpy()])
-        perm = torch.rand((len(idx), len(colours)), generator=generator).argsort(1)
-        rgb, tokens = train.recolour_blocks(rgb_all[idx].float() / 255.0, tokens_seg[seg], perm, colours, colour_tokens)
-        paint = 0.2 + 0.7 * torch.rand((len(idx), 3), generator=generator)                 # as train_dtm draws it
-        if repaint:
-            rgb = train.repaint_table(rgb, table_of[seg], paint)
+        own, painted, tokens = train.augment(rgb_all[idx].float() / 255.0, tokens_seg[seg], table_of[seg], colours,
+                                             colour_tokens, generator)  # as train_dtm draws them
+        rgb = painted if repaint else own
         loss = torch.nn.functional.mse_loss(end_hat(rgb, tokens), ends[idx])
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
@@ -214,7 +210,7 @@ def main(argv=None):
         attempts.append((task, ok))
         if args.figure and len(shown) < 16:
             shown.append((first_frame, f"{i} {task} {'done' if ok else 'fail'}", oracle,
-                          [agent.agent.plan, np.array(agent.pixels)]))
+                          [agent.agent.plan, np.array(agent.points)]))
         e = np.array(agent.errors)
         late = f"{e[20:].mean():.2f}" if len(e) > 20 else "  - "
         print(f"{i:4d} {task:24s} {'done' if ok else 'fail'} in {steps:3d} steps (expert {expert_steps:3d}); "
