@@ -258,6 +258,16 @@ class WordGrounding(nn.Module):
         return heat @ self.grid, heat.view(len(rgb), *rgb.shape[-2:])            # (B, 2), (B, H, W)
 
 
+def grounding_loss(heat, named):
+    """Where the named block is (not in the paper; a pick heat map's cross-entropy, as Transporter Networks train
+    theirs): -log of the heat map's mass on the named block's pixels, averaged over the frames where it shows. heat
+    (B, H, W) WordGrounding's softmax over pixels; named (B, H, W) bool (`train.recolour_blocks`). Trained on the end
+    alone, the filter for one colour often settled between two blocks (log entry 42)."""
+    shows = named.flatten(1).any(1)                                              # (B,) the block is in view
+    mass = (heat * named).flatten(1).sum(1)                                      # (B,)
+    return -(mass[shows] + 1e-6).log().sum() / shows.sum().clamp(min=1)
+
+
 # 3. the DDPM, by hand (Section III-C-2, Eq. (4)-(6); Ho et al. 2020; Diffusion Policy's settings) -----------
 # Index convention (diffusers'): k = 0 .. K-1, where k = 0 is the first, smallest noising step, so
 # the paper's step k is index k - 1 here and "x^{k-1}" for index 0 is the clean sample x^0.
@@ -389,6 +399,8 @@ class TrajectoryDenoiser(nn.Module):
 # While training, the end token is the label's last point p_T plus this much Gaussian noise (normalised units:
 # 0.03 = 1 px at 64 px), not the predicted end: fed its own prediction, the denoiser kept ignoring the token.
 END_NOISE = 0.03
+# The weight of `grounding_loss` in DiffusionTrajectoryModel.loss (log entry 42).
+GROUND_WEIGHT = 0.1
 PREDICTIONS = ("epsilon", "sample")  # what the denoiser may output (DiffusionTrajectoryModel, DTMConfig.prediction)
 
 
@@ -411,36 +423,42 @@ class DiffusionTrajectoryModel(nn.Module):
                                            K=K, dim=dim, layers=layers, heads=heads)
         self.scheduler = NoiseScheduler(K)
 
-    def condition(self, rgb, tokens, end=None):
+    def condition(self, rgb, tokens, end=None, ground_rgb=None):
         """rgb (B, 3, H, W) in [0, 1], tokens (B, L), end (B, 3) or None -> cond (B, L + 1 + P, D) = [words, end token,
-        img], its mask (B, L + 1 + P), False at padding words, and the predicted end (B, 3): WordGrounding's g moved
-        by what the task does there (push it left, lift it), and the height it ends at (`predict_end`). The end token
-        carries `end` if given (training), else the prediction. One token per word, not one pooled: pooled, "lift the red/blue block" came out nearly alike."""
+        img], its mask (B, L + 1 + P), False at padding words, the predicted end (B, 3): WordGrounding's g moved
+        by what the task does there (push it left, lift it), and the height it ends at (`predict_end`), and
+        WordGrounding's heat map (B, H, W). The end token carries `end` if given (training), else the prediction. One
+        token per word, not one pooled: pooled, "lift the red/blue block" came out nearly alike. ground_rgb
+        (training): the frame WordGrounding reads, before train.augment repaints the table (log entry 42); at test
+        time both are the camera's frame."""
         words, keep = self.text_encoder.words(tokens)                              # (B, L, D), (B, L)
         img = self.image_encoder(rgb)                                               # (B, P, D)
-        predicted = self.predict_end(rgb, tokens, words, keep)                      # (B, 3)
+        predicted, heat = self.predict_end(rgb if ground_rgb is None else ground_rgb, tokens, words, keep)
         token = predicted if end is None else end                                   # training: the label's end
         cond = torch.cat([words, self.ground_in(token)[:, None], img], 1)           # (B, L + 1 + P, D)
-        return cond, torch.cat([keep, keep.new_ones(len(rgb), 1 + img.shape[1])], 1), predicted
+        return cond, torch.cat([keep, keep.new_ones(len(rgb), 1 + img.shape[1])], 1), predicted, heat
 
     def predict_end(self, rgb, tokens, words, keep):
         """Where the path ends (B, 3): WordGrounding's g (B, 2), then end_offset of the instruction's mean word
-        (`words`, `keep` from text_encoder.words) moves it and gives the height."""
-        g, _ = self.grounding(rgb, tokens)                                          # (B, 2)
-        return F.pad(g, (0, 1)) + self.end_offset(self.text_encoder.mean(words, keep))  # (B, 3)
+        (`words`, `keep` from text_encoder.words) moves it and gives the height; and the heat map (B, H, W)."""
+        g, heat = self.grounding(rgb, tokens)                                       # (B, 2), (B, H, W)
+        return F.pad(g, (0, 1)) + self.end_offset(self.text_encoder.mean(words, keep)), heat  # (B, 3)
 
-    def loss(self, rgb, tokens, ntraj):
-        """rgb (B, 3, H, W), tokens (B, L), ntraj (B, N, 3) labels in [-1, 1] -> a scalar. Eq. (6) ("epsilon"):
+    def loss(self, rgb, tokens, ntraj, ground_rgb=None, named=None):
+        """rgb (B, 3, H, W), tokens (B, L), ntraj (B, N, 3) labels in [-1, 1], ground_rgb as in `condition`, named
+        (B, H, W) bool or None: the pixels of the block the instruction names -> a scalar. Eq. (6) ("epsilon"):
         L_DTM = MSE(eps_k, eps_theta(o_t, l, p^k, k)), p^k the label noised to a random step k. "sample" regresses
         MSE(p^0, x_theta(...)), Eq. (6) weighted by step k's SNR, which lowered the held-out error: eps-MSE weights
-        least the noisiest steps, where image and instruction decide the path. Not in the paper: + MSE(end_hat, p_T)."""
+        least the noisiest steps, where image and instruction decide the path. Not in the paper: + MSE(end_hat, p_T)
+        + GROUND_WEIGHT * `grounding_loss`."""
         k = torch.randint(0, self.scheduler.K, (len(ntraj),), device=ntraj.device)  # (B,)
         eps = torch.randn_like(ntraj)                                               # (B, N, 3)
         nx_k = self.scheduler.add_noise(ntraj, eps, k)                              # (B, N, 3)
         target = eps if self.prediction == "epsilon" else ntraj
         end = ntraj[:, -1] + END_NOISE * torch.randn_like(ntraj[:, -1])           # (B, 3) the label's end, jittered
-        cond, cond_mask, predicted = self.condition(rgb, tokens, end=end)
-        return F.mse_loss(self.denoiser(nx_k, k, cond, cond_mask), target) + F.mse_loss(predicted, ntraj[:, -1])
+        cond, cond_mask, predicted, heat = self.condition(rgb, tokens, end=end, ground_rgb=ground_rgb)
+        loss = F.mse_loss(self.denoiser(nx_k, k, cond, cond_mask), target) + F.mse_loss(predicted, ntraj[:, -1])
+        return loss if named is None else loss + GROUND_WEIGHT * grounding_loss(heat, named)
 
     def predict_eps(self, nx_k, k, cond, cond_mask):
         """eps_theta(o_t, l, p^k, k) for one reverse step at the int index k, clipped (NoiseScheduler.clip_eps).
@@ -464,7 +482,7 @@ class DiffusionTrajectoryModel(nn.Module):
         return nx.clone()
 
     def _reverse_process(self, rgb, tokens, method, steps, generator, start=None):
-        cond, cond_mask, _ = self.condition(rgb, tokens)                            # (B, L + 1 + P, D), (B, L + 1 + P)
+        cond, cond_mask, _, _ = self.condition(rgb, tokens)                         # (B, L + 1 + P, D), (B, L + 1 + P)
         B, sched = len(rgb), self.scheduler
 
         def inpaint(nx, k):  # the first point := p_t at noise level k (-1: clean)

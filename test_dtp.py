@@ -447,12 +447,44 @@ def test_word_grounding_is_a_soft_argmax_over_pixel_centres():
     assert (g_pad - g).abs().max() > 0.1
 
 
+def test_grounding_loss_is_minus_log_the_heat_on_the_named_block():
+    """Hand-made heat maps: -log of the mass on the named pixels, averaged over the frames where the block shows;
+    a frame that names none (a fixture) adds nothing."""
+    heat = torch.full((3, 2, 2), 0.25)                                       # uniform over 4 pixels
+    heat[1] = torch.tensor([[0.7, 0.1], [0.1, 0.1]])
+    named = torch.zeros(3, 2, 2, dtype=torch.bool)
+    named[0, 0, 0] = named[0, 1, 1] = True                                   # half the mass: -log 0.5
+    named[1, 0, 0] = True                                                    # -log 0.7
+    expected = -(np.log(0.5) + np.log(0.7)) / 2
+    assert abs(dtm.grounding_loss(heat, named).item() - expected) < 1e-5
+    assert dtm.grounding_loss(heat, torch.zeros_like(named)).item() == 0.0
+
+
+def test_the_grounding_reads_ground_rgb_and_the_image_encoder_rgb():
+    """DiffusionTrajectoryModel.condition(rgb, ..., ground_rgb=x) -> [words, end token, image tokens]: the predicted
+    end, its token and the heat map are those of condition(x, ...), the image tokens those of rgb (train_dtm: the
+    table repainted for the image encoder only)."""
+    torch.manual_seed(0)
+    model = small_dtm()
+    rgb, other, tokens = torch.rand(2, 3, 16, 16), torch.rand(2, 3, 16, 16), torch.randint(1, 10, (2, 4))
+    cond, _, end, heat = model.condition(rgb, tokens, ground_rgb=other)
+    cond_rgb, _, end_rgb, _ = model.condition(rgb, tokens)
+    cond_other, _, end_other, heat_other = model.condition(other, tokens)
+    L = tokens.shape[1]
+    assert torch.equal(end, end_other) and torch.equal(heat, heat_other) and not torch.allclose(end, end_rgb)
+    assert torch.equal(cond[:, L], cond_other[:, L])                                   # the end token
+    assert torch.equal(cond[:, L + 1:], cond_rgb[:, L + 1:])                           # the image tokens
+    assert not torch.allclose(cond_rgb[:, L + 1:], cond_other[:, L + 1:])              # (which rgb changes)
+
+
 def test_recolouring_matches_pybullets_render_of_the_recoloured_scene():
     """train.recolour_blocks on a rendered frame against PyBullet's own render after changeVisualShape
-    gives every block the permuted colour; the colour word is renamed alike."""
+    gives every block the permuted colour; the colour word is renamed alike; the named block's pixels are those
+    PyBullet's segmentation mask gives that block."""
     import train
     env = sim.TabletopEnv("A")
     obs, _ = env.reset(seed=3)
+    _, segmentation = env.camera.render(env.client, env.layout["table"], segmentation=True)
     names = list(sim.BLOCK_COLOURS)
     colours = torch.tensor([rgba[:3] for rgba in sim.BLOCK_COLOURS.values()])
     perm = torch.tensor([[2, 0, 1]])                                        # red -> pink, blue -> red, pink -> blue
@@ -463,12 +495,19 @@ def test_recolouring_matches_pybullets_render_of_the_recoloured_scene():
     env.close()
     rgb = torch.from_numpy(obs["rgb_static"]).permute(2, 0, 1)[None].float() / 255
     tokens = torch.tensor([[7, 1, 2, 3, 0]])                                # ids 1, 2, 3 = red, blue, pink
-    out, new_tokens = train.recolour_blocks(rgb, tokens, perm, colours, torch.tensor([1, 2, 3]))
+    out, new_tokens, _ = train.recolour_blocks(rgb, tokens, perm, colours, torch.tensor([1, 2, 3]))
     changed = (truth - rgb[0] * 255).abs().amax(0) > 3                      # pixels PyBullet drew differently
     assert changed.sum() >= 24                                              # three blocks of a few pixels each
     assert torch.equal((out[0] - rgb[0]).abs().amax(0) > 0, changed)        # exactly those pixels repainted
     assert (out[0] * 255 - truth).abs().max() <= 4.0                        # to 4 of 255 (train.recolour_blocks)
     assert new_tokens.tolist() == [[7, 3, 1, 2, 0]]                          # red -> pink, blue -> red, pink -> blue
+    for i, name in enumerate(names):                                        # "... the <name> block": its pixels
+        _, _, named = train.recolour_blocks(rgb, torch.tensor([[7, i + 1, 0]]), perm, colours, torch.tensor([1, 2, 3]))
+        truth_mask = torch.from_numpy(segmentation == env.blocks[name])
+        assert truth_mask.sum() >= 8 and (named[0] & ~truth_mask).sum() == 0   # only the block's pixels
+        assert (named[0] & truth_mask).sum() >= 0.8 * truth_mask.sum()         # most of them (edges are mixed)
+    _, _, named = train.recolour_blocks(rgb, torch.tensor([[7, 9, 0]]), perm, colours, torch.tensor([1, 2, 3]))
+    assert not named.any()                                                  # no colour word: no block named
 
 
 def test_table_repainting_matches_pybullets_render_on_another_table():

@@ -200,9 +200,11 @@ def recolour_blocks(rgb, tokens, perm, colours, colour_tokens):
     instruction's colour word alike, so that only the word tells which block is meant (without it the DTM learned
     each training layout's block positions instead of the colour words). rgb (B, 3, I, I) in [0, 1]; tokens (B, L);
     perm (B, C): block colour i becomes perm[b, i]; colours (C, 3) the rgb of sim.BLOCK_COLOURS; colour_tokens (C,)
-    their words' ids -> the new (rgb, tokens). TinyRenderer shades a flat-coloured face by one factor s per pixel: a
+    their words' ids -> the new (rgb, tokens) and named (B, I, I) bool: the pixels of the block the instruction names
+    (none for a fixture, or where the block is out of view). TinyRenderer shades a flat-coloured face by one factor s per pixel: a
     pixel is of the block of colour c when x / c is the same s in all channels (to uint8 rounding); it becomes s c'."""
     out, new_tokens = rgb.clone(), tokens.clone()
+    named = torch.zeros_like(rgb[:, 0], dtype=torch.bool)                       # (B, I, I)
     for i in range(len(colours)):
         c = colours[i].view(1, 3, 1, 1)                                          # (1, 3, 1, 1)
         ratio = rgb / c                                                          # (B, 3, I, I)
@@ -210,7 +212,8 @@ def recolour_blocks(rgb, tokens, perm, colours, colour_tokens):
         is_block = ((ratio - s).abs() <= 0.03 * s + 1.0 / (255 * c.min())).all(1, keepdim=True) & (s > 0.2)
         out = torch.where(is_block, (s * colours[perm[:, i]].view(-1, 3, 1, 1)).clamp(0.0, 1.0), out)
         new_tokens = torch.where(tokens == colour_tokens[i], colour_tokens[perm[:, i]].unsqueeze(1), new_tokens)
-    return out, new_tokens
+        named |= is_block[:, 0] & (tokens == colour_tokens[i]).any(1).view(-1, 1, 1)
+    return out, new_tokens, named
 
 
 def repaint_table(rgb, table, paint):
@@ -233,11 +236,11 @@ def dtm_vocabulary(demos):
 def augment(rgb, tokens, table, colours, colour_tokens, generator):
     """train_dtm's augmentations of a batch: the blocks recoloured (`recolour_blocks`), then the table repainted
     (`repaint_table`, paints uniform in [0.2, 0.9]^3). table (B, 3) each frame's table rgb; the draws come from
-    `generator`. Returns (rgb with the blocks recoloured, that rgb with the table repainted, tokens)."""
+    `generator`. Returns (rgb with the blocks recoloured, that rgb with the table repainted, tokens, named)."""
     perm = torch.rand((len(rgb), len(colours)), generator=generator).argsort(1).to(rgb.device)  # (B, C)
-    rgb, tokens = recolour_blocks(rgb, tokens, perm, colours, colour_tokens)  # only the word tells which block
+    rgb, tokens, named = recolour_blocks(rgb, tokens, perm, colours, colour_tokens)  # only the word tells which block
     paint = (0.2 + 0.7 * torch.rand((len(rgb), 3), generator=generator)).to(rgb.device)  # (B, 3)
-    return rgb, repaint_table(rgb, table, paint), tokens  # nor the table which scene
+    return rgb, repaint_table(rgb, table, paint), tokens, named  # nor the table which scene
 
 
 def train_dtm(preset, overrides, device, resume=False):
@@ -309,8 +312,8 @@ def train_dtm(preset, overrides, device, resume=False):
     for step in range(done + 1, config.steps + 1):
         idx = torch.as_tensor(train_idx[torch.randint(len(train_idx), (config.batch_size,), generator=generator)], device=device)
         rgb, tokens, ntraj = batch(idx)
-        _, rgb, tokens = augment(rgb, tokens, table_of[frame_seg_t[idx]], colours, colour_tokens, generator)
-        loss = model.loss(rgb, tokens, ntraj)
+        own, rgb, tokens, named = augment(rgb, tokens, table_of[frame_seg_t[idx]], colours, colour_tokens, generator)
+        loss = model.loss(rgb, tokens, ntraj, ground_rgb=own, named=named)  # the grounding reads the scene's own table
         check_finite(step, {"loss": loss})
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
@@ -352,7 +355,7 @@ def train_dtm(preset, overrides, device, resume=False):
     samples = torch.stack([ema_model.sample(rgb, tokens, method="ddim", steps=config.ddim_steps,
                                             generator=torch.Generator(device=device).manual_seed(seed))
                            for seed in range(3)], 1)  # (F, 3, N, 3)
-    heat, ends = ema_model.grounding(rgb, tokens)[1], ema_model.condition(rgb, tokens)[2]  # heat map (F, I, I), end (F, 3)
+    _, _, ends, heat = ema_model.condition(rgb, tokens)  # end (F, 3), heat map (F, I, I)
     save_trajectory_grid(os.path.join("runs", "dtm_samples.png"), demos["rgb_static"][show],
                          [str(demos["seg_instruction"][frame_seg[t]]) for t in show], ntraj.cpu(), samples.cpu(),
                          "DTM: generated p_{t:T} (DDIM, one colour per noise seed) vs. true (white), held-out frames;\n"

@@ -9,7 +9,7 @@ row is what perfect plans reach. Each step also compares the xyz action with the
     python tools/diagnose.py --trajectory oracle --only lift   # the first 20 chains that start with a lift
     python tools/diagnose.py --per-category 20 --validation    # 20 first subtasks of each category, validation seeds
     python tools/diagnose.py --grounding                       # the DTM alone: does it find the block it is told?
-    python tools/diagnose.py --grounding --probe [--no-repaint] --seed 1   # WordGrounding trained alone, 2 minutes
+    python tools/diagnose.py --grounding --probe --seed 1      # WordGrounding trained alone, 2 minutes
     python tools/diagnose.py --only push --validation --figure runs/push.png   # the plans, the paths, the gripper
 """
 import argparse
@@ -62,21 +62,28 @@ class ComparedAgent:
 
 def grounding_chains(scene, config):
     """The subtask starts of 40 fresh chains of the scene (seeds 900,000.., kept in data/grounding_<scene>.npz): frames
-    (S, 3, H, W) in [0, 1], labels p_{t:T} (S, N, 3), instructions (S,), kinds (S,) push / lift / fixture."""
+    (S, 3, H, W) in [0, 1], labels p_{t:T} (S, N, 3), instructions (S,), kinds (S,) push / lift / fixture / hidden (a
+    block task whose block no pixel of the frame shows, most often behind the arm: no grounding can find it)."""
     d = train.load_or_collect_demos(os.path.join("data", f"grounding_{scene}.npz"), n_chains=40, scenes=(scene,),
                                     image_size=config.image_size, gripper_size=config.gripper_size, seed=900_000)
     labels = torch.from_numpy(dtm.make_labels(d["ee_xyz"], d["seg_start"], d["seg_end"], d["intrinsics"], d["extrinsics"],
                                             config.image_size, config.n_points)[d["seg_start"]])  # (S, N, 3) at starts
     rgb = torch.from_numpy(d["rgb_static"][d["seg_start"]]).permute(0, 3, 1, 2).float() / 255  # (S, 3, H, W)
     kinds = np.array([n[:4] if n[:4] in ("push", "lift") else "fixture" for n in d["task_names"][d["seg_task"]]])
+    colours = list(sim.BLOCK_COLOURS)
+    named = torch.tensor([[next((i + 1 for i, c in enumerate(colours) if c in str(n)), 0)] for n in d["task_names"][d["seg_task"]]])
+    _, _, shown = train.recolour_blocks(rgb, named, torch.arange(len(colours)).expand(len(rgb), -1),
+                                        torch.tensor([sim.BLOCK_COLOURS[c][:3] for c in colours]), torch.arange(1, len(colours) + 1))
+    kinds[(kinds != "fixture") & ~shown.flatten(1).any(1).numpy()] = "hidden"
     return rgb, labels, [str(text) for text in d["seg_instruction"]], kinds
 
 
 def print_end_errors(error, instructions, kinds, what):
     """error (S,) pixels from the label's end, per kind of task and per block colour named: a colour filter that
     never formed shows as one colour far off (log entry 39)."""
-    groups = {kind: kinds == kind for kind in ("push", "lift", "fixture")}
-    groups |= {colour: np.array([f" {colour} " in f" {t} " for t in instructions]) for colour in sim.BLOCK_COLOURS}
+    groups = {kind: kinds == kind for kind in ("push", "lift", "fixture", "hidden")}
+    groups |= {colour: np.array([f" {colour} " in f" {t} " for t in instructions]) & (kinds != "hidden")
+               for colour in sim.BLOCK_COLOURS}
     for name, m in groups.items():
         print(f"{name:8s} {m.sum():3d} subtasks: {what} {error[m].mean():5.2f} px (median {np.median(error[m]):.2f}), "
               f"within 2 px {np.mean(error[m] < 2):.2f}")
@@ -100,16 +107,18 @@ def grounding(runs, scene, seeds=4):
              for t in right]  # each block colour told as the next one: red -> blue -> pink -> red
     e_right, e_wrong = fde(right), fde(wrong)
     print_end_errors(e_right, right, kinds, "FDE")
-    print(f"block tasks told the wrong colour: FDE {e_wrong[kinds != 'fixture'].mean():5.2f} px from the right block's "
-          f"end (told the right colour: {e_right[kinds != 'fixture'].mean():.2f} px)")
+    blocks = np.isin(kinds, ("push", "lift"))  # in view
+    print(f"block tasks in view told the wrong colour: FDE {e_wrong[blocks].mean():5.2f} px from the right block's "
+          f"end (told the right colour: {e_right[blocks].mean():.2f} px)")
 
 
-def probe_grounding(scene, steps, seed, repaint):
+def probe_grounding(scene, steps, seed):
     """Does WordGrounding learn to find each block? Trains only what the DTM's predicted end depends on (WordGrounding,
-    the text encoder, end_offset) on data/demos_tiny.npz, on the end loss of dtm.DiffusionTrajectoryModel.loss (AdamW at
-    DTMConfig's lr, no schedule, no EMA), with train_dtm's augmentations (the blocks recoloured; the table repainted
-    if `repaint`), in about 2 minutes where a DTM takes 10. Then prints how far end_hat lands from the label's end at
-    `grounding_chains`' starts: the grounding branch alone, no denoiser, no sampling (log entry 39)."""
+    the text encoder, end_offset) on data/demos_tiny.npz, on the end and grounding terms of
+    dtm.DiffusionTrajectoryModel.loss (AdamW at DTMConfig's lr, no schedule, no EMA), on the frames WordGrounding reads
+    in train_dtm (the blocks recoloured, the table not repainted), in about 2 minutes where a DTM takes 10. Then prints
+    how far end_hat lands from the label's end at `grounding_chains`' starts: the grounding branch alone, no denoiser,
+    no sampling (log entries 39, 42)."""
     torch.manual_seed(seed)
     config = dtm.DTMConfig()
     d = train.load_or_collect_demos(os.path.join("data", "demos_tiny.npz"), n_chains=config.n_chains,
@@ -128,8 +137,9 @@ def probe_grounding(scene, steps, seed, repaint):
                                          n_points=config.n_points, dim=config.dim, layers=config.layers,
                                          heads=config.heads, K=config.K, prediction=config.prediction)
 
-    def end_hat(rgb, tokens):  # the pixel of the DTM's predicted end (DiffusionTrajectoryModel.predict_end)
-        return model.predict_end(rgb, tokens, *model.text_encoder.words(tokens))[:, :2]
+    def end_hat(rgb, tokens):  # the pixel of the DTM's predicted end and the heat map (DiffusionTrajectoryModel.predict_end)
+        end, heat = model.predict_end(rgb, tokens, *model.text_encoder.words(tokens))
+        return end[:, :2], heat
 
     params = {id(p): p for m in (model.grounding, model.text_encoder, model.end_offset) for p in m.parameters()}
     optimiser = torch.optim.AdamW(params.values(), lr=config.lr, weight_decay=config.weight_decay)
@@ -137,16 +147,16 @@ def probe_grounding(scene, steps, seed, repaint):
     for _ in range(steps):
         idx = torch.randint(len(frame_seg), (config.batch_size,), generator=generator)
         seg = torch.from_numpy(frame_seg[idx.numpy()])
-        own, painted, tokens = train.augment(rgb_all[idx].float() / 255.0, tokens_seg[seg], table_of[seg], colours,
+        own, _, tokens, named = train.augment(rgb_all[idx].float() / 255.0, tokens_seg[seg], table_of[seg], colours,
                                              colour_tokens, generator)  # as train_dtm draws them
-        rgb = painted if repaint else own
-        loss = torch.nn.functional.mse_loss(end_hat(rgb, tokens), ends[idx])
+        end, heat = end_hat(own, tokens)
+        loss = torch.nn.functional.mse_loss(end, ends[idx]) + dtm.GROUND_WEIGHT * dtm.grounding_loss(heat, named)
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
         optimiser.step()
-    print(f"{steps} steps, last loss {loss.item():.4f} ({'tables repainted' if repaint else 'own tables'}, seed {seed})")
+    print(f"{steps} steps, last loss {loss.item():.4f} (seed {seed})")
     with torch.no_grad():
-        error = (end_hat(rgb_eval, torch.stack([vocab.encode(t) for t in instructions])) - labels[:, -1, :2]).norm(dim=-1)
+        error = (end_hat(rgb_eval, torch.stack([vocab.encode(t) for t in instructions]))[0] - labels[:, -1, :2]).norm(dim=-1)
     print_end_errors(error.numpy() * config.image_size / 2, instructions, kinds, "end_hat")
 
 
@@ -176,7 +186,6 @@ def main(argv=None):
     parser.add_argument("--figure", help="draw the first 16 subtasks here: the expert's path, the plan, the gripper's path")
     parser.add_argument("--grounding", action="store_true", help="the DTM alone: does it read the colour word?")
     parser.add_argument("--probe", action="store_true", help="with --grounding: train WordGrounding alone (2 minutes)")
-    parser.add_argument("--no-repaint", action="store_true", help="with --probe: keep every frame's own table colour")
     parser.add_argument("--seed", type=int, default=0, help="with --probe: its initialisation and batches")
     parser.add_argument("--steps", type=int, default=1500, help="with --probe: optimiser steps")
     parser.add_argument("--device", default="auto", help="auto (cuda, mps, cpu), or force one")
@@ -187,7 +196,7 @@ def main(argv=None):
     device = dtm.pick_device(args.device)
     try:
         if args.grounding and args.probe:
-            return probe_grounding(args.scene, args.steps, args.seed, repaint=not args.no_repaint)
+            return probe_grounding(args.scene, args.steps, args.seed)
         if args.grounding:
             return grounding(args.runs, args.scene)
         env, dtm_agent = evaluate.make_agent("dtp", scene=args.scene, runs_dir=args.runs, device=device, replan=args.replan)
