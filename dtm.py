@@ -457,7 +457,14 @@ class DiffusionTrajectoryModel(nn.Module):
         target = eps if self.prediction == "epsilon" else ntraj
         end = ntraj[:, -1] + END_NOISE * torch.randn_like(ntraj[:, -1])           # (B, 3) the label's end, jittered
         cond, cond_mask, predicted, heat = self.condition(rgb, tokens, end=end, ground_rgb=ground_rgb)
-        loss = F.mse_loss(self.denoiser(nx_k, k, cond, cond_mask), target) + F.mse_loss(predicted, ntraj[:, -1])
+        eps_term = F.mse_loss(self.denoiser(nx_k, k, cond, cond_mask), target)
+        return eps_term + self.end_loss(predicted, heat, ntraj[:, -1], named)
+
+    @staticmethod
+    def end_loss(predicted, heat, end, named=None):
+        """The terms of `loss` not in the paper: MSE(end_hat, p_T), predicted and end (B, 3), + GROUND_WEIGHT *
+        `grounding_loss(heat, named)` where the named block's pixels are given."""
+        loss = F.mse_loss(predicted, end)
         return loss if named is None else loss + GROUND_WEIGHT * grounding_loss(heat, named)
 
     def predict_eps(self, nx_k, k, cond, cond_mask):

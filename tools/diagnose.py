@@ -128,7 +128,7 @@ def probe_grounding(scene, steps, seed):
     colours = torch.tensor([rgba[:3] for rgba in sim.BLOCK_COLOURS.values()])               # (C, 3)
     colour_tokens = torch.stack([vocab.encode(c)[0] for c in sim.BLOCK_COLOURS])            # (C,)
     ends = torch.from_numpy(dtm.make_labels(d["ee_xyz"], d["seg_start"], d["seg_end"], d["intrinsics"],
-                                            d["extrinsics"], config.image_size, config.n_points)[:, -1, :2])  # (T, 2) pixels
+                                            d["extrinsics"], config.image_size, config.n_points)[:, -1])  # (T, 3) the labels' ends
     frame_seg = np.repeat(np.arange(len(d["seg_start"])), d["seg_end"] - d["seg_start"])    # (T,)
     tokens_seg = torch.stack([vocab.encode(str(s)) for s in d["seg_instruction"]])          # (S, L)
     table_of = torch.tensor([sim.SCENE_LAYOUTS[str(s)]["table"][:3] for s in d["seg_scene"]])  # (S, 3)
@@ -137,9 +137,8 @@ def probe_grounding(scene, steps, seed):
                                          n_points=config.n_points, dim=config.dim, layers=config.layers,
                                          heads=config.heads, K=config.K, prediction=config.prediction)
 
-    def end_hat(rgb, tokens):  # the pixel of the DTM's predicted end and the heat map (DiffusionTrajectoryModel.predict_end)
-        end, heat = model.predict_end(rgb, tokens, *model.text_encoder.words(tokens))
-        return end[:, :2], heat
+    def end_hat(rgb, tokens):  # the DTM's predicted end (B, 3) and the heat map (DiffusionTrajectoryModel.predict_end)
+        return model.predict_end(rgb, tokens, *model.text_encoder.words(tokens))
 
     params = {id(p): p for m in (model.grounding, model.text_encoder, model.end_offset) for p in m.parameters()}
     optimiser = torch.optim.AdamW(params.values(), lr=config.lr, weight_decay=config.weight_decay)
@@ -150,13 +149,14 @@ def probe_grounding(scene, steps, seed):
         own, _, tokens, named = train.augment(rgb_all[idx].float() / 255.0, tokens_seg[seg], table_of[seg], colours,
                                              colour_tokens, generator)  # as train_dtm draws them
         end, heat = end_hat(own, tokens)
-        loss = torch.nn.functional.mse_loss(end, ends[idx]) + dtm.GROUND_WEIGHT * dtm.grounding_loss(heat, named)
+        loss = model.end_loss(end, heat, ends[idx], named)
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
         optimiser.step()
     print(f"{steps} steps, last loss {loss.item():.4f} (seed {seed})")
     with torch.no_grad():
-        error = (end_hat(rgb_eval, torch.stack([vocab.encode(t) for t in instructions]))[0] - labels[:, -1, :2]).norm(dim=-1)
+        end = end_hat(rgb_eval, torch.stack([vocab.encode(t) for t in instructions]))[0]
+        error = (end - labels[:, -1])[:, :2].norm(dim=-1)
     print_end_errors(error.numpy() * config.image_size / 2, instructions, kinds, "end_hat")
 
 
