@@ -528,7 +528,7 @@ class DiffusionTrajectoryModel(nn.Module):
 @dataclasses.dataclass
 class DTMConfig:
     """Stage 1 (Sec. III-C): the data, the model and its training. Tiny CPU defaults; DTM_PRESETS holds bigger ones."""
-    n_chains: int = 40  # demonstration chains collected into data/demos_<preset>.npz when it is missing
+    n_chains: int = 120  # demonstration chains collected into data/demos_<preset>.npz when it is missing (log entry 45)
     scenes: tuple = ("A",)  # scenes the demonstrations are played in, cycled through
     image_size: int = 64  # H = W, side of the static-camera frames (px); must match the demonstrations
     gripper_size: int = 32  # side of the gripper camera's frames the demonstrations keep for the policy (px)
@@ -580,7 +580,7 @@ class DTMConfig:
 # Named presets override a few fields of the tiny defaults. "table2": the Table II rows on 2 CPU cores.
 DTM_PRESETS = {
     "tiny": {},
-    "table2": dict(n_chains=120, dim=96, layers=3, steps=8000, lr=1e-3, warmup=200, val_every=1000, log_every=200,
+    "table2": dict(dim=96, layers=3, steps=8000, lr=1e-3, warmup=200, val_every=1000, log_every=200,
                    eval_frames=512),
 }
 CHECKPOINT_FORMAT = "dtp-dtm-6"  # bump when the model or the checkpoint layout changes

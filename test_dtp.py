@@ -1283,14 +1283,14 @@ def test_the_results_table_is_built_from_result_files(tmp_path):
 def test_table2_rows_plan_the_papers_settings():
     table2 = _tool("table2")
     jobs = {j.name: j for j in table2.plan_jobs("10pct", "tiny", [0, 1], 100, "/w", threads=2)}
-    assert "--n_chains=4" in jobs["dtm"].cmd and jobs["dtm"].threads == 2  # a tenth of the tiny preset's 40 chains
+    assert "--n_chains=12" in jobs["dtm"].cmd and jobs["dtm"].threads == 2  # a tenth of the tiny preset's 120 chains
     assert jobs["oracle_s1"].needs == ("dtp_s1",) and "oracle" in jobs["oracle_s1"].cmd  # the expert's path, same policy
     for s in (0, 1):  # each seed: both policies from the row's DTM, each evaluated after its own training
         assert jobs[f"dtp_s{s}"].needs == ("dtm",) and f"--seed={s}" in jobs[f"dtp_s{s}"].cmd
         assert "--no-traj" in jobs[f"baseline_s{s}"].cmd and jobs[f"eval_baseline_s{s}"].needs == (f"baseline_s{s}",)
         assert jobs[f"eval_dtp_s{s}"].cwd == f"/w/seed{s}"
     unseen = {j.name: j for j in table2.plan_jobs("ABC-D", "tiny", [0], 100, "/w", threads=2)}
-    assert "--scenes=A,B,C" in unseen["dtm"].cmd and "--n_chains=40" in unseen["dtm"].cmd
+    assert "--scenes=A,B,C" in unseen["dtm"].cmd and "--n_chains=120" in unseen["dtm"].cmd
     assert all(j.cmd[j.cmd.index("--scene") + 1] == "D" for j in unseen.values() if "--scene" in j.cmd)
 
 
@@ -1353,8 +1353,8 @@ def test_table2_writes_results_the_table_reads(tmp_path):
                                                           "tiny_ABC-D_dtp_s1.json"]
     assert "chains" not in json.loads(open(paths[0]).read())  # small files: no per-chain lists
     table = evaluate.results_table(evaluate.load_results(paths))
-    assert "| DTP (no pre-training) | 40 chains, ABC -> D | 1 | 0.500 | 0.200 | 0.100 | 0.000 | 0.000 | 0.80 |" in table
-    assert "| DTP given the expert's path (first subtasks) | 40 chains, ABC -> D | 1 | 0.700 | - | - | - | - | - |" in table
+    assert "| DTP (no pre-training) | 120 chains, ABC -> D | 1 | 0.500 | 0.200 | 0.100 | 0.000 | 0.000 | 0.80 |" in table
+    assert "| DTP given the expert's path (first subtasks) | 120 chains, ABC -> D | 1 | 0.700 | - | - | - | - | - |" in table
     assert "| scripted expert (upper bound) | -> D | - | 1.000 |" in table
     first = evaluate.results_details(evaluate.load_results(paths)).splitlines()
     assert "| DTP (no pre-training) | ABC-D, D | 50/100 |" in first  # the chains' first subtasks: 50 of 100 lifts
