@@ -228,8 +228,10 @@ class WordGrounding(nn.Module):
     Not in the paper: trained from scratch, a denoiser over word and patch tokens memorised each scene's layout and
     never matched "red" to the red block; the paper's CLIP and MAE bring that matching from pre-training. Instead:
       1. every real word scores how much it names the thing to find: pi = softmax_i(score(e_i)) (B, L);
-      2. the filter f = sum_i pi_i W e_i (B, C) is dotted with every pixel's features phi(o) (a 1 x 1-conv
-         MLP of its RGB, so W e_i works as a colour detector), at full resolution;
+      2. the filter f = sum_i pi_i W e_i (B, C) is dotted with every pixel's features phi(o) at full resolution:
+         phi = relu(a 1 x 1 conv of the pixel's RGB, so that W e_i can be a colour detector, + a small conv net at
+         half resolution with a 27 px view, upsampled, so that it can tell the drawer from the sliding door, both
+         wood and grey: the colour alone cannot, log entry 48);
       3. spatial soft-argmax (Levine et al. 2016): a = softmax over the H x W pixels of exp(s) f . phi,
          g = sum a (u_n, v_n) over the pixel centres (u_n, v_n), normalised as the labels.
     e_i are the text encoder's raw word embeddings, not its contextual tokens: "red" is one filter in every sentence."""
@@ -238,7 +240,11 @@ class WordGrounding(nn.Module):
         super().__init__()
         self.word = word_embedding                                               # shared with the TextEncoder
         dim = word_embedding.embedding_dim
-        self.pixel = nn.Sequential(nn.Conv2d(3, channels, 1), nn.ReLU(), nn.Conv2d(channels, channels, 1))  # phi
+        self.colour = nn.Conv2d(3, channels, 1)
+        self.context = nn.Sequential(nn.Conv2d(3, channels, 4, stride=2, padding=1), nn.ReLU(),   # (B, C, H/2, W/2)
+                                     nn.Conv2d(channels, channels, 3, padding=1), nn.ReLU(),
+                                     nn.Conv2d(channels, channels, 3, padding=2, dilation=2))
+        self.out = nn.Conv2d(channels, channels, 1)                              # phi = out(hidden)
         self.score = nn.Linear(dim, 1)
         self.filter = nn.Linear(dim, channels)
         self.log_scale = nn.Parameter(torch.tensor(2.0))                        # sharpness of the heat map
@@ -246,24 +252,31 @@ class WordGrounding(nn.Module):
         v, u = torch.meshgrid(centres, centres, indexing="ij")                  # (H, W) each
         self.register_buffer("grid", torch.stack([u.flatten(), v.flatten()], -1), persistent=False)  # (H*W, 2)
 
-    def forward(self, rgb, tokens):
-        """rgb (B, 3, H, W) in [0, 1], tokens (B, L) long, 0 = padding -> g (B, 2), heat map (B, H, W)."""
+    def forward(self, rgb, tokens, colour_rgb=None):
+        """rgb (B, 3, H, W) in [0, 1], tokens (B, L) long, 0 = padding -> g (B, 2), heat map (B, H, W). colour_rgb
+        (training): the frame the colour branch reads, before train.augment repaints the table (log entries 42, 48);
+        the context branch reads rgb. At test time both read the camera's frame."""
         e = self.word(tokens)                                                    # (B, L, D)
         score = self.score(e).squeeze(-1).masked_fill(tokens == 0, float("-inf"))  # (B, L)
         f = (score.softmax(-1).unsqueeze(-1) * self.filter(e)).sum(1)           # (B, C)
-        # f . phi = (W2^T f) . relu(W1 x + b1) + f . b2; the softmax ignores f . b2, so W2 never sees the pixels
-        hidden = self.pixel[1](self.pixel[0](rgb * 2.0 - 1.0)).flatten(2)          # (B, C, H*W) relu(W1 x + b1)
-        f = f @ self.pixel[2].weight.flatten(1)                                  # (B, C) W2^T f
+        x = rgb * 2.0 - 1.0
+        context = F.interpolate(self.context(x), size=rgb.shape[-2:], mode="nearest")  # (B, C, H, W)
+        xc = x if colour_rgb is None else colour_rgb * 2.0 - 1.0
+        hidden = F.relu(self.colour(xc) + context).flatten(2)                    # (B, C, H*W)
+        # f . phi = (W_out^T f) . hidden + f . b_out; the softmax ignores f . b_out, so it is never computed
+        f = f @ self.out.weight.flatten(1)                                       # (B, C) W_out^T f
         heat = (self.log_scale.exp() * torch.einsum("bc,bcn->bn", f, hidden)).softmax(-1)  # (B, H*W)
         return heat @ self.grid, heat.view(len(rgb), *rgb.shape[-2:])            # (B, 2), (B, H, W)
 
 
 def grounding_loss(heat, named):
-    """Where the named block is (not in the paper; a pick heat map's cross-entropy, as Transporter Networks train
-    theirs): -log of the heat map's mass on the named block's pixels, averaged over the frames where it shows. heat
-    (B, H, W) WordGrounding's softmax over pixels; named (B, H, W) bool (`train.recolour_blocks`). Trained on the end
-    alone, the filter for one colour often settled between two blocks (log entry 42)."""
-    shows = named.flatten(1).any(1)                                              # (B,) the block is in view
+    """Where the named thing is (not in the paper; a pick heat map's cross-entropy, as Transporter Networks train
+    theirs): -log of the heat map's mass on the named pixels, averaged over the frames that name some. heat (B, H, W)
+    WordGrounding's softmax over pixels; named (B, H, W) bool: the named block's pixels (`train.recolour_blocks`), or
+    a disc on the fixture a fixture task moves (`train.fixture_masks`). Trained on the end alone, the filter for one
+    colour often settled between two blocks (log entry 42), and trained on three scenes the fixtures' keypoints
+    learned the layouts, not the fixtures (log entry 48)."""
+    shows = named.flatten(1).any(1)                                              # (B,) something is named
     mass = (heat * named).flatten(1).sum(1)                                      # (B,)
     return -(mass[shows] + 1e-6).log().sum() / shows.sum().clamp(min=1)
 
@@ -429,24 +442,23 @@ class DiffusionTrajectoryModel(nn.Module):
         by what the task does there (push it left, lift it), and the height it ends at (`predict_end`), and
         WordGrounding's heat map (B, H, W). The end token carries `end` if given (training), else the prediction. One
         token per word, not one pooled: pooled, "lift the red/blue block" came out nearly alike. ground_rgb
-        (training): the frame WordGrounding reads, before train.augment repaints the table (log entry 42); at test
-        time both are the camera's frame."""
+        (training): the frame WordGrounding's colour branch reads (`WordGrounding.forward`'s colour_rgb)."""
         words, keep = self.text_encoder.words(tokens)                              # (B, L, D), (B, L)
         img = self.image_encoder(rgb)                                               # (B, P, D)
-        predicted, heat = self.predict_end(rgb if ground_rgb is None else ground_rgb, tokens, words, keep)
+        predicted, heat = self.predict_end(rgb, tokens, words, keep, ground_rgb)
         token = predicted if end is None else end                                   # training: the label's end
         cond = torch.cat([words, self.ground_in(token)[:, None], img], 1)           # (B, L + 1 + P, D)
         return cond, torch.cat([keep, keep.new_ones(len(rgb), 1 + img.shape[1])], 1), predicted, heat
 
-    def predict_end(self, rgb, tokens, words, keep):
+    def predict_end(self, rgb, tokens, words, keep, colour_rgb=None):
         """Where the path ends (B, 3): WordGrounding's g (B, 2), then end_offset of the instruction's mean word
         (`words`, `keep` from text_encoder.words) moves it and gives the height; and the heat map (B, H, W)."""
-        g, heat = self.grounding(rgb, tokens)                                       # (B, 2), (B, H, W)
+        g, heat = self.grounding(rgb, tokens, colour_rgb)                           # (B, 2), (B, H, W)
         return F.pad(g, (0, 1)) + self.end_offset(self.text_encoder.mean(words, keep)), heat  # (B, 3)
 
-    def loss(self, rgb, tokens, ntraj, ground_rgb=None, named=None):
-        """rgb (B, 3, H, W), tokens (B, L), ntraj (B, N, 3) labels in [-1, 1], ground_rgb as in `condition`, named
-        (B, H, W) bool or None: the pixels of the block the instruction names -> a scalar. Eq. (6) ("epsilon"):
+    def loss(self, rgb, tokens, ntraj, named=None, ground_rgb=None):
+        """rgb (B, 3, H, W), tokens (B, L), ntraj (B, N, 3) labels in [-1, 1], named (B, H, W) bool or None: the
+        pixels of what the instruction names (`grounding_loss`), ground_rgb as in `condition` -> a scalar. Eq. (6) ("epsilon"):
         L_DTM = MSE(eps_k, eps_theta(o_t, l, p^k, k)), p^k the label noised to a random step k. "sample" regresses
         MSE(p^0, x_theta(...)), Eq. (6) weighted by step k's SNR, which lowered the held-out error: eps-MSE weights
         least the noisiest steps, where image and instruction decide the path. Not in the paper: + MSE(end_hat, p_T)
@@ -583,7 +595,7 @@ DTM_PRESETS = {
     "table2": dict(dim=96, layers=3, steps=8000, lr=1e-3, warmup=200, val_every=1000, log_every=200,
                    eval_frames=512),
 }
-CHECKPOINT_FORMAT = "dtp-dtm-6"  # bump when the model or the checkpoint layout changes
+CHECKPOINT_FORMAT = "dtp-dtm-7"  # bump when the model or the checkpoint layout changes
 
 
 def pick_device(name="auto"):

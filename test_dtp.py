@@ -423,10 +423,12 @@ def test_word_grounding_is_a_soft_argmax_over_pixel_centres():
     with torch.no_grad():
         emb.weight.zero_()
         emb.weight[2, 0] = 1.0                                              # word 2 ("red") = unit vector 0
-        for conv in (grounding.pixel[0], grounding.pixel[2]):              # phi = relu(2 rgb - 1 + 1) = 2 rgb
+        for conv in (grounding.colour, grounding.out):                      # phi = relu(2 rgb - 1 + 1 + 0) = 2 rgb
             conv.weight.copy_(torch.eye(3).view(3, 3, 1, 1))
             conv.bias.zero_()
-        grounding.pixel[0].bias.fill_(1.0)
+        grounding.colour.bias.fill_(1.0)
+        grounding.context[-1].weight.zero_()                                # the context adds nothing
+        grounding.context[-1].bias.zero_()
         grounding.filter.weight.zero_()
         grounding.filter.bias.zero_()
         grounding.filter.weight[0, 0] = 1.0                                 # "red" filters the red channel
@@ -460,21 +462,72 @@ def test_grounding_loss_is_minus_log_the_heat_on_the_named_block():
     assert dtm.grounding_loss(heat, torch.zeros_like(named)).item() == 0.0
 
 
-def test_the_grounding_reads_ground_rgb_and_the_image_encoder_rgb():
-    """DiffusionTrajectoryModel.condition(rgb, ..., ground_rgb=x) -> [words, end token, image tokens]: the predicted
-    end, its token and the heat map are those of condition(x, ...), the image tokens those of rgb (train_dtm: the
-    table repainted for the image encoder only)."""
+def test_the_colour_branch_reads_ground_rgb_and_the_rest_reads_rgb():
+    """DiffusionTrajectoryModel.condition(rgb, ..., ground_rgb=x) (train_dtm: x before the table's repaint): the image
+    tokens are those of rgb; WordGrounding's colour branch reads x and its context branch rgb, so with the context
+    branch silenced the end and heat map are condition(x)'s, with the colour branch silenced condition(rgb)'s."""
     torch.manual_seed(0)
     model = small_dtm()
     rgb, other, tokens = torch.rand(2, 3, 16, 16), torch.rand(2, 3, 16, 16), torch.randint(1, 10, (2, 4))
-    cond, _, end, heat = model.condition(rgb, tokens, ground_rgb=other)
-    cond_rgb, _, end_rgb, _ = model.condition(rgb, tokens)
-    cond_other, _, end_other, heat_other = model.condition(other, tokens)
     L = tokens.shape[1]
-    assert torch.equal(end, end_other) and torch.equal(heat, heat_other) and not torch.allclose(end, end_rgb)
-    assert torch.equal(cond[:, L], cond_other[:, L])                                   # the end token
+    cond, _, end, _ = model.condition(rgb, tokens, ground_rgb=other)
+    cond_rgb, _, end_rgb, _ = model.condition(rgb, tokens)
+    cond_other, _, end_other, _ = model.condition(other, tokens)
     assert torch.equal(cond[:, L + 1:], cond_rgb[:, L + 1:])                           # the image tokens
     assert not torch.allclose(cond_rgb[:, L + 1:], cond_other[:, L + 1:])              # (which rgb changes)
+    assert not torch.allclose(end, end_rgb) and not torch.allclose(end, end_other)     # both branches count
+    for silenced, reference in ((model.grounding.context[-1], other), (model.grounding.colour, rgb)):
+        saved = {k: v.clone() for k, v in silenced.state_dict().items()}
+        with torch.no_grad():
+            silenced.weight.zero_()                                                   # its biases stay: no input
+        _, _, end, heat = model.condition(rgb, tokens, ground_rgb=other)
+        _, _, end_ref, heat_ref = model.condition(reference, tokens)
+        assert torch.allclose(end, end_ref) and torch.allclose(heat, heat_ref)
+        assert heat.std() > 0                                                         # not a flat heat map
+        silenced.load_state_dict(saved)
+
+
+def test_fixture_masks_lie_on_the_fixture_in_pybullets_segmentation():
+    """train.fixture_masks against PyBullet's segmentation mask of the static camera, in all four scenes and three
+    initial states each: the anchor's pixel shows the fixture the task moves (the switch's knob and base are one
+    body), every fixture task names a disc of about pi r^2 pixels around it, and a block task names none."""
+    import train
+    tasks = ["open_drawer", "move_slider_left", "turn_on_led", "turn_off_lightbulb", "lift_red_block_table"]
+    body = {"drawer": "drawer", "slider": "slider", "led": "button", "lightbulb": "switch"}
+    for scene in sim.SCENES:
+        env = sim.TabletopEnv(scene)
+        masks = train.fixture_masks(np.array([scene] * len(tasks)), np.arange(len(tasks)), np.array(tasks),
+                                    env.camera.intrinsics, env.camera.extrinsics, env.image_size)  # (5, I, I)
+        assert not masks[-1].any()                                              # a block task: nothing
+        sizes = masks[:-1].flatten(1).sum(1)
+        assert ((sizes >= 9) & (sizes <= 16)).all(), sizes                      # pi 2^2 = 12.6 pixels
+        for seed in range(3):
+            env.reset(seed=seed)
+            _, segmentation = env.camera.render(env.client, env.layout["table"], segmentation=True)
+            for task, mask in zip(tasks[:-1], masks):
+                fixture = env.fixtures[body[sim.TASKS[task].category]]
+                u, v = dtm.project_points(sim.fixture_anchor(scene, task), env.camera.intrinsics, env.camera.extrinsics)
+                assert segmentation[int(v), int(u)] == fixture, (scene, seed, task)
+                assert (segmentation[mask.numpy()] == fixture).mean() >= 0.5, (scene, seed, task)  # mostly on it
+        env.close()
+
+
+def test_augment_names_the_fixture_for_a_fixture_task():
+    """train.augment: a fixture task's frame names its segment's fixture mask; the table is repainted."""
+    import train
+    env = sim.TabletopEnv("B")
+    obs, _ = env.reset(seed=1)
+    env.close()
+    rgb = torch.from_numpy(obs["rgb_static"]).permute(2, 0, 1)[None].float() / 255
+    fixture = train.fixture_masks(np.array(["B"]), np.array([0]), np.array(["turn_on_led"]), env.camera.intrinsics,
+                                  env.camera.extrinsics, env.image_size)        # (1, I, I)
+    colours = torch.tensor([rgba[:3] for rgba in sim.BLOCK_COLOURS.values()])
+    table = torch.tensor([sim.SCENE_LAYOUTS["B"]["table"][:3]])
+    out, tokens, named, own = train.augment(rgb, torch.tensor([[7, 8, 0]]), table, fixture, colours,
+                                            torch.tensor([1, 2, 3]), torch.Generator().manual_seed(0))
+    assert own.shape == rgb.shape and (own != out).any(1).float().mean() > 0.5  # own: before the table's repaint
+    assert torch.equal(named, fixture) and fixture.any() and tokens.tolist() == [[7, 8, 0]]
+    assert (out != rgb).any(1).float().mean() > 0.5                             # the table (most pixels) repainted
 
 
 def test_recolouring_matches_pybullets_render_of_the_recoloured_scene():

@@ -233,14 +233,33 @@ def dtm_vocabulary(demos):
                                 [text for task in sim.TASKS.values() for text in task.instructions])
 
 
-def augment(rgb, tokens, table, colours, colour_tokens, generator):
+FIXTURE_RADIUS_PX = 2.0  # of the disc `fixture_masks` names around a fixture's anchor (about 13 pixels at 64 px)
+
+
+def fixture_masks(seg_scene, seg_task, task_names, intrinsics, extrinsics, image_size, radius=FIXTURE_RADIUS_PX):
+    """What a fixture task's instruction names, for `dtm.grounding_loss`: per segment (S, I, I) bool, the pixels within
+    `radius` of the projection of the task's fixture anchor (sim.fixture_anchor), none for a block task. seg_scene
+    (S,), seg_task (S,) indices into task_names, intrinsics and extrinsics of the demonstrations' static camera."""
+    centres = np.arange(image_size) + 0.5
+    v, u = np.meshgrid(centres, centres, indexing="ij")                    # (I, I) each: pixel centres
+    masks = np.zeros((len(seg_scene), image_size, image_size), bool)
+    for i, (scene, task) in enumerate(zip(seg_scene, seg_task)):
+        anchor = sim.fixture_anchor(str(scene), str(task_names[task]))
+        if anchor is not None:
+            au, av = dtm.project_points(anchor, intrinsics, extrinsics)
+            masks[i] = (u - au) ** 2 + (v - av) ** 2 <= radius ** 2
+    return torch.from_numpy(masks)
+
+
+def augment(rgb, tokens, table, fixture, colours, colour_tokens, generator):
     """train_dtm's augmentations of a batch: the blocks recoloured (`recolour_blocks`), then the table repainted
-    (`repaint_table`, paints uniform in [0.2, 0.9]^3). table (B, 3) each frame's table rgb; the draws come from
-    `generator`. Returns (rgb with the blocks recoloured, that rgb with the table repainted, tokens, named)."""
+    (`repaint_table`, paints uniform in [0.2, 0.9]^3). table (B, 3) each frame's table rgb; fixture (B, I, I) bool its
+    segment's `fixture_masks`; the draws come from `generator`. Returns (rgb, tokens, named): named the pixels of the
+    block or fixture the instruction names, for the grounding loss."""
     perm = torch.rand((len(rgb), len(colours)), generator=generator).argsort(1).to(rgb.device)  # (B, C)
     rgb, tokens, named = recolour_blocks(rgb, tokens, perm, colours, colour_tokens)  # only the word tells which block
     paint = (0.2 + 0.7 * torch.rand((len(rgb), 3), generator=generator)).to(rgb.device)  # (B, 3)
-    return rgb, repaint_table(rgb, table, paint), tokens, named  # nor the table which scene
+    return repaint_table(rgb, table, paint), tokens, named | fixture, rgb  # nor the table which scene
 
 
 def train_dtm(preset, overrides, device, resume=False):
@@ -271,6 +290,8 @@ def train_dtm(preset, overrides, device, resume=False):
     rgb_all = torch.from_numpy(demos["rgb_static"]).permute(0, 3, 1, 2).to(device)  # (T, 3, I, I) uint8
     table_of = torch.tensor([sim.SCENE_LAYOUTS[str(s)]["table"][:3] for s in demos["seg_scene"]], device=device)  # (S, 3)
     tokens_seg = torch.stack([vocab.encode(str(s)) for s in demos["seg_instruction"]]).to(device)  # (S, L)
+    fixture_of = fixture_masks(demos["seg_scene"], demos["seg_task"], demos["task_names"], demos["intrinsics"],
+                               demos["extrinsics"], config.image_size).to(device)  # (S, I, I)
     ntraj_t, frame_seg_t = torch.from_numpy(ntraj_all).to(device), torch.from_numpy(frame_seg).to(device)  # (T, N, 3), (T,)
     print(f"data: {path}: {len(ntraj_all)} frames, {len(seg_start)} segments, {len(chains)} chains; train {len(train_idx)} "
           f"frames, held out {len(val_idx)} frames of {len(val_chains)} chains; vocabulary {len(vocab)} words")
@@ -312,8 +333,9 @@ def train_dtm(preset, overrides, device, resume=False):
     for step in range(done + 1, config.steps + 1):
         idx = torch.as_tensor(train_idx[torch.randint(len(train_idx), (config.batch_size,), generator=generator)], device=device)
         rgb, tokens, ntraj = batch(idx)
-        own, rgb, tokens, named = augment(rgb, tokens, table_of[frame_seg_t[idx]], colours, colour_tokens, generator)
-        loss = model.loss(rgb, tokens, ntraj, ground_rgb=own, named=named)  # the grounding reads the scene's own table
+        seg = frame_seg_t[idx]
+        rgb, tokens, named, own = augment(rgb, tokens, table_of[seg], fixture_of[seg], colours, colour_tokens, generator)
+        loss = model.loss(rgb, tokens, ntraj, named=named, ground_rgb=own)
         check_finite(step, {"loss": loss})
         optimiser.zero_grad(set_to_none=True)
         loss.backward()

@@ -79,11 +79,13 @@ def grounding_chains(scene, config):
 
 
 def print_end_errors(error, instructions, kinds, what):
-    """error (S,) pixels from the label's end, per kind of task and per block colour named: a colour filter that
-    never formed shows as one colour far off (log entry 39)."""
+    """error (S,) pixels from the label's end, per kind of task, per block colour named (a colour filter that never
+    formed shows as one colour far off, log entry 39) and per fixture category (a layout learned for one, entry 48)."""
+    category = {text: task.category for task in sim.TASKS.values() for text in task.instructions}
     groups = {kind: kinds == kind for kind in ("push", "lift", "fixture", "hidden")}
     groups |= {colour: np.array([f" {colour} " in f" {t} " for t in instructions]) & (kinds != "hidden")
                for colour in sim.BLOCK_COLOURS}
+    groups |= {name: np.array([category[t] == name for t in instructions]) for name in sim.FIXTURE_ANCHORS}
     for name, m in groups.items():
         print(f"{name:8s} {m.sum():3d} subtasks: {what} {error[m].mean():5.2f} px (median {np.median(error[m]):.2f}), "
               f"within 2 px {np.mean(error[m] < 2):.2f}")
@@ -112,16 +114,16 @@ def grounding(runs, scene, seeds=4):
           f"end (told the right colour: {e_right[blocks].mean():.2f} px)")
 
 
-def probe_grounding(scene, steps, seed):
-    """Does WordGrounding learn to find each block? Trains only what the DTM's predicted end depends on (WordGrounding,
-    the text encoder, end_offset) on data/demos_tiny.npz, on the end and grounding terms of
-    dtm.DiffusionTrajectoryModel.loss (AdamW at DTMConfig's lr, no schedule, no EMA), on the frames WordGrounding reads
-    in train_dtm (the blocks recoloured, the table not repainted), in about 2 minutes where a DTM takes 10. Then prints
-    how far end_hat lands from the label's end at `grounding_chains`' starts: the grounding branch alone, no denoiser,
-    no sampling (log entries 39, 42)."""
+def probe_grounding(scene, steps, seed, data):
+    """Does WordGrounding learn to find each block and fixture? Trains only what the DTM's predicted end depends on
+    (WordGrounding, the text encoder, end_offset) on the demonstrations `data`, on the end and grounding terms of
+    dtm.DiffusionTrajectoryModel.loss (AdamW at DTMConfig's lr, no schedule, no EMA), on the frames train_dtm draws
+    (the blocks recoloured, the table repainted), in 3-5 minutes where a DTM takes 10. Then prints how far end_hat
+    lands from the label's end at `grounding_chains`' starts: the grounding branch alone, no denoiser, no sampling
+    (log entries 39, 42, 48)."""
     torch.manual_seed(seed)
     config = dtm.DTMConfig()
-    d = train.load_or_collect_demos(os.path.join("data", "demos_tiny.npz"), n_chains=config.n_chains,
+    d = train.load_or_collect_demos(data, n_chains=config.n_chains,
                                     scenes=config.scenes, image_size=config.image_size, gripper_size=config.gripper_size)
     rgb_eval, labels, instructions, kinds = grounding_chains(scene, config)
     vocab = train.dtm_vocabulary(d)
@@ -132,6 +134,8 @@ def probe_grounding(scene, steps, seed):
     frame_seg = np.repeat(np.arange(len(d["seg_start"])), d["seg_end"] - d["seg_start"])    # (T,)
     tokens_seg = torch.stack([vocab.encode(str(s)) for s in d["seg_instruction"]])          # (S, L)
     table_of = torch.tensor([sim.SCENE_LAYOUTS[str(s)]["table"][:3] for s in d["seg_scene"]])  # (S, 3)
+    fixture_of = train.fixture_masks(d["seg_scene"], d["seg_task"], d["task_names"], d["intrinsics"], d["extrinsics"],
+                                     config.image_size)                                      # (S, I, I)
     rgb_all = torch.from_numpy(d["rgb_static"]).permute(0, 3, 1, 2)                          # (T, 3, I, I) uint8
     model = dtm.DiffusionTrajectoryModel(image_size=config.image_size, vocab_size=len(vocab), max_len=vocab.max_len,
                                          n_points=config.n_points, dim=config.dim, layers=config.layers,
@@ -146,9 +150,9 @@ def probe_grounding(scene, steps, seed):
     for _ in range(steps):
         idx = torch.randint(len(frame_seg), (config.batch_size,), generator=generator)
         seg = torch.from_numpy(frame_seg[idx.numpy()])
-        own, _, tokens, named = train.augment(rgb_all[idx].float() / 255.0, tokens_seg[seg], table_of[seg], colours,
-                                             colour_tokens, generator)  # as train_dtm draws them
-        end, heat = end_hat(own, tokens)
+        rgb, tokens, named, own = train.augment(rgb_all[idx].float() / 255.0, tokens_seg[seg], table_of[seg],
+                                                fixture_of[seg], colours, colour_tokens, generator)  # as train_dtm draws them
+        end, heat = model.predict_end(rgb, tokens, *model.text_encoder.words(tokens), own)
         loss = model.end_loss(end, heat, ends[idx], named)
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
@@ -188,6 +192,8 @@ def main(argv=None):
     parser.add_argument("--probe", action="store_true", help="with --grounding: train WordGrounding alone (2 minutes)")
     parser.add_argument("--seed", type=int, default=0, help="with --probe: its initialisation and batches")
     parser.add_argument("--steps", type=int, default=1500, help="with --probe: optimiser steps")
+    parser.add_argument("--data", default=os.path.join("data", "demos_tiny.npz"),
+                        help="with --probe: the demonstrations it trains on (default data/demos_tiny.npz)")
     parser.add_argument("--device", default="auto", help="auto (cuda, mps, cpu), or force one")
     args = parser.parse_args(argv)
     if not any(name.startswith(args.only) for name in sim.TASK_NAMES):
@@ -196,7 +202,7 @@ def main(argv=None):
     device = dtm.pick_device(args.device)
     try:
         if args.grounding and args.probe:
-            return probe_grounding(args.scene, args.steps, args.seed)
+            return probe_grounding(args.scene, args.steps, args.seed, args.data)
         if args.grounding:
             return grounding(args.runs, args.scene)
         env, dtm_agent = evaluate.make_agent("dtp", scene=args.scene, runs_dir=args.runs, device=device, replan=args.replan)
