@@ -51,6 +51,7 @@ PLAN_WINDOW = 2.0  # plan points the gripper may advance along a plan in one ste
 OPEN_M = 0.07  # a gripper whose opening (obs["state"][6], 0..0.08 m) is wider than this has not closed on anything
 EMPTY_M = 0.01  # ... and one narrower than this holds nothing; in between it holds a block (about 0.05)
 REACHED_M = 0.002  # a gripper within this of the plan's lowest height has reached it (the LED toggles 9 mm down of 14)
+STALL_M, STALL_STEPS = 0.001, 10  # held at the lowest point, a gripper that has not gone 1 mm lower in 10 steps is down
 
 
 class PolicyAgent:
@@ -71,7 +72,7 @@ class PolicyAgent:
     def reset(self, task, instruction):
         self.runner.reset(instruction)
         self.instruction, self.t, self.ntraj = instruction, 0, None
-        self.plan, self.progress, self.deepest = None, 0.0, np.inf
+        self.plan, self.progress, self.deepest, self.mark, self.still = None, 0.0, np.inf, np.inf, 0
         self.n_subtasks += 1
 
     def gripper_point(self, obs):
@@ -84,16 +85,21 @@ class PolicyAgent:
             current = self.gripper_point(obs)
             if self.t == 0 or (self.replan > 0 and self.t % self.replan == 0):
                 self.plan = self.planner(obs["rgb_static"], self.instruction, current, self.n_subtasks)  # (N, 3)
-                self.progress, self.deepest = 0.0, np.inf
+                self.progress, self.deepest, self.mark, self.still = 0.0, np.inf, np.inf, 0
                 if self.t == 0 and len(self.generated) < 16:
                     self.generated.append((obs["rgb_static"], self.instruction, self.plan))
             self.deepest = min(self.deepest, current[2])  # the lowest the gripper has been since the plan was made
-            self.ntraj, self.progress = remaining_plan(self.plan, self.progress, current, obs["state"][6], self.deepest)
+            if dtm.height_m(current[2]) < dtm.height_m(self.mark) - STALL_M:  # it went 1 mm lower: not stalled
+                self.mark, self.still = current[2], 0
+            self.ntraj, self.progress = remaining_plan(self.plan, self.progress, current, obs["state"][6], self.deepest,
+                                                       stalled=self.still >= STALL_STEPS)
+            at_lowest = self.progress >= np.argmin(self.plan[:, 2]) - 0.25  # its place is the plan's lowest point
+            self.still = self.still + 1 if at_lowest else 0
         self.t += 1
         return self.runner.act(obs["rgb_static"], obs["rgb_gripper"], obs["state"], traj=self.ntraj)
 
 
-def remaining_plan(plan, progress, current, opening, deepest, window=PLAN_WINDOW):
+def remaining_plan(plan, progress, current, opening, deepest, stalled=False, window=PLAN_WINDOW):
     """p_{t:T} from a plan made at an earlier step: the rest of the plan from where the gripper is now.
 
     plan (N, 3): normalised points (pixel, height), evenly spaced in time as make_labels' are; progress: the
@@ -103,8 +109,10 @@ def remaining_plan(plan, progress, current, opening, deepest, window=PLAN_WINDOW
     not cut short. Its place stops at the plan's lowest point, where the task acts, until the act is done: a
     lift's fingers have closed on the block (`opening`, obs["state"][6], between EMPTY_M and OPEN_M), or, for a
     button, a handle, a push, the gripper has been down at that height (`deepest`, the lowest h since the plan
-    was made, within REACHED_M). Descent and ascent pass through the same points; a gripper still open above
-    the block, or not yet down on the button, is never fed the way back up. From its place to the end,
+    was made, within REACHED_M) or can go no lower (`stalled`: held there STALL_STEPS steps without going STALL_M
+    lower; a plan a few millimetres below a slider's handle, log entry 49). Descent and ascent pass through the
+    same points; a gripper still open above the block, or not yet down on the button, is never fed the way back
+    up. From its place to the end,
     the plan is resampled to N points and the first one is `current`, as the label of a recorded path starts
     at the current point. Returns (ntraj (N, 3) float32, the new progress)."""
     plan = np.asarray(plan, dtype=np.float64)
@@ -112,7 +120,7 @@ def remaining_plan(plan, progress, current, opening, deepest, window=PLAN_WINDOW
     hi = min(progress + window, n - 1.0)
     not_yet_down = dtm.height_m(deepest) > dtm.height_m(plan[lowest, 2]) + REACHED_M
     holding = EMPTY_M < opening <= OPEN_M  # closed on a block
-    if progress <= lowest and (opening > OPEN_M or (not_yet_down and not holding)):
+    if progress <= lowest and (opening > OPEN_M or (not_yet_down and not holding and not stalled)):
         hi = max(progress, min(hi, float(lowest)))
     candidates = np.linspace(progress, hi, int(round((hi - progress) * 8)) + 1)  # 1/8-point steps
     progress = float(candidates[np.argmin(np.linalg.norm(dtm.interpolate_path(plan, candidates) - current, axis=1))])

@@ -1003,6 +1003,31 @@ def test_remaining_plan_follows_the_gripper_forward_along_the_plan():
     assert remaining_plan(press, 5.0, np.array([0.0, 0.0, -0.4]), 0.0, -0.5)[1] == pytest.approx(6.0)
 
 
+def test_a_gripper_that_can_go_no_lower_is_let_past_the_plans_lowest_point():
+    """A slider's plan by hand (points (u, v, h)): along at h = 0 (points 0-3), down to the handle (4), a dip below it
+    (5, h = -0.3: the plan is too low, as the DTM's were, log entry 49), then the slide along u at the handle's -0.2
+    (6-10). The gripper, closed, cannot go below -0.2. remaining_plan holds its place at the dip until it is down
+    there or `stalled`; PolicyAgent calls it stalled after STALL_STEPS steps held there without going STALL_M lower."""
+    from evaluate import PolicyAgent, STALL_STEPS, remaining_plan
+    u = np.linspace(-0.5, 0.5, 11)
+    plan = np.stack([u, np.zeros(11), np.r_[np.zeros(4), -0.2, -0.3, np.full(5, -0.2)]], -1)  # (11, 3)
+    stuck = np.array([u[5] + 0.05, 0.0, -0.2])                      # beside the dip, nearer point 6 than 5
+    assert remaining_plan(plan, 5.0, stuck, 0.0, -0.2)[1] == 5.0   # not yet down: held at the dip
+    assert remaining_plan(plan, 5.0, stuck, 0.0, -0.2, stalled=True)[1] == pytest.approx(5.75, abs=0.07)
+    agent = PolicyAgent(_Recorder(), sim.Camera(64), lambda *_: plan)
+    agent.reset("move_slider_right", "move the slider right")
+    agent.gripper_point = lambda obs: obs["point"]                  # the gripper's point, given by hand here
+    places = []
+    for point in list(plan[:5]) + [stuck] * (STALL_STEPS + 3):      # along the plan, then stuck at the handle
+        agent.act({"point": np.array(point), "rgb_static": None, "rgb_gripper": None,
+                   "state": np.array([0, 0, 0, 0, 0, 0, 0.0], np.float32)})
+        places.append(agent.progress)
+    held = [i for i, p in enumerate(places) if p >= 4.75]           # steps its place was at the dip or beyond
+    first_past = next(i for i, p in enumerate(places) if p > 5.0)
+    assert all(places[i] <= 5.0 for i in range(held[0], held[0] + STALL_STEPS))  # held STALL_STEPS steps
+    assert first_past <= held[0] + STALL_STEPS + 1                  # then let past
+
+
 def test_an_open_gripper_is_never_handed_the_ascent_of_a_lift():
     from evaluate import remaining_plan
     # A lift by hand, points (u, v, h): across along u (points 0-6), down (6-9), held while the fingers close (9-10:
