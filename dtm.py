@@ -436,16 +436,16 @@ class DiffusionTrajectoryModel(nn.Module):
                                            K=K, dim=dim, layers=layers, heads=heads)
         self.scheduler = NoiseScheduler(K)
 
-    def condition(self, rgb, tokens, end=None, ground_rgb=None):
+    def condition(self, rgb, tokens, end=None, colour_rgb=None):
         """rgb (B, 3, H, W) in [0, 1], tokens (B, L), end (B, 3) or None -> cond (B, L + 1 + P, D) = [words, end token,
         img], its mask (B, L + 1 + P), False at padding words, the predicted end (B, 3): WordGrounding's g moved
         by what the task does there (push it left, lift it), and the height it ends at (`predict_end`), and
         WordGrounding's heat map (B, H, W). The end token carries `end` if given (training), else the prediction. One
-        token per word, not one pooled: pooled, "lift the red/blue block" came out nearly alike. ground_rgb
-        (training): the frame WordGrounding's colour branch reads (`WordGrounding.forward`'s colour_rgb)."""
+        token per word, not one pooled: pooled, "lift the red/blue block" came out nearly alike. colour_rgb
+        (training): the frame WordGrounding's colour branch reads (`WordGrounding.forward`)."""
         words, keep = self.text_encoder.words(tokens)                              # (B, L, D), (B, L)
         img = self.image_encoder(rgb)                                               # (B, P, D)
-        predicted, heat = self.predict_end(rgb, tokens, words, keep, ground_rgb)
+        predicted, heat = self.predict_end(rgb, tokens, words, keep, colour_rgb)
         token = predicted if end is None else end                                   # training: the label's end
         cond = torch.cat([words, self.ground_in(token)[:, None], img], 1)           # (B, L + 1 + P, D)
         return cond, torch.cat([keep, keep.new_ones(len(rgb), 1 + img.shape[1])], 1), predicted, heat
@@ -456,19 +456,19 @@ class DiffusionTrajectoryModel(nn.Module):
         g, heat = self.grounding(rgb, tokens, colour_rgb)                           # (B, 2), (B, H, W)
         return F.pad(g, (0, 1)) + self.end_offset(self.text_encoder.mean(words, keep)), heat  # (B, 3)
 
-    def loss(self, rgb, tokens, ntraj, named=None, ground_rgb=None):
+    def loss(self, rgb, tokens, ntraj, named=None, colour_rgb=None):
         """rgb (B, 3, H, W), tokens (B, L), ntraj (B, N, 3) labels in [-1, 1], named (B, H, W) bool or None: the
-        pixels of what the instruction names (`grounding_loss`), ground_rgb as in `condition` -> a scalar. Eq. (6) ("epsilon"):
-        L_DTM = MSE(eps_k, eps_theta(o_t, l, p^k, k)), p^k the label noised to a random step k. "sample" regresses
-        MSE(p^0, x_theta(...)), Eq. (6) weighted by step k's SNR, which lowered the held-out error: eps-MSE weights
-        least the noisiest steps, where image and instruction decide the path. Not in the paper: + MSE(end_hat, p_T)
+        pixels of what the instruction names (`grounding_loss`), colour_rgb as in `condition` -> a scalar. Eq. (6)
+        ("epsilon"): L_DTM = MSE(eps_k, eps_theta(o_t, l, p^k, k)), p^k the label noised to a random step k. "sample"
+        regresses MSE(p^0, x_theta(...)), Eq. (6) weighted by step k's SNR, which lowered the held-out error: eps-MSE
+        weights least the noisiest steps, where image and instruction decide the path. Not in the paper: + MSE(end_hat, p_T)
         + GROUND_WEIGHT * `grounding_loss`."""
         k = torch.randint(0, self.scheduler.K, (len(ntraj),), device=ntraj.device)  # (B,)
         eps = torch.randn_like(ntraj)                                               # (B, N, 3)
         nx_k = self.scheduler.add_noise(ntraj, eps, k)                              # (B, N, 3)
         target = eps if self.prediction == "epsilon" else ntraj
         end = ntraj[:, -1] + END_NOISE * torch.randn_like(ntraj[:, -1])           # (B, 3) the label's end, jittered
-        cond, cond_mask, predicted, heat = self.condition(rgb, tokens, end=end, ground_rgb=ground_rgb)
+        cond, cond_mask, predicted, heat = self.condition(rgb, tokens, end=end, colour_rgb=colour_rgb)
         eps_term = F.mse_loss(self.denoiser(nx_k, k, cond, cond_mask), target)
         return eps_term + self.end_loss(predicted, heat, ntraj[:, -1], named)
 

@@ -462,15 +462,15 @@ def test_grounding_loss_is_minus_log_the_heat_on_the_named_block():
     assert dtm.grounding_loss(heat, torch.zeros_like(named)).item() == 0.0
 
 
-def test_the_colour_branch_reads_ground_rgb_and_the_rest_reads_rgb():
-    """DiffusionTrajectoryModel.condition(rgb, ..., ground_rgb=x) (train_dtm: x before the table's repaint): the image
+def test_the_colour_branch_reads_colour_rgb_and_the_rest_reads_rgb():
+    """DiffusionTrajectoryModel.condition(rgb, ..., colour_rgb=x) (train_dtm: x before the table's repaint): the image
     tokens are those of rgb; WordGrounding's colour branch reads x and its context branch rgb, so with the context
     branch silenced the end and heat map are condition(x)'s, with the colour branch silenced condition(rgb)'s."""
     torch.manual_seed(0)
     model = small_dtm()
     rgb, other, tokens = torch.rand(2, 3, 16, 16), torch.rand(2, 3, 16, 16), torch.randint(1, 10, (2, 4))
     L = tokens.shape[1]
-    cond, _, end, _ = model.condition(rgb, tokens, ground_rgb=other)
+    cond, _, end, _ = model.condition(rgb, tokens, colour_rgb=other)
     cond_rgb, _, end_rgb, _ = model.condition(rgb, tokens)
     cond_other, _, end_other, _ = model.condition(other, tokens)
     assert torch.equal(cond[:, L + 1:], cond_rgb[:, L + 1:])                           # the image tokens
@@ -480,7 +480,7 @@ def test_the_colour_branch_reads_ground_rgb_and_the_rest_reads_rgb():
         saved = {k: v.clone() for k, v in silenced.state_dict().items()}
         with torch.no_grad():
             silenced.weight.zero_()                                                   # its biases stay: no input
-        _, _, end, heat = model.condition(rgb, tokens, ground_rgb=other)
+        _, _, end, heat = model.condition(rgb, tokens, colour_rgb=other)
         _, _, end_ref, heat_ref = model.condition(reference, tokens)
         assert torch.allclose(end, end_ref) and torch.allclose(heat, heat_ref)
         assert heat.std() > 0                                                         # not a flat heat map

@@ -254,8 +254,9 @@ def fixture_masks(seg_scene, seg_task, task_names, intrinsics, extrinsics, image
 def augment(rgb, tokens, table, fixture, colours, colour_tokens, generator):
     """train_dtm's augmentations of a batch: the blocks recoloured (`recolour_blocks`), then the table repainted
     (`repaint_table`, paints uniform in [0.2, 0.9]^3). table (B, 3) each frame's table rgb; fixture (B, I, I) bool its
-    segment's `fixture_masks`; the draws come from `generator`. Returns (rgb, tokens, named): named the pixels of the
-    block or fixture the instruction names, for the grounding loss."""
+    segment's `fixture_masks`; the draws come from `generator`. Returns (rgb, tokens, named, own): named the pixels of
+    the block or fixture the instruction names, for the grounding loss; own the recoloured frame before the table's
+    repaint, which WordGrounding's colour branch reads (its colour_rgb)."""
     perm = torch.rand((len(rgb), len(colours)), generator=generator).argsort(1).to(rgb.device)  # (B, C)
     rgb, tokens, named = recolour_blocks(rgb, tokens, perm, colours, colour_tokens)  # only the word tells which block
     paint = (0.2 + 0.7 * torch.rand((len(rgb), 3), generator=generator)).to(rgb.device)  # (B, 3)
@@ -335,7 +336,7 @@ def train_dtm(preset, overrides, device, resume=False):
         rgb, tokens, ntraj = batch(idx)
         seg = frame_seg_t[idx]
         rgb, tokens, named, own = augment(rgb, tokens, table_of[seg], fixture_of[seg], colours, colour_tokens, generator)
-        loss = model.loss(rgb, tokens, ntraj, named=named, ground_rgb=own)
+        loss = model.loss(rgb, tokens, ntraj, named=named, colour_rgb=own)
         check_finite(step, {"loss": loss})
         optimiser.zero_grad(set_to_none=True)
         loss.backward()

@@ -141,8 +141,8 @@ def probe_grounding(scene, steps, seed, data):
                                          n_points=config.n_points, dim=config.dim, layers=config.layers,
                                          heads=config.heads, K=config.K, prediction=config.prediction)
 
-    def end_hat(rgb, tokens):  # the DTM's predicted end (B, 3) and the heat map (DiffusionTrajectoryModel.predict_end)
-        return model.predict_end(rgb, tokens, *model.text_encoder.words(tokens))
+    def end_hat(rgb, tokens, colour_rgb=None):  # end (B, 3) and heat map: DiffusionTrajectoryModel.predict_end
+        return model.predict_end(rgb, tokens, *model.text_encoder.words(tokens), colour_rgb)
 
     params = {id(p): p for m in (model.grounding, model.text_encoder, model.end_offset) for p in m.parameters()}
     optimiser = torch.optim.AdamW(params.values(), lr=config.lr, weight_decay=config.weight_decay)
@@ -152,7 +152,7 @@ def probe_grounding(scene, steps, seed, data):
         seg = torch.from_numpy(frame_seg[idx.numpy()])
         rgb, tokens, named, own = train.augment(rgb_all[idx].float() / 255.0, tokens_seg[seg], table_of[seg],
                                                 fixture_of[seg], colours, colour_tokens, generator)  # as train_dtm draws them
-        end, heat = model.predict_end(rgb, tokens, *model.text_encoder.words(tokens), own)
+        end, heat = end_hat(rgb, tokens, own)
         loss = model.end_loss(end, heat, ends[idx], named)
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
