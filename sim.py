@@ -233,19 +233,6 @@ def _fixture(client, base_xy, base_parts, link_parts, link_offset, axis, mass=0.
 
 
 WOOD, GREY, DARK = (0.55, 0.38, 0.22, 1), (0.6, 0.6, 0.62, 1), (0.2, 0.2, 0.22, 1)
-# The point of each fixture category where the DTM's grounding is taught to look (train.fixture_masks): the fixture
-# the task moves, at a part that never moves: (its SCENE_LAYOUTS key, the height of that part's top in m). The drawer's
-# and the door's cabinets, the button's top, the switch's knob at mid-travel (above its base's centre).
-FIXTURE_ANCHORS = {"drawer": ("drawer", 0.10), "slider": ("slider", 0.11), "led": ("button", 0.05), "lightbulb": ("switch", 0.045)}
-
-
-def fixture_anchor(scene, task_name):
-    """The world xyz (3,) of FIXTURE_ANCHORS' point for the task's fixture in the scene, or None for a block task."""
-    anchor = FIXTURE_ANCHORS.get(TASKS[task_name].category)
-    if anchor is None:
-        return None
-    (x, y), z = SCENE_LAYOUTS[scene][anchor[0]], anchor[1]
-    return np.array([x, y, z])
 # Handle geometry the expert relies on (m, relative to the link's joint origin).
 DRAWER_BAR_X = -0.08 - 0.01 - 0.055 - 0.0075   # drawer front 1 cm proud of the cabinet, posts 5.5 cm, bar 1.5 cm
 DRAWER_BAR_Z = 0.065
@@ -285,6 +272,22 @@ def build_fixtures(client, layout):
     post = p.createVisualShape(p.GEOM_CYLINDER, radius=0.006, length=0.09, rgbaColor=GREY, physicsClientId=client)
     p.createMultiBody(0, -1, post, basePosition=(bulb_x, bulb_y, 0.045), physicsClientId=client)
     return ids
+
+
+# The point of each fixture category where the DTM's grounding is taught to look (train.fixture_masks): the fixture
+# the task moves, at a part that never moves: (its SCENE_LAYOUTS key, the height of that part's top in m, as
+# build_fixtures makes them). The drawer's and the door's cabinets, the button's top, the switch's knob at mid-travel
+# (above its base's centre); a test checks each against PyBullet's segmentation mask.
+FIXTURE_ANCHORS = {"drawer": ("drawer", 0.10), "slider": ("slider", 0.11), "led": ("button", 0.05), "lightbulb": ("switch", 0.045)}
+
+
+def fixture_anchor(scene, task_name):
+    """The world xyz (3,) of FIXTURE_ANCHORS' point for the task's fixture in the scene, or None for a block task."""
+    anchor = FIXTURE_ANCHORS.get(TASKS[task_name].category)
+    if anchor is None:
+        return None
+    (x, y), z = SCENE_LAYOUTS[scene][anchor[0]], anchor[1]
+    return np.array([x, y, z])
 
 
 @dataclasses.dataclass
