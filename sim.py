@@ -16,8 +16,10 @@ Tasks, grouped into CALVIN's categories (one task per category in a chain):
     push       push_<colour>_block_left / _right         lift      lift_<colour>_block_table
 """
 import collections
+import concurrent.futures
 import dataclasses
 import math
+import multiprocessing
 import os
 import pathlib
 import tempfile
@@ -657,17 +659,16 @@ def run_chain(env, chain, agent, *, seed, step_budget=STEP_BUDGET, record=None, 
     return subtasks
 
 
-def collect_demonstrations(path, *, n_chains, scenes=("A",), image_size=64, gripper_size=32, seed=0, progress=True):
-    """The expert plays n_chains random chains (seeds seed..seed+n_chains-1, all < EVAL_SEED_OFFSET), cycling through
-    `scenes` (CALVIN's play data: no reset between subtasks). Each segment: the steps to success, then FOLLOW_THROUGH more;
-    where the expert fails, the rest of that chain is dropped. Writes one .npz atomically; returns path."""
-    if seed + n_chains > EVAL_SEED_OFFSET:
-        raise ValueError("demonstration seeds must stay below EVAL_SEED_OFFSET (those are the evaluation chains)")
+def play_chains(first, n_chains, scenes, image_size, gripper_size, seed, progress):
+    """The expert plays chains first..first+n_chains-1 (seeds seed + i; scene scenes[i % len(scenes)]) and records them:
+    -> (frames {key: array}, segments {key: list}, starts and ends counted from this block's first frame). A chain
+    depends only on its seed, not on the chains played before it in the same env (checked array by array), so blocks
+    played in separate processes join into the same data as one process playing them all."""
     frames = {k: [] for k in ("rgb_static", "rgb_gripper", "state", "action", "ee_xyz")}
     segs = {k: [] for k in ("start", "end", "task", "instruction", "scene", "chain")}
     envs = {s: TabletopEnv(s, image_size, gripper_size) for s in scenes}
     t0 = time.perf_counter()
-    for i in range(n_chains):
+    for j, i in enumerate(range(first, first + n_chains)):
         env, start = envs[scenes[i % len(scenes)]], len(frames["state"])
         for sub in run_chain(env, sample_chain(seed + i), Expert(env), seed=seed + i, record=frames, follow_through=FOLLOW_THROUGH):
             if not sub["success"]:  # drop the failed subtask's frames; the chain stopped there
@@ -679,16 +680,38 @@ def collect_demonstrations(path, *, n_chains, scenes=("A",), image_size=64, grip
                                ("instruction", sub["instruction"]), ("scene", env.scene), ("chain", seed + i)):
                 segs[key].append(value)
             start = end
-        if progress and ((i + 1) % 10 == 0 or i + 1 == n_chains):
+        if progress and ((j + 1) % 10 == 0 or j + 1 == n_chains):
             dt = time.perf_counter() - t0
-            print(f"collect: chain {i + 1}/{n_chains}, {len(segs['start'])} segments, {len(frames['state'])} frames, "
-                  f"{len(frames['state']) / dt:.0f} frames/s, ETA {dt / (i + 1) * (n_chains - i - 1):.0f} s", flush=True)
-    camera = envs[scenes[0]].camera  # every scene's static camera is the same
+            print(f"collect: chains {first}..{first + n_chains - 1}: {j + 1}/{n_chains} played, {len(frames['state'])} frames, "
+                  f"{len(frames['state']) / dt:.0f} frames/s, ETA {dt / (j + 1) * (n_chains - j - 1):.0f} s", flush=True)
     for env in envs.values():
         env.close()
     shapes = dict(rgb_static=(image_size, image_size, 3), rgb_gripper=(gripper_size, gripper_size, 3), state=(7,), action=(7,), ee_xyz=(3,))
-    arrays = {k: np.array(v, np.uint8 if k.startswith("rgb") else np.float32).reshape(-1, *shapes[k]) for k, v in frames.items()}
-    arrays.update({f"seg_{k}": np.array(v, str if k in ("instruction", "scene") else np.int64) for k, v in segs.items()})
+    return {k: np.array(v, np.uint8 if k.startswith("rgb") else np.float32).reshape(-1, *shapes[k]) for k, v in frames.items()}, segs
+
+
+def collect_demonstrations(path, *, n_chains, scenes=("A",), image_size=64, gripper_size=32, seed=0, progress=True, workers=None):
+    """The expert plays n_chains random chains (seeds seed..seed+n_chains-1, all < EVAL_SEED_OFFSET), cycling through
+    `scenes` (CALVIN's play data: no reset between subtasks). Each segment: the steps to success, then FOLLOW_THROUGH more;
+    where the expert fails, the rest of that chain is dropped. `workers` processes (default: one per CPU core, with at
+    least 10 chains each) play contiguous blocks of chains; the file is the same for any number. Writes one .npz atomically;
+    returns path."""
+    if seed + n_chains > EVAL_SEED_OFFSET:
+        raise ValueError("demonstration seeds must stay below EVAL_SEED_OFFSET (those are the evaluation chains)")
+    workers = min(workers or max(1, min(os.cpu_count() or 1, n_chains // 10)), n_chains)
+    bounds = np.linspace(0, n_chains, workers + 1).round().astype(int)  # block k: chains bounds[k]..bounds[k+1]-1
+    jobs = [(int(a), int(b - a), tuple(scenes), image_size, gripper_size, seed, progress) for a, b in zip(bounds, bounds[1:])]
+    if workers == 1:
+        blocks = [play_chains(*jobs[0])]
+    else:  # PyBullet is single-threaded: one process per core ("spawn": no PyBullet state is inherited)
+        with concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            blocks = list(pool.map(play_chains, *zip(*jobs)))
+    offsets = np.cumsum([0] + [len(frames["state"]) for frames, _ in blocks])  # first frame of each block in the file
+    arrays = {k: np.concatenate([frames[k] for frames, _ in blocks]) for k in blocks[0][0]}
+    for key in ("start", "end", "task", "instruction", "scene", "chain"):
+        values = [v + int(off) if key in ("start", "end") else v for (_, segs), off in zip(blocks, offsets) for v in segs[key]]
+        arrays[f"seg_{key}"] = np.array(values, str if key in ("instruction", "scene") else np.int64)
+    camera = Camera(image_size)  # every scene's static camera is the same
     data = dict(format_version=np.array(FORMAT_VERSION), image_size=np.array(image_size), gripper_size=np.array(gripper_size),
                 task_names=np.array(TASK_NAMES), intrinsics=camera.intrinsics, extrinsics=camera.extrinsics, **arrays)
     return atomic_write(path, lambda tmp: np.savez_compressed(tmp, **data))
