@@ -662,8 +662,8 @@ def run_chain(env, chain, agent, *, seed, step_budget=STEP_BUDGET, record=None, 
 def play_chains(first, n_chains, scenes, image_size, gripper_size, seed, progress):
     """The expert plays chains first..first+n_chains-1 (seeds seed + i; scene scenes[i % len(scenes)]) and records them:
     -> (frames {key: array}, segments {key: list}, starts and ends counted from this block's first frame). A chain
-    depends only on its seed, not on the chains played before it in the same env (checked array by array), so blocks
-    played in separate processes join into the same data as one process playing them all."""
+    depends only on its seed, not on the chains played before it in the same env, so blocks played in separate processes
+    join into the data one process playing them all records (a test compares the two files)."""
     frames = {k: [] for k in ("rgb_static", "rgb_gripper", "state", "action", "ee_xyz")}
     segs = {k: [] for k in ("start", "end", "task", "instruction", "scene", "chain")}
     envs = {s: TabletopEnv(s, image_size, gripper_size) for s in scenes}
@@ -698,7 +698,7 @@ def collect_demonstrations(path, *, n_chains, scenes=("A",), image_size=64, grip
     returns path."""
     if seed + n_chains > EVAL_SEED_OFFSET:
         raise ValueError("demonstration seeds must stay below EVAL_SEED_OFFSET (those are the evaluation chains)")
-    workers = min(workers or max(1, min(os.cpu_count() or 1, n_chains // 10)), n_chains)
+    workers = max(1, min(workers or min(os.cpu_count() or 1, n_chains // 10), n_chains))
     bounds = np.linspace(0, n_chains, workers + 1).round().astype(int)  # block k: chains bounds[k]..bounds[k+1]-1
     jobs = [(int(a), int(b - a), tuple(scenes), image_size, gripper_size, seed, progress) for a, b in zip(bounds, bounds[1:])]
     if workers == 1:
