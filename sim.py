@@ -18,6 +18,7 @@ Tasks, grouped into CALVIN's categories (one task per category in a chain):
 import collections
 import concurrent.futures
 import dataclasses
+import functools
 import math
 import multiprocessing
 import os
@@ -661,7 +662,7 @@ def run_chain(env, chain, agent, *, seed, step_budget=STEP_BUDGET, record=None, 
 
 def play_chains(first, n_chains, scenes, image_size, gripper_size, seed, progress):
     """The expert plays chains first..first+n_chains-1 (seeds seed + i; scene scenes[i % len(scenes)]) and records them:
-    -> (frames {key: array}, segments {key: list}, starts and ends counted from this block's first frame). A chain
+    -> (frames {key: array}, segments {key: array}, starts and ends counted from this block's first frame). A chain
     depends only on its seed, not on the chains played before it in the same env, so blocks played in separate processes
     join into the data one process playing them all records (a test compares the two files)."""
     frames = {k: [] for k in ("rgb_static", "rgb_gripper", "state", "action", "ee_xyz")}
@@ -687,7 +688,8 @@ def play_chains(first, n_chains, scenes, image_size, gripper_size, seed, progres
     for env in envs.values():
         env.close()
     shapes = dict(rgb_static=(image_size, image_size, 3), rgb_gripper=(gripper_size, gripper_size, 3), state=(7,), action=(7,), ee_xyz=(3,))
-    return {k: np.array(v, np.uint8 if k.startswith("rgb") else np.float32).reshape(-1, *shapes[k]) for k, v in frames.items()}, segs
+    return ({k: np.array(v, np.uint8 if k.startswith("rgb") else np.float32).reshape(-1, *shapes[k]) for k, v in frames.items()},
+            {k: np.array(v, str if k in ("instruction", "scene") else np.int64) for k, v in segs.items()})
 
 
 def collect_demonstrations(path, *, n_chains, scenes=("A",), image_size=64, gripper_size=32, seed=0, progress=True, workers=None):
@@ -699,18 +701,20 @@ def collect_demonstrations(path, *, n_chains, scenes=("A",), image_size=64, grip
     if seed + n_chains > EVAL_SEED_OFFSET:
         raise ValueError("demonstration seeds must stay below EVAL_SEED_OFFSET (those are the evaluation chains)")
     workers = max(1, min(workers or min(os.cpu_count() or 1, n_chains // 10), n_chains))
-    bounds = np.linspace(0, n_chains, workers + 1).round().astype(int)  # block k: chains bounds[k]..bounds[k+1]-1
-    jobs = [(int(a), int(b - a), tuple(scenes), image_size, gripper_size, seed, progress) for a, b in zip(bounds, bounds[1:])]
+    bounds = np.linspace(0, n_chains, workers + 1).round().astype(int).tolist()  # block k: chains bounds[k]..bounds[k+1]-1
+    play = functools.partial(play_chains, scenes=tuple(scenes), image_size=image_size, gripper_size=gripper_size,
+                             seed=seed, progress=progress)
     if workers == 1:
-        blocks = [play_chains(*jobs[0])]
+        blocks = [play(0, n_chains)]
     else:  # PyBullet is single-threaded: one process per core ("spawn": no PyBullet state is inherited)
         with concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-            blocks = list(pool.map(play_chains, *zip(*jobs)))
-    offsets = np.cumsum([0] + [len(frames["state"]) for frames, _ in blocks])  # first frame of each block in the file
-    arrays = {k: np.concatenate([frames[k] for frames, _ in blocks]) for k in blocks[0][0]}
-    for key in ("start", "end", "task", "instruction", "scene", "chain"):
-        values = [v + int(off) if key in ("start", "end") else v for (_, segs), off in zip(blocks, offsets) for v in segs[key]]
-        arrays[f"seg_{key}"] = np.array(values, str if key in ("instruction", "scene") else np.int64)
+            blocks = list(pool.map(play, bounds[:-1], np.diff(bounds).tolist()))
+    frames = {k: np.concatenate([f[k] for f, _ in blocks]) for k in blocks[0][0]}
+    segs = {k: np.concatenate([g[k] for _, g in blocks]) for k in blocks[0][1]}
+    first_frame = np.cumsum([0] + [len(f["state"]) for f, _ in blocks[:-1]])  # of each block in the file
+    shift = np.repeat(first_frame, [len(g["start"]) for _, g in blocks])  # (S,) each segment's block's first frame
+    segs["start"], segs["end"] = segs["start"] + shift, segs["end"] + shift
+    arrays = {**frames, **{f"seg_{k}": v for k, v in segs.items()}}
     camera = Camera(image_size)  # every scene's static camera is the same
     data = dict(format_version=np.array(FORMAT_VERSION), image_size=np.array(image_size), gripper_size=np.array(gripper_size),
                 task_names=np.array(TASK_NAMES), intrinsics=camera.intrinsics, extrinsics=camera.extrinsics, **arrays)

@@ -214,7 +214,6 @@ def test_demonstrations_replay_and_bad_files_are_reported(tmp_path):
             sim.load_demonstrations(str(tmp_path / name))
 
 
-
 def test_chains_played_in_two_processes_give_the_file_one_process_writes(tmp_path):
     """collect_demonstrations splits the chains over processes; a chain depends only on its seed, so the file must be
     the same array for array (segment starts and ends shifted into one frame count)."""
@@ -225,6 +224,7 @@ def test_chains_played_in_two_processes_give_the_file_one_process_writes(tmp_pat
     assert sorted(a) == sorted(b) and len(set(b["seg_chain"])) == 3
     for key in a:
         np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+
 
 # ==== dtm ====
 import dtm  # noqa: E402  (each section imports what it tests)
