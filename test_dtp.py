@@ -535,8 +535,8 @@ def test_augment_names_the_fixture_for_a_fixture_task():
                                   env.camera.extrinsics, env.image_size)        # (1, I, I)
     colours = torch.tensor([rgba[:3] for rgba in sim.BLOCK_COLOURS.values()])
     table = torch.tensor([sim.SCENE_LAYOUTS["B"]["table"][:3]])
-    out, tokens, named, own = train.augment(rgb, torch.tensor([[7, 8, 0]]), table, fixture, colours,
-                                            torch.tensor([1, 2, 3]), torch.Generator().manual_seed(0))
+    out, tokens, named, own = train.augment(rgb, train.block_index(rgb, colours), torch.tensor([[7, 8, 0]]), table,
+                                            fixture, colours, torch.tensor([1, 2, 3]), torch.Generator().manual_seed(0))
     assert own.shape == rgb.shape and (own != out).any(1).float().mean() > 0.5  # own: before the table's repaint
     assert torch.equal(named, fixture) and fixture.any() and tokens.tolist() == [[7, 8, 0]]
     assert (out != rgb).any(1).float().mean() > 0.5                             # the table (most pixels) repainted
@@ -560,18 +560,19 @@ def test_recolouring_matches_pybullets_render_of_the_recoloured_scene():
     env.close()
     rgb = torch.from_numpy(obs["rgb_static"]).permute(2, 0, 1)[None].float() / 255
     tokens = torch.tensor([[7, 1, 2, 3, 0]])                                # ids 1, 2, 3 = red, blue, pink
-    out, new_tokens, _ = train.recolour_blocks(rgb, tokens, perm, colours, torch.tensor([1, 2, 3]))
+    index = train.block_index(rgb, colours)                                 # (1, H, W): 0, or 1 + the block's colour
+    out, new_tokens, _ = train.recolour_blocks(rgb, index, tokens, perm, colours, torch.tensor([1, 2, 3]))
     changed = (truth - rgb[0] * 255).abs().amax(0) > 3                      # pixels PyBullet drew differently
     assert changed.sum() >= 24                                              # three blocks of a few pixels each
     assert torch.equal((out[0] - rgb[0]).abs().amax(0) > 0, changed)        # exactly those pixels repainted
     assert (out[0] * 255 - truth).abs().max() <= 4.0                        # to 4 of 255 (train.recolour_blocks)
     assert new_tokens.tolist() == [[7, 3, 1, 2, 0]]                          # red -> pink, blue -> red, pink -> blue
     for i, name in enumerate(names):                                        # "... the <name> block": its pixels
-        _, _, named = train.recolour_blocks(rgb, torch.tensor([[7, i + 1, 0]]), perm, colours, torch.tensor([1, 2, 3]))
+        _, _, named = train.recolour_blocks(rgb, index, torch.tensor([[7, i + 1, 0]]), perm, colours, torch.tensor([1, 2, 3]))
         truth_mask = torch.from_numpy(segmentation == env.blocks[name])
         assert truth_mask.sum() >= 8 and (named[0] & ~truth_mask).sum() == 0   # only the block's pixels
         assert (named[0] & truth_mask).sum() >= 0.8 * truth_mask.sum()         # most of them (edges are mixed)
-    _, _, named = train.recolour_blocks(rgb, torch.tensor([[7, 9, 0]]), perm, colours, torch.tensor([1, 2, 3]))
+    _, _, named = train.recolour_blocks(rgb, index, torch.tensor([[7, 9, 0]]), perm, colours, torch.tensor([1, 2, 3]))
     assert not named.any()                                                  # no colour word: no block named
 
 

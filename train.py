@@ -195,24 +195,39 @@ def dtm_table(model, rgb, tokens, ntraj, task_mean, *, ddim_steps, seed):
     return {name: {"ade_px": ade, "fde_px": fde, "height_cm": cm} for name, ade, fde, cm, _ in rows}
 
 
-def recolour_blocks(rgb, tokens, perm, colours, colour_tokens):
-    """The DTM's training augmentation: repaint each frame's blocks in a permutation of their colours and rename the
-    instruction's colour word alike, so that only the word tells which block is meant (without it the DTM learned
-    each training layout's block positions instead of the colour words). rgb (B, 3, I, I) in [0, 1]; tokens (B, L);
-    perm (B, C): block colour i becomes perm[b, i]; colours (C, 3) the rgb of sim.BLOCK_COLOURS; colour_tokens (C,)
-    their words' ids -> the new (rgb, tokens) and named (B, I, I) bool: the pixels of the block the instruction names
-    (none for a fixture, or where the block is out of view). TinyRenderer shades a flat-coloured face by one factor s per pixel: a
-    pixel is of the block of colour c when x / c is the same s in all channels (to uint8 rounding); it becomes s c'."""
-    out, new_tokens = rgb.clone(), tokens.clone()
-    named = torch.zeros_like(rgb[:, 0], dtype=torch.bool)                       # (B, I, I)
+def block_index(rgb, colours):
+    """Which block each pixel shows: rgb (B, 3, I, I) in [0, 1], colours (C, 3) the rgb of sim.BLOCK_COLOURS -> (B, I, I)
+    uint8, i + 1 where the pixel is of the block of colour i, else 0. TinyRenderer shades a flat-coloured face by one
+    factor s per pixel: a pixel is of the block of colour c when x / c is the same s in all channels (to uint8 rounding).
+    No pixel is of two colours: no colour of BLOCK_COLOURS is a multiple of another. A frame's index never changes, so
+    train_dtm computes it once per frame, not per batch: per batch it was a quarter of a training step (log entry 53)."""
+    index = torch.zeros_like(rgb[:, 0], dtype=torch.uint8)                      # (B, I, I)
     for i in range(len(colours)):
         c = colours[i].view(1, 3, 1, 1)                                          # (1, 3, 1, 1)
         ratio = rgb / c                                                          # (B, 3, I, I)
         s = ratio[:, colours[i].argmax()].unsqueeze(1)                           # (B, 1, I, I) shading, from c's brightest channel
-        is_block = ((ratio - s).abs() <= 0.03 * s + 1.0 / (255 * c.min())).all(1, keepdim=True) & (s > 0.2)
-        out = torch.where(is_block, (s * colours[perm[:, i]].view(-1, 3, 1, 1)).clamp(0.0, 1.0), out)
+        is_block = ((ratio - s).abs() <= 0.03 * s + 1.0 / (255 * c.min())).all(1) & (s[:, 0] > 0.2)  # (B, I, I)
+        index[is_block] = i + 1
+    return index
+
+
+def recolour_blocks(rgb, index, tokens, perm, colours, colour_tokens):
+    """The DTM's training augmentation: repaint each frame's blocks in a permutation of their colours and rename the
+    instruction's colour word alike, so that only the word tells which block is meant (without it the DTM learned
+    each training layout's block positions instead of the colour words). rgb (B, 3, I, I) in [0, 1]; index (B, I, I)
+    its `block_index`; tokens (B, L); perm (B, C): block colour i becomes perm[b, i]; colours (C, 3) the rgb of
+    sim.BLOCK_COLOURS; colour_tokens (C,) their words' ids -> the new (rgb, tokens) and named (B, I, I) bool: the pixels
+    of the block the instruction names (none for a fixture, or where the block is out of view). A block pixel of
+    colour c, shaded s c, becomes s c'."""
+    out, new_tokens = rgb.clone(), tokens.clone()
+    named = torch.zeros_like(rgb[:, 0], dtype=torch.bool)                       # (B, I, I)
+    for i in range(len(colours)):
+        brightest = colours[i].argmax()
+        s = (rgb[:, brightest] / colours[i][brightest]).unsqueeze(1)             # (B, 1, I, I) shading
+        is_block = index == i + 1                                                # (B, I, I)
+        out = torch.where(is_block.unsqueeze(1), (s * colours[perm[:, i]].view(-1, 3, 1, 1)).clamp(0.0, 1.0), out)
         new_tokens = torch.where(tokens == colour_tokens[i], colour_tokens[perm[:, i]].unsqueeze(1), new_tokens)
-        named |= is_block[:, 0] & (tokens == colour_tokens[i]).any(1).view(-1, 1, 1)
+        named |= is_block & (tokens == colour_tokens[i]).any(1).view(-1, 1, 1)
     return out, new_tokens, named
 
 
@@ -251,14 +266,14 @@ def fixture_masks(seg_scene, seg_task, task_names, intrinsics, extrinsics, image
     return torch.from_numpy(masks)
 
 
-def augment(rgb, tokens, table, fixture, colours, colour_tokens, generator):
-    """train_dtm's augmentations of a batch: the blocks recoloured (`recolour_blocks`), then the table repainted
-    (`repaint_table`, paints uniform in [0.2, 0.9]^3). table (B, 3) each frame's table rgb; fixture (B, I, I) bool its
-    segment's `fixture_masks`; the draws come from `generator`. Returns (rgb, tokens, named, own): named the pixels of
-    the block or fixture the instruction names, for the grounding loss; own the recoloured frame before the table's
-    repaint, which WordGrounding's colour branch reads (its colour_rgb)."""
+def augment(rgb, index, tokens, table, fixture, colours, colour_tokens, generator):
+    """train_dtm's augmentations of a batch: the blocks recoloured (`recolour_blocks`; index (B, I, I) the frames'
+    `block_index`), then the table repainted (`repaint_table`, paints uniform in [0.2, 0.9]^3). table (B, 3) each
+    frame's table rgb; fixture (B, I, I) bool its segment's `fixture_masks`; the draws come from `generator`. Returns
+    (rgb, tokens, named, own): named the pixels of the block or fixture the instruction names, for the grounding loss;
+    own the recoloured frame before the table's repaint, which WordGrounding's colour branch reads (its colour_rgb)."""
     perm = torch.rand((len(rgb), len(colours)), generator=generator).argsort(1).to(rgb.device)  # (B, C)
-    rgb, tokens, named = recolour_blocks(rgb, tokens, perm, colours, colour_tokens)  # only the word tells which block
+    rgb, tokens, named = recolour_blocks(rgb, index, tokens, perm, colours, colour_tokens)  # only the word tells which block
     paint = (0.2 + 0.7 * torch.rand((len(rgb), 3), generator=generator)).to(rgb.device)  # (B, 3)
     return repaint_table(rgb, table, paint), tokens, named | fixture, rgb  # nor the table which scene
 
@@ -289,6 +304,8 @@ def train_dtm(preset, overrides, device, resume=False):
     colours = torch.tensor([rgba[:3] for rgba in sim.BLOCK_COLOURS.values()], device=device)  # (C, 3)
     colour_tokens = torch.stack([vocab.encode(c)[0] for c in sim.BLOCK_COLOURS]).to(device)   # (C,) the words' ids
     rgb_all = torch.from_numpy(demos["rgb_static"]).permute(0, 3, 1, 2).to(device)  # (T, 3, I, I) uint8
+    index_all = torch.cat([block_index(rgb_all[i:i + config.batch_size].float() / 255.0, colours)  # batch-sized chunks:
+                           for i in range(0, len(rgb_all), config.batch_size)])  # (T, I, I) uint8; faster than bigger ones
     table_of = torch.tensor([sim.SCENE_LAYOUTS[str(s)]["table"][:3] for s in demos["seg_scene"]], device=device)  # (S, 3)
     tokens_seg = torch.stack([vocab.encode(str(s)) for s in demos["seg_instruction"]]).to(device)  # (S, L)
     fixture_of = fixture_masks(demos["seg_scene"], demos["seg_task"], demos["task_names"], demos["intrinsics"],
@@ -335,7 +352,8 @@ def train_dtm(preset, overrides, device, resume=False):
         idx = torch.as_tensor(train_idx[torch.randint(len(train_idx), (config.batch_size,), generator=generator)], device=device)
         rgb, tokens, ntraj = batch(idx)
         seg = frame_seg_t[idx]
-        rgb, tokens, named, own = augment(rgb, tokens, table_of[seg], fixture_of[seg], colours, colour_tokens, generator)
+        rgb, tokens, named, own = augment(rgb, index_all[idx], tokens, table_of[seg], fixture_of[seg], colours, colour_tokens,
+                                          generator)
         loss = model.loss(rgb, tokens, ntraj, named=named, colour_rgb=own)
         check_finite(step, {"loss": loss})
         optimiser.zero_grad(set_to_none=True)

@@ -72,8 +72,10 @@ def grounding_chains(scene, config):
     kinds = np.array([n[:4] if n[:4] in ("push", "lift") else "fixture" for n in d["task_names"][d["seg_task"]]])
     colours = list(sim.BLOCK_COLOURS)
     named = torch.tensor([[next((i + 1 for i, c in enumerate(colours) if c in str(n)), 0)] for n in d["task_names"][d["seg_task"]]])
-    _, _, shown = train.recolour_blocks(rgb, named, torch.arange(len(colours)).expand(len(rgb), -1),
-                                        torch.tensor([sim.BLOCK_COLOURS[c][:3] for c in colours]), torch.arange(1, len(colours) + 1))
+    rgb_colours = torch.tensor([sim.BLOCK_COLOURS[c][:3] for c in colours])                # (C, 3)
+    _, _, shown = train.recolour_blocks(rgb, train.block_index(rgb, rgb_colours), named,
+                                        torch.arange(len(colours)).expand(len(rgb), -1), rgb_colours,
+                                        torch.arange(1, len(colours) + 1))
     kinds[(kinds != "fixture") & ~shown.flatten(1).any(1).numpy()] = "hidden"
     return rgb, labels, [str(text) for text in d["seg_instruction"]], kinds
 
@@ -150,7 +152,8 @@ def probe_grounding(scene, steps, seed, data):
     for _ in range(steps):
         idx = torch.randint(len(frame_seg), (config.batch_size,), generator=generator)
         seg = torch.from_numpy(frame_seg[idx.numpy()])
-        rgb, tokens, named, own = train.augment(rgb_all[idx].float() / 255.0, tokens_seg[seg], table_of[seg],
+        rgb = rgb_all[idx].float() / 255.0
+        rgb, tokens, named, own = train.augment(rgb, train.block_index(rgb, colours), tokens_seg[seg], table_of[seg],
                                                 fixture_of[seg], colours, colour_tokens, generator)  # as train_dtm draws them
         end, heat = end_hat(rgb, tokens, own)
         loss = model.end_loss(end, heat, ends[idx], named)
