@@ -542,6 +542,28 @@ def test_augment_names_the_fixture_for_a_fixture_task():
     assert (out != rgb).any(1).float().mean() > 0.5                             # the table (most pixels) repainted
 
 
+def test_no_uint8_colour_is_of_two_blocks():
+    """train.block_index over every uint8 colour (2^24 pixels, in chunks, made floats as train_dtm makes its frames):
+    none passes the block test of two of sim.BLOCK_COLOURS, so one index per pixel holds what the per-colour tests
+    say; each block's own colour, and darker shades of it, are of that block."""
+    import train
+    colours = torch.tensor([rgba[:3] for rgba in sim.BLOCK_COLOURS.values()])  # (C, 3)
+    counts = torch.zeros(len(colours), dtype=torch.long)
+    for chunk in torch.arange(2 ** 24).split(2 ** 20):
+        rgb = torch.stack([chunk >> 16, (chunk >> 8) & 255, chunk & 255]).view(1, 3, 1024, 1024).float() / 255.0
+        index = train.block_index(rgb, colours)                              # (1, 1024, 1024)
+        alone = [train.block_index(rgb, colours[i:i + 1]) == 1 for i in range(len(colours))]  # each colour's own test
+        assert (sum(m.long() for m in alone) <= 1).all()                      # no colour passes two tests
+        for i, mask in enumerate(alone):
+            assert torch.equal(index == i + 1, mask)
+            counts[i] += mask.sum()
+    assert (counts > 1000).all()                                              # thousands of shades per block
+    for i, c in enumerate(colours):
+        for shade in (1.0, 0.6):
+            rgb = ((c * shade * 255).round() / 255.0).view(1, 3, 1, 1)
+            assert train.block_index(rgb, colours).item() == i + 1
+
+
 def test_recolouring_matches_pybullets_render_of_the_recoloured_scene():
     """train.recolour_blocks on a rendered frame against PyBullet's own render after changeVisualShape
     gives every block the permuted colour; the colour word is renamed alike; the named block's pixels are those

@@ -199,7 +199,7 @@ def block_index(rgb, colours):
     """Which block each pixel shows: rgb (B, 3, I, I) in [0, 1], colours (C, 3) the rgb of sim.BLOCK_COLOURS -> (B, I, I)
     uint8, i + 1 where the pixel is of the block of colour i, else 0. TinyRenderer shades a flat-coloured face by one
     factor s per pixel: a pixel is of the block of colour c when x / c is the same s in all channels (to uint8 rounding).
-    No pixel is of two colours: no colour of BLOCK_COLOURS is a multiple of another. A frame's index never changes, so
+    No uint8 colour passes the test for two of BLOCK_COLOURS (a test tries all 2^24). A frame's index never changes, so
     train_dtm computes it once per frame, not per batch: per batch it was a quarter of a training step (log entry 53)."""
     index = torch.zeros_like(rgb[:, 0], dtype=torch.uint8)                      # (B, I, I)
     for i in range(len(colours)):
@@ -215,7 +215,7 @@ def recolour_blocks(rgb, index, tokens, perm, colours, colour_tokens):
     """The DTM's training augmentation: repaint each frame's blocks in a permutation of their colours and rename the
     instruction's colour word alike, so that only the word tells which block is meant (without it the DTM learned
     each training layout's block positions instead of the colour words). rgb (B, 3, I, I) in [0, 1]; index (B, I, I)
-    its `block_index`; tokens (B, L); perm (B, C): block colour i becomes perm[b, i]; colours (C, 3) the rgb of
+    the `block_index` of this rgb; tokens (B, L); perm (B, C): block colour i becomes perm[b, i]; colours (C, 3) the rgb of
     sim.BLOCK_COLOURS; colour_tokens (C,) their words' ids -> the new (rgb, tokens) and named (B, I, I) bool: the pixels
     of the block the instruction names (none for a fixture, or where the block is out of view). A block pixel of
     colour c, shaded s c, becomes s c'."""
