@@ -1356,6 +1356,48 @@ def test_diagnosis_draws_the_plans_and_where_the_gripper_went(tiny_runs, monkeyp
         assert image.size[0] > 500 and image.size[1] > 200
 
 
+def test_the_expert_path_from_a_replayed_state_is_the_path_from_that_state():
+    """tools/diagnose.expert_plan given a chain's actions so far (--whole): a second env, reset as the chain was and
+    given the same actions, is in the same state as the first (frames, robot state, scene), and the plan it returns
+    for the next subtask is the label of the expert playing on from the first env's own state."""
+    diagnose = _tool("diagnose")
+    seed = sim.EVAL_SEED_OFFSET + 2
+    chain, env, replay = sim.sample_chain(seed), sim.TabletopEnv("A"), sim.TabletopEnv("A")
+    obs, _ = env.reset(seed=seed, options={"initial_state": chain.initial_state})
+    rng, actions = np.random.default_rng(0), []
+    for _ in range(15):                                                     # wherever a policy may have left the arm
+        actions.append(rng.uniform(-1.0, 1.0, 7))
+        obs = env.step(actions[-1])[0]
+    replayed = replay.reset(seed=seed, options={"initial_state": chain.initial_state})[0]
+    for action in actions:
+        replayed = replay.step(action)[0]
+    assert all(np.array_equal(obs[key], replayed[key]) for key in ("rgb_static", "rgb_gripper", "state"))
+    assert replay.scene_state() == env.scene_state()
+    task = chain.tasks[1]
+    instruction = sim.TASKS[task].instructions[0]
+    plan, steps = diagnose.expert_plan(replay, chain, seed, task, instruction, 16, actions)
+    record = {"ee_xyz": []}
+    ok, own_steps, _ = sim.run_subtask(env, sim.Expert(env), task, instruction, obs, record=record,
+                                       follow_through=sim.FOLLOW_THROUGH)
+    path = np.array(record["ee_xyz"])
+    label = dtm.make_labels(path, [0], [len(path)], env.camera.intrinsics, env.camera.extrinsics, env.image_size, 16)[0]
+    env.close()
+    replay.close()
+    assert ok and steps == own_steps and np.array_equal(plan, label)
+
+
+def test_whole_chains_with_the_expert_path_write_evaluate_pys_numbers(tiny_runs, monkeypatch):
+    """tools/diagnose.py --trajectory oracle --whole on the miniature pipeline: evaluate.py's fields for the chains."""
+    import json
+    monkeypatch.chdir(tiny_runs)
+    _tool("diagnose").main(["--trajectory", "oracle", "--whole", "--chains", "1", "--device", "cpu", "--json", "runs/w.json"])
+    r = json.loads((tiny_runs / "runs" / "w.json").read_text())
+    assert r["n_chains"] == 1 and r["trajectory"] == "oracle" and len(r["success_rates"]) == 5
+    assert r["chains"][0]["tasks"] == list(sim.sample_chain(sim.EVAL_SEED_OFFSET).tasks)
+    with pytest.raises(SystemExit):                                         # --whole is for the expert's path only
+        _tool("diagnose").main(["--whole", "--chains", "1"])
+
+
 def _result(row, policy, seed, rates, avg_len, scene="A"):
     """A hand-made result file of tools/table2.py: the fields the table reads."""
     return {"row": row, "preset": "tiny", "policy": policy, "seed": seed, "train_data": "40 chains, A",

@@ -3,10 +3,13 @@
 Plays the first subtask of chains (what SR@1 measures) with evaluate.PolicyAgent, its plan made by the DTM or by an
 oracle: the expert's own path from the same reset, made into a plan as a label is and followed alike, so the oracle
 row is what perfect plans reach. Each step also compares the xyz action with the expert's in the same state.
+With --whole it plays evaluate.py's whole chains instead, every subtask given the expert's path from the state the
+chain has reached: against evaluate.py's numbers, what the DTM's plans cost in the states later subtasks start in.
 
     python tools/diagnose.py --trajectory oracle               # perfect plans: the policy's own limit
     python tools/diagnose.py --trajectory dtm --replan 1       # the DTM's plans, a new one every step
     python tools/diagnose.py --trajectory oracle --only lift   # the first 20 chains that start with a lift
+    python tools/diagnose.py --trajectory oracle --whole --chains 100   # whole chains, the expert's path in each subtask
     python tools/diagnose.py --per-category 20 --validation    # 20 first subtasks of each category, validation seeds
     python tools/diagnose.py --grounding                       # the DTM alone: does it find the block it is told?
     python tools/diagnose.py --grounding --probe --seed 1      # WordGrounding trained alone, 2 minutes
@@ -16,6 +19,7 @@ import argparse
 import itertools
 import os
 import sys
+import time
 
 import numpy as np
 import torch
@@ -29,16 +33,41 @@ import train  # noqa: E402
 VALIDATION_SEED_OFFSET = 800_000  # validation chain i uses seed 800,000 + i: the chains settings are chosen on
 
 
-def expert_plan(env, chain, seed, task, instruction, n_points):
-    """The expert's path for the chain's first subtask, from the chain's reset, followed through as the demonstrations
-    are (sim.FOLLOW_THROUGH), made into a plan as a label is at the subtask's first frame (dtm.make_labels).
-    Returns (plan (N, 3) normalised points, the expert's steps to success)."""
+def expert_plan(env, chain, seed, task, instruction, n_points, actions=()):
+    """The expert's path for a subtask of the chain from the state `actions` lead to from the chain's reset (none: its
+    first subtask; PyBullet repeats the same actions from the same reset bit for bit, ../shared/PYBULLET_NOTES.md),
+    followed through as the demonstrations are (sim.FOLLOW_THROUGH), made into a plan as a label is at the subtask's
+    first frame (dtm.make_labels). Returns (plan (N, 3) normalised points, the expert's steps to success)."""
     obs, record = env.reset(seed=seed, options={"initial_state": chain.initial_state})[0], {"ee_xyz": []}
+    for action in actions:
+        obs = env.step(action)[0]
     _, steps, _ = sim.run_subtask(env, sim.Expert(env), task, instruction, obs, record=record,
                                   follow_through=sim.FOLLOW_THROUGH)
     path = np.array(record["ee_xyz"])
     return dtm.make_labels(path, [0], [len(path)], env.camera.intrinsics, env.camera.extrinsics, env.image_size,
                          n_points)[0], steps
+
+
+class ExpertPathAgent:
+    """--whole: evaluate.PolicyAgent in whole chains, every subtask's plan the expert's path from the state the chain
+    has reached (`expert_plan` in a second env that replays the chain's reset and the actions taken so far), so that
+    against evaluate.py's chains it tells what the DTM's plans cost in the states a chain reaches."""
+
+    def __init__(self, runner, env):
+        self.replay, self.n_points = sim.TabletopEnv(env.scene, env.image_size, env.gripper_size), runner.config.n_points
+        self.agent = evaluate.PolicyAgent(runner, env.camera, lambda *_: self.plan)
+
+    def start(self, chain, seed):  # before sim.run_chain(env, chain, agent, seed=seed)
+        self.chain, self.seed, self.actions = chain, seed, []
+
+    def reset(self, task, instruction):
+        self.plan, _ = expert_plan(self.replay, self.chain, self.seed, task, instruction, self.n_points, self.actions)
+        self.agent.reset(task, instruction)
+
+    def act(self, obs):
+        action = self.agent.act(obs)
+        self.actions.append(action)
+        return action
 
 
 class ComparedAgent:
@@ -179,6 +208,23 @@ def per_category(n, offset=sim.EVAL_SEED_OFFSET):
     return sorted(itertools.chain.from_iterable(itertools.islice(first(c), n) for c in sim.CATEGORIES))
 
 
+def whole_chains(env, agent, n_chains, offset, json_path=None):
+    """--whole: evaluate.py's protocol (sim.run_chain on chains offset + 0 .. n_chains - 1) with an ExpertPathAgent;
+    prints evaluate.py's table and success per category and task, writes its numbers to json_path if given."""
+    chains, t0 = [], time.time()
+    for i in range(n_chains):
+        chain = sim.sample_chain(offset + i)
+        agent.start(chain, offset + i)
+        success = [s["success"] for s in sim.run_chain(env, chain, agent, seed=offset + i)]
+        chains.append({"n_done": sum(success), "tasks": list(chain.tasks), "success": success})
+        print(f"chain {i + 1}/{n_chains}: {sum(success)}/5 done", flush=True)
+    results = evaluate.summarise(chains, seconds=time.time() - t0, scene=env.scene, trajectory="oracle", seed_offset=offset)
+    evaluate.print_results(results, "expert path")
+    if json_path:
+        evaluate.write_json(results, json_path)
+    return results
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--trajectory", choices=["dtm", "oracle"], default="dtm")
@@ -191,6 +237,8 @@ def main(argv=None):
     parser.add_argument("--scene", choices=sim.SCENES, default="A")
     parser.add_argument("--json", help="write the success rates (overall, per category, per task) here")
     parser.add_argument("--figure", help="draw the first 16 subtasks here: the expert's path, the plan, the gripper's path")
+    parser.add_argument("--whole", action="store_true", help="with --trajectory oracle: whole chains, every subtask "
+                        "given the expert's path from where the chain is (compare evaluate.py --chains N)")
     parser.add_argument("--grounding", action="store_true", help="the DTM alone: does it read the colour word?")
     parser.add_argument("--probe", action="store_true", help="with --grounding: train WordGrounding alone (2 minutes)")
     parser.add_argument("--seed", type=int, default=0, help="with --probe: its initialisation and batches")
@@ -199,6 +247,9 @@ def main(argv=None):
                         help="with --probe: the demonstrations it trains on (default data/demos_tiny.npz)")
     parser.add_argument("--device", default="auto", help="auto (cuda, mps, cpu), or force one")
     args = parser.parse_args(argv)
+    if args.whole and (args.trajectory != "oracle" or args.only or args.per_category or args.replan or args.figure):
+        parser.error("--whole plays evaluate.py's chains with --trajectory oracle (for the DTM's: evaluate.py --chains N); "
+                     "--only, --per-category, --replan and --figure are for first subtasks")
     if not any(name.startswith(args.only) for name in sim.TASK_NAMES):
         parser.error(f"no task starts with --only {args.only!r}; tasks: {', '.join(sim.TASK_NAMES)}")
     torch.set_num_threads(1)
@@ -212,6 +263,8 @@ def main(argv=None):
     except sim.FileError as err:
         raise SystemExit(f"error: {err}") from None
     offset, runner, attempts = VALIDATION_SEED_OFFSET if args.validation else sim.EVAL_SEED_OFFSET, dtm_agent.runner, []
+    if args.whole:
+        return whole_chains(env, ExpertPathAgent(runner, env), args.chains, offset, args.json)
     shown = []  # (first frame, title, the expert's path, [the plan, the gripper's path]) for --figure
     for i in (per_category(args.per_category, offset) if args.per_category
               else first_tasks(args.only, args.chains, offset)):
