@@ -144,15 +144,19 @@ def dtm_planner(model, vocab, steps):
 
 
 # 3. the protocol (the loop itself is sim.run_chain, which the demonstrations use too) -------------
-def evaluate_chains(env, agent, *, n_chains, gif_path=None):
-    """Run `agent` in `env` on the evaluation chains (seeds EVAL_SEED_OFFSET + 0 .. n_chains-1, disjoint from the
-    demonstrations'), one line per chain, the first chain as a GIF at gif_path. Returns summarise's results dict."""
+def evaluate_chains(env, agent, *, n_chains, gif_path=None, offset=sim.EVAL_SEED_OFFSET):
+    """Run `agent` in `env` on the evaluation chains (seeds offset + 0 .. n_chains-1; EVAL_SEED_OFFSET's are disjoint
+    from the demonstrations'), one line per chain, the first chain as a GIF at gif_path. An agent with a
+    start_chain(chain, seed) method is told each chain before it starts (tools/diagnose.py's ExpertPathAgent replays it).
+    Returns summarise's results dict."""
     if n_chains < 1:
         raise ValueError(f"--chains must be >= 1, got {n_chains}")
     chains, frames, t0 = [], {"rgb_static": []}, time.time()
     for i in range(n_chains):
-        chain = sim.sample_chain(sim.EVAL_SEED_OFFSET + i)
-        subtasks = sim.run_chain(env, chain, agent, seed=sim.EVAL_SEED_OFFSET + i, record=frames if gif_path and i == 0 else None)
+        chain = sim.sample_chain(offset + i)
+        if hasattr(agent, "start_chain"):
+            agent.start_chain(chain, offset + i)
+        subtasks = sim.run_chain(env, chain, agent, seed=offset + i, record=frames if gif_path and i == 0 else None)
         success = [s["success"] for s in subtasks]
         chains.append({"n_done": sum(success), "tasks": list(chain.tasks), "success": success})
         eta = (time.time() - t0) / (i + 1) * (n_chains - i - 1)

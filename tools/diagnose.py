@@ -19,7 +19,6 @@ import argparse
 import itertools
 import os
 import sys
-import time
 
 import numpy as np
 import torch
@@ -57,7 +56,7 @@ class ExpertPathAgent:
         self.replay, self.n_points = sim.TabletopEnv(env.scene, env.image_size, env.gripper_size), runner.config.n_points
         self.agent = evaluate.PolicyAgent(runner, env.camera, lambda *_: self.plan)
 
-    def start(self, chain, seed):  # before sim.run_chain(env, chain, agent, seed=seed)
+    def start_chain(self, chain, seed):  # evaluate.evaluate_chains calls it before sim.run_chain(env, chain, agent, seed=seed)
         self.chain, self.seed, self.actions = chain, seed, []
 
     def reset(self, task, instruction):
@@ -101,11 +100,9 @@ def grounding_chains(scene, config):
     kinds = np.array([n[:4] if n[:4] in ("push", "lift") else "fixture" for n in d["task_names"][d["seg_task"]]])
     colours = list(sim.BLOCK_COLOURS)
     named = torch.tensor([[next((i + 1 for i, c in enumerate(colours) if c in str(n)), 0)] for n in d["task_names"][d["seg_task"]]])
-    rgb_colours = torch.tensor([sim.BLOCK_COLOURS[c][:3] for c in colours])                # (C, 3)
-    _, _, shown = train.recolour_blocks(rgb, train.block_index(rgb, rgb_colours), named,
-                                        torch.arange(len(colours)).expand(len(rgb), -1), rgb_colours,
-                                        torch.arange(1, len(colours) + 1))
-    kinds[(kinds != "fixture") & ~shown.flatten(1).any(1).numpy()] = "hidden"
+    index = train.block_index(rgb, torch.tensor([sim.BLOCK_COLOURS[c][:3] for c in colours]))  # (S, H, W)
+    shown = ((index == named.view(-1, 1, 1)) & (named.view(-1, 1, 1) > 0)).flatten(1).any(1)   # (S,) the named block in view
+    kinds[(kinds != "fixture") & ~shown.numpy()] = "hidden"
     return rgb, labels, [str(text) for text in d["seg_instruction"]], kinds
 
 
@@ -208,23 +205,6 @@ def per_category(n, offset=sim.EVAL_SEED_OFFSET):
     return sorted(itertools.chain.from_iterable(itertools.islice(first(c), n) for c in sim.CATEGORIES))
 
 
-def whole_chains(env, agent, n_chains, offset, json_path=None):
-    """--whole: evaluate.py's protocol (sim.run_chain on chains offset + 0 .. n_chains - 1) with an ExpertPathAgent;
-    prints evaluate.py's table and success per category and task, writes its numbers to json_path if given."""
-    chains, t0 = [], time.time()
-    for i in range(n_chains):
-        chain = sim.sample_chain(offset + i)
-        agent.start(chain, offset + i)
-        success = [s["success"] for s in sim.run_chain(env, chain, agent, seed=offset + i)]
-        chains.append({"n_done": sum(success), "tasks": list(chain.tasks), "success": success})
-        print(f"chain {i + 1}/{n_chains}: {sum(success)}/5 done", flush=True)
-    results = evaluate.summarise(chains, seconds=time.time() - t0, scene=env.scene, trajectory="oracle", seed_offset=offset)
-    evaluate.print_results(results, "expert path")
-    if json_path:
-        evaluate.write_json(results, json_path)
-    return results
-
-
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--trajectory", choices=["dtm", "oracle"], default="dtm")
@@ -263,8 +243,12 @@ def main(argv=None):
     except sim.FileError as err:
         raise SystemExit(f"error: {err}") from None
     offset, runner, attempts = VALIDATION_SEED_OFFSET if args.validation else sim.EVAL_SEED_OFFSET, dtm_agent.runner, []
-    if args.whole:
-        return whole_chains(env, ExpertPathAgent(runner, env), args.chains, offset, args.json)
+    if args.whole:  # evaluate.py's chains and tables, the expert's path as every plan
+        results = evaluate.evaluate_chains(env, ExpertPathAgent(runner, env), n_chains=args.chains, offset=offset)
+        evaluate.print_results(results, "expert path")
+        if args.json:
+            evaluate.write_json({**results, "trajectory": "oracle", "seed_offset": offset}, args.json)
+        return results
     shown = []  # (first frame, title, the expert's path, [the plan, the gripper's path]) for --figure
     for i in (per_category(args.per_category, offset) if args.per_category
               else first_tasks(args.only, args.chains, offset)):
