@@ -223,6 +223,9 @@ class ImageEncoder(nn.Module):
         return self.norm(x.flatten(2).transpose(1, 2) + self.pos)                # (B, P, D)
 
 
+HEAT_CHUNK = 8  # frames WordGrounding's per-pixel features are computed for at a time
+
+
 class WordGrounding(nn.Module):
     """Where the instruction points in the image: one keypoint g (B, 2), in the units of the labels.
     Not in the paper: trained from scratch, a denoiser over word and patch tokens memorised each scene's layout and
@@ -254,19 +257,24 @@ class WordGrounding(nn.Module):
 
     def forward(self, rgb, tokens, colour_rgb=None):
         """rgb (B, 3, H, W) in [0, 1], tokens (B, L) long, 0 = padding -> g (B, 2), heat map (B, H, W). colour_rgb
-        (training): the frame the colour branch reads, before train.augment repaints the table (log entries 42, 48);
-        the context branch reads rgb. At test time both read the camera's frame."""
+        (training): the frame the colour branch reads, before train.augment repaints the table; the context branch
+        reads rgb. At test time both read the camera's frame."""
         e = self.word(tokens)                                                    # (B, L, D)
         score = self.score(e).squeeze(-1).masked_fill(tokens == 0, float("-inf"))  # (B, L)
         f = (score.softmax(-1).unsqueeze(-1) * self.filter(e)).sum(1)           # (B, C)
-        x = rgb * 2.0 - 1.0
-        context = F.interpolate(self.context(x), size=rgb.shape[-2:], mode="nearest")  # (B, C, H, W)
-        xc = x if colour_rgb is None else colour_rgb * 2.0 - 1.0
-        hidden = F.relu(self.colour(xc) + context).flatten(2)                    # (B, C, H*W)
         # f . phi = (W_out^T f) . hidden + f . b_out; the softmax ignores f . b_out, so it is never computed
         f = f @ self.out.weight.flatten(1)                                       # (B, C) W_out^T f
-        heat = (self.log_scale.exp() * torch.einsum("bc,bcn->bn", f, hidden)).softmax(-1)  # (B, H*W)
+        colour_rgb = rgb if colour_rgb is None else colour_rgb
+        # HEAT_CHUNK frames at a time: their per-pixel tensors stay in a CPU's cache, a whole batch's do not
+        heat = torch.cat([self.heat_map(*chunk) for chunk in
+                          zip(f.split(HEAT_CHUNK), rgb.split(HEAT_CHUNK), colour_rgb.split(HEAT_CHUNK))])  # (B, H*W)
         return heat @ self.grid, heat.view(len(rgb), *rgb.shape[-2:])            # (B, 2), (B, H, W)
+
+    def heat_map(self, f, rgb, colour_rgb):
+        """Steps 2-3 for f (B, C) = W_out^T f, rgb and colour_rgb (B, 3, H, W) -> the heat map a (B, H*W)."""
+        context = F.interpolate(self.context(rgb * 2.0 - 1.0), size=rgb.shape[-2:], mode="nearest")  # (B, C, H, W)
+        hidden = F.relu(self.colour(colour_rgb * 2.0 - 1.0) + context).flatten(2)  # (B, C, H*W)
+        return (self.log_scale.exp() * torch.einsum("bc,bcn->bn", f, hidden)).softmax(-1)  # (B, H*W)
 
 
 def grounding_loss(heat, named):

@@ -200,7 +200,7 @@ def block_index(rgb, colours):
     uint8, i + 1 where the pixel is of the block of colour i, else 0. TinyRenderer shades a flat-coloured face by one
     factor s per pixel: a pixel is of the block of colour c when x / c is the same s in all channels (to uint8 rounding).
     No uint8 colour passes the test for two of BLOCK_COLOURS (a test tries all 2^24). A frame's index never changes, so
-    train_dtm computes it once per frame, not per batch: per batch it was a quarter of a training step (log entry 53)."""
+    train_dtm computes it once per frame (`frame_blocks`), not per batch."""
     index = torch.zeros_like(rgb[:, 0], dtype=torch.uint8)                      # (B, I, I)
     for i in range(len(colours)):
         c = colours[i].view(1, 3, 1, 1)                                          # (1, 3, 1, 1)
@@ -209,6 +209,19 @@ def block_index(rgb, colours):
         is_block = ((ratio - s).abs() <= 0.03 * s + 1.0 / (255 * c.min())).all(1) & (s[:, 0] > 0.2)  # (B, I, I)
         index[is_block] = i + 1
     return index
+
+
+def frame_blocks(frames, colours):
+    """`block_index` of uint8 frames (T, I, I, 3) numpy -> (T, I, I) uint8 tensor. A pixel's block depends on its colour
+    alone, so each of the 2^24 uint8 colours is tested once and every pixel looks its colour up."""
+    code = torch.arange(2 ** 24, dtype=torch.int32)                               # colour r * 2^16 + g * 2^8 + b
+    rgb = torch.stack([code >> 16, (code >> 8) & 255, code & 255]).view(1, 3, 4096, 4096)  # every colour, once
+    table = torch.cat([block_index(rows.float() / 255.0, colours).flatten() for rows in rgb.split(256, 2)]).numpy()  # (2^24,)
+    index = np.empty(frames.shape[:3], np.uint8)                                  # (T, I, I)
+    for i in range(0, len(frames), 4096):  # in chunks: int32 codes of every frame at once would need 16 bytes a pixel
+        f = frames[i:i + 4096].astype(np.int32)                                   # (<= 4096, I, I, 3)
+        index[i:i + 4096] = table[(f[..., 0] << 16) | (f[..., 1] << 8) | f[..., 2]]
+    return torch.from_numpy(index)
 
 
 def recolour_blocks(rgb, index, tokens, perm, colours, colour_tokens):
@@ -304,8 +317,7 @@ def train_dtm(preset, overrides, device, resume=False):
     colours = torch.tensor([rgba[:3] for rgba in sim.BLOCK_COLOURS.values()], device=device)  # (C, 3)
     colour_tokens = torch.stack([vocab.encode(c)[0] for c in sim.BLOCK_COLOURS]).to(device)   # (C,) the words' ids
     rgb_all = torch.from_numpy(demos["rgb_static"]).permute(0, 3, 1, 2).to(device)  # (T, 3, I, I) uint8
-    index_all = torch.cat([block_index(rgb_all[i:i + config.batch_size].float() / 255.0, colours)  # batch-sized chunks:
-                           for i in range(0, len(rgb_all), config.batch_size)])  # (T, I, I) uint8; faster than bigger ones
+    index_all = frame_blocks(demos["rgb_static"], colours.cpu()).to(device)  # (T, I, I) uint8
     table_of = torch.tensor([sim.SCENE_LAYOUTS[str(s)]["table"][:3] for s in demos["seg_scene"]], device=device)  # (S, 3)
     tokens_seg = torch.stack([vocab.encode(str(s)) for s in demos["seg_instruction"]]).to(device)  # (S, L)
     fixture_of = fixture_masks(demos["seg_scene"], demos["seg_task"], demos["task_names"], demos["intrinsics"],
@@ -338,7 +350,8 @@ def train_dtm(preset, overrides, device, resume=False):
     model = dtm.DiffusionTrajectoryModel(**model_kwargs).to(device)
     print(f"DTM: {sum(p.numel() for p in model.parameters()) / 1e6:.3f} M parameters")
     ema_model = copy.deepcopy(model).eval().requires_grad_(False)
-    optimiser = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    # fused: one kernel for all parameters instead of a dozen small ops per tensor (several times faster on a CPU)
+    optimiser = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay, fused=True)
     schedule = torch.optim.lr_scheduler.LambdaLR(optimiser, lambda step: min(1.0, (step + 1) / (config.warmup + 1)) *
                                                  0.5 * (1.0 + math.cos(math.pi * step / config.steps)))
 
@@ -363,9 +376,8 @@ def train_dtm(preset, overrides, device, resume=False):
         schedule.step()
         losses.append(loss.item())
         decay = min(config.ema, (1 + step) / (10 + step))  # EMA decay warm-up (Diffusion Policy's EMAModel): forget the init
-        with torch.no_grad():
-            for p_ema, p in zip(ema_model.parameters(), model.parameters()):
-                p_ema.lerp_(p, 1.0 - decay)
+        with torch.no_grad():  # one call for all tensors: ema <- ema + (1 - decay) (weights - ema)
+            torch._foreach_lerp_(list(ema_model.parameters()), list(model.parameters()), 1.0 - decay)
         if step % config.log_every == 0 or step == config.steps:
             ms = (time.time() - t0) / (step - done) * 1000
             print(f"step {step:5d}/{config.steps}  loss {np.mean(losses[-config.log_every:]):.4f}  "
@@ -496,7 +508,7 @@ def train_policy(preset, overrides, device, use_traj, resume=False):
     print(f"{'DTP' if use_traj else 'GR-1 baseline (no trajectory)'}: {sum(p.numel() for p in trainable) / 1e6:.2f} M "
           f"trained parameters (+ {n_frozen / 1e6:.2f} M frozen in the image encoder), device {device}")
     generator = torch.Generator().manual_seed(config.seed)  # batches: their own stream, identical for both
-    optimizer = torch.optim.AdamW(trainable, lr=config.lr, weight_decay=config.weight_decay)
+    optimizer = torch.optim.AdamW(trainable, lr=config.lr, weight_decay=config.weight_decay, fused=True)  # as train_dtm's
     # linear warm-up, then cosine decay to 10 % of the peak (nanoGPT)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: min(1.0, (step + 1) / max(1, config.warmup)) *
                                                   (0.1 + 0.45 * (1 + math.cos(math.pi * min(1.0, step / config.steps)))))
