@@ -60,7 +60,7 @@ def denormalise_pixels(n, image_size):
 # Not in the paper: every point of p_{t:T} is (u_n, v_n, h_n), the pixel and the grasp point's height above the table,
 # h_n = 2 z / HEIGHT_RANGE - 1 (RT-Trajectory draws height into its 2-D trajectories). At 64 px a drawer handle's
 # 4 cm descent moves the pixel by about 1 px; without h the DTM's plans smoothed it away, and the policy, following
-# them, stopped above the handle (log entry 40).
+# them, stopped above the handle.
 POINT_DIM = 3  # numbers per trajectory point: u_n, v_n, h_n
 HEIGHT_RANGE = 0.25  # m: heights 0 .. HEIGHT_RANGE above the table map to h_n = -1 .. 1
 
@@ -234,7 +234,7 @@ class WordGrounding(nn.Module):
       2. the filter f = sum_i pi_i W e_i (B, C) is dotted with every pixel's features phi(o) at full resolution:
          phi = relu(a 1 x 1 conv of the pixel's RGB, so that W e_i can be a colour detector, + a small conv net at
          half resolution with a 27 px view, upsampled, so that it can tell the drawer from the sliding door, both
-         wood and grey: the colour alone cannot, log entry 48);
+         wood and grey: the colour alone cannot);
       3. spatial soft-argmax (Levine et al. 2016): a = softmax over the H x W pixels of exp(s) f . phi,
          g = sum a (u_n, v_n) over the pixel centres (u_n, v_n), normalised as the labels.
     e_i are the text encoder's raw word embeddings, not its contextual tokens: "red" is one filter in every sentence."""
@@ -282,8 +282,8 @@ def grounding_loss(heat, named):
     theirs): -log of the heat map's mass on the named pixels, averaged over the frames that name some. heat (B, H, W)
     WordGrounding's softmax over pixels; named (B, H, W) bool: the named block's pixels (`train.recolour_blocks`), or
     a disc on the fixture a fixture task moves (`train.fixture_masks`). Trained on the end alone, the filter for one
-    colour often settled between two blocks (log entry 42), and trained on three scenes the fixtures' keypoints
-    learned the layouts, not the fixtures (log entry 48)."""
+    colour often settled between two blocks, and trained on three scenes the fixtures' keypoints learned the
+    layouts, not the fixtures."""
     shows = named.flatten(1).any(1)                                              # (B,) something is named
     mass = (heat * named).flatten(1).sum(1)                                      # (B,)
     return -(mass[shows] + 1e-6).log().sum() / shows.sum().clamp(min=1)
@@ -420,7 +420,7 @@ class TrajectoryDenoiser(nn.Module):
 # While training, the end token is the label's last point p_T plus this much Gaussian noise (normalised units:
 # 0.03 = 1 px at 64 px), not the predicted end: fed its own prediction, the denoiser kept ignoring the token.
 END_NOISE = 0.03
-# The weight of `grounding_loss` in DiffusionTrajectoryModel.loss (log entry 42).
+# The weight of `grounding_loss` in DiffusionTrajectoryModel.loss.
 GROUND_WEIGHT = 0.1
 PREDICTIONS = ("epsilon", "sample")  # what the denoiser may output (DiffusionTrajectoryModel, DTMConfig.prediction)
 
@@ -548,7 +548,7 @@ class DiffusionTrajectoryModel(nn.Module):
 @dataclasses.dataclass
 class DTMConfig:
     """Stage 1 (Sec. III-C): the data, the model and its training. Tiny CPU defaults; DTM_PRESETS holds bigger ones."""
-    n_chains: int = 120  # demonstration chains collected into data/demos_<preset>.npz when it is missing (log entry 45)
+    n_chains: int = 120  # demonstration chains collected into data/demos_<preset>.npz when it is missing
     scenes: tuple = ("A",)  # scenes the demonstrations are played in, cycled through
     image_size: int = 64  # H = W, side of the static-camera frames (px); must match the demonstrations
     gripper_size: int = 32  # side of the gripper camera's frames the demonstrations keep for the policy (px)

@@ -110,7 +110,7 @@ def remaining_plan(plan, progress, current, opening, deepest, stalled=False, win
     lift's fingers have closed on the block (`opening`, obs["state"][6], between EMPTY_M and OPEN_M), or, for a
     button, a handle, a push, the gripper has been down at that height (`deepest`, the lowest h since the plan
     was made, within REACHED_M) or can go no lower (`stalled`: held there STALL_STEPS steps without going STALL_M
-    lower; a plan a few millimetres below a slider's handle, log entry 49). Descent and ascent pass through the
+    lower, as under a plan a few millimetres below a slider's handle). Descent and ascent pass through the
     same points; a gripper still open above the block, or not yet down on the button, is never fed the way back
     up. From its place to the end, the plan is resampled to N points and the first one is `current`, as the label
     of a recorded path starts at the current point. Returns (ntraj (N, 3) float32, the new progress)."""

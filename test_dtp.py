@@ -1040,7 +1040,7 @@ def test_remaining_plan_follows_the_gripper_forward_along_the_plan():
 
 def test_a_gripper_that_can_go_no_lower_is_let_past_the_plans_lowest_point():
     """A slider's plan by hand (points (u, v, h)): along at h = 0 (points 0-3), down to the handle (4), a dip below it
-    (5, h = -0.3: the plan is too low, as the DTM's were, log entry 49), then the slide along u at the handle's -0.2
+    (5, h = -0.3: the plan is too low, as a DTM's can be), then the slide along u at the handle's -0.2
     (6-10). The gripper, closed, cannot go below -0.2. remaining_plan holds its place at the dip until it is down
     there or `stalled`; PolicyAgent calls it stalled after STALL_STEPS steps held there without going STALL_M lower."""
     from evaluate import PolicyAgent, STALL_STEPS, remaining_plan

@@ -108,7 +108,8 @@ def grounding_chains(scene, config):
 
 def print_end_errors(error, instructions, kinds, what):
     """error (S,) pixels from the label's end, per kind of task, per block colour named (a colour filter that never
-    formed shows as one colour far off, log entry 39) and per fixture category (a layout learned for one, entry 48)."""
+    formed shows as one colour far off) and per fixture category (keypoints that learned a scene's layout, not the
+    fixture, show as one category far off)."""
     category = {text: task.category for task in sim.TASKS.values() for text in task.instructions}
     groups = {kind: kinds == kind for kind in ("push", "lift", "fixture", "hidden")}
     groups |= {colour: np.array([f" {colour} " in f" {t} " for t in instructions]) & (kinds != "hidden")
@@ -146,9 +147,9 @@ def probe_grounding(scene, steps, seed, data):
     """Does WordGrounding learn to find each block and fixture? Trains only what the DTM's predicted end depends on
     (WordGrounding, the text encoder, end_offset) on the demonstrations `data`, on the end and grounding terms of
     dtm.DiffusionTrajectoryModel.loss (AdamW at DTMConfig's lr, no schedule, no EMA), on the frames train_dtm draws
-    (the blocks recoloured, the table repainted), in 3-5 minutes where a DTM takes 10. Then prints how far end_hat
-    lands from the label's end at `grounding_chains`' starts: the grounding branch alone, no denoiser, no sampling
-    (log entries 39, 42, 48)."""
+    (the blocks recoloured, the table repainted), in a fraction of a DTM's training time. Then prints how far end_hat
+    lands from the label's end at `grounding_chains`' starts: the grounding branch alone, no denoiser, no
+    sampling."""
     torch.manual_seed(seed)
     config = dtm.DTMConfig()
     d = train.load_or_collect_demos(data, n_chains=config.n_chains,

@@ -45,9 +45,9 @@ class Row:
 ROWS = {"A-A": Row(("A",), 1.0, "A", "D -> D"),
         "ABC-D": Row(("A", "B", "C"), 1.0, "D", "ABC -> D"),
         "10pct": Row(("A",), 0.1, "A", "10 % ABCD -> D")}
-# Seconds a job takes on 2 cores, for the time estimate only. tiny: measured 2026-12-18 at 326ba03 / 5170bb0, 120 chains
-# (dtm: collection 148 s plus 4000 steps at 115 ms, the fresh clone's DTM steps with both cores once alone; the rest:
-# one thread each, beside another row's job); table2: its per-step costs times its steps, the evaluations guessed.
+# Seconds a job takes on 2 cores, for the time estimate only. tiny: measured with 120 chains (dtm: collection plus
+# its steps, with both cores to itself; the rest: one thread each, beside another row's job); table2: its per-step
+# costs times its steps, the evaluations guessed.
 ESTIMATE_S = {"tiny": dict(dtm=630, dtp=190, baseline=155, eval_dtp=250, eval_baseline=150, oracle=60, expert=128),
               "table2": dict(dtm=1800, dtp=1330, baseline=1030, eval_dtp=300, eval_baseline=200, oracle=100, expert=100)}
 
