@@ -94,7 +94,7 @@ def make_labels(ee_xyz, seg_start, seg_end, intrinsics, extrinsics, image_size, 
 
 def interpolate_path(path, index):
     """Points of a polyline at fractional indices: path (P, C), index (M,) in [0, P - 1] -> (M, C), linear
-    between neighbouring points. Resamples the labels here and a DTM plan in evaluate.remaining_plan."""
+    between neighbouring points. Resamples the labels here and a DTM plan in evaluate.PlanFollower."""
     return np.stack([np.interp(index, np.arange(len(path)), path[:, c]) for c in range(path.shape[1])], -1)
 
 

@@ -5,7 +5,6 @@ the policy's p_{t:T} at test time, and the results table, JSON and pictures.
     python evaluate.py --chains 20                      # the DTP: runs/dtm.pt + runs/policy.pt
     python evaluate.py --chains 20 --policy baseline    # GR-1 without trajectories: runs/policy_baseline.pt
     python evaluate.py --chains 20 --policy expert      # the scripted expert, the upper bound
-    python evaluate.py --table docs/results/tiny_*.json docs/results/expert_*.json  # Table II (tools/table2.py's rows)
 
 The protocol is CALVIN's `evaluate_policy` (sim.run_chain): a chain of 5 subtasks starts from one reset
 into its sampled initial state, with no reset between subtasks; each subtask has a budget of control
@@ -13,8 +12,8 @@ steps, its task oracle is checked after every step, and the chain stops at the f
 the fraction of chains with at least i subtasks done, Avg. Len. the mean number done (`count_success`).
 
 Writes runs/eval_<policy>.json (the numbers), runs/eval_success.png (SR@1..5 of every policy so far),
-runs/eval_<policy>_trajectories.png (the DTM's plans on their frames) and, with --gif, a rollout GIF; --table
-prints the paper's Table II (Sec. IV-C) from result files, mean and min-max over seeds, and --figure draws it.
+runs/eval_<policy>_trajectories.png (the DTM's plans on their frames) and, with --gif, a rollout GIF. The paper's
+Table II (Sec. IV-C) is built from such results by tools/table2.py.
 """
 import argparse
 import json
@@ -47,22 +46,18 @@ def count_success(results):
 
 
 # 2. the agents -----------------------------------------------------------------------------------
-PLAN_WINDOW = 2.0  # plan points the gripper may advance along a plan in one step (the expert: about 0.27, 0.17-0.6)
-OPEN_M = 0.07  # a gripper whose opening (obs["state"][6], 0..0.08 m) is wider than this has not closed on anything
-EMPTY_M = 0.01  # ... and one narrower than this holds nothing; in between it holds a block (about 0.05)
-REACHED_M = 0.002  # a gripper within this of the plan's lowest height has reached it (the LED toggles 9 mm down of 14)
-STALL_M, STALL_STEPS = 0.001, 10  # held at the lowest point, a gripper that has not gone 1 mm lower in 10 steps is down
+PICTURED_PLANS = 16  # first subtasks' plans kept for eval_<policy>_trajectories.png: 4 rows of 4 stay legible
 
 
 class PolicyAgent:
     """The learned policy in the protocol's agent interface (`reset(task, instruction)`, `act(obs)`); it sees
-    only the instruction, never the task name. With a planner (the DTP), the plan p_{0:T} is made from the
-    subtask's first observation (Sec. III-C: "initial visual observations") and, when replan > 0, again every
-    `replan` steps; at every step the policy gets p_{t:T}, the rest of the plan from where the gripper is now
-    (`remaining_plan`). planner(rgb, instruction, start, seed) -> plan (N, 3): the DTM's sample
-    (`dtm_planner`) in evaluation, the expert's own path in tools/diagnose.py's oracle, both followed alike.
-    start is the gripper's point p_t (the robot state made a point as the labels are); the seed counts
-    subtasks, so runs are repeatable. Without a planner (the baseline) it only runs the policy."""
+    only the instruction, never the task name. With a planner (the DTP) it plans: p_{0:T} from the subtask's first
+    observation (Sec. III-C: "initial visual observations") and, when replan > 0, again every `replan` steps; the
+    PlanFollower made with each plan gives the policy p_{t:T} at every step, the rest of the plan from where the
+    gripper is now. planner(rgb, instruction, start, seed) -> plan (N, 3): the DTM's sample (`dtm_planner`) in
+    evaluation, the expert's own path in tools/diagnose.py's oracle, both followed alike. start is the gripper's
+    point p_t (the robot state made a point as the labels are); the seed counts subtasks, so runs are repeatable.
+    Without a planner (the baseline) it only runs the policy."""
 
     def __init__(self, runner, camera, planner=None, *, replan=0):
         self.runner, self.camera, self.planner, self.replan = runner, camera, planner, replan
@@ -71,9 +66,13 @@ class PolicyAgent:
 
     def reset(self, task, instruction):
         self.runner.reset(instruction)
-        self.instruction, self.t, self.ntraj = instruction, 0, None
-        self.plan, self.progress, self.deepest, self.mark, self.still = None, 0.0, np.inf, np.inf, 0
+        self.instruction, self.t, self.ntraj, self.follower = instruction, 0, None, None
         self.n_subtasks += 1
+
+    @property
+    def plan(self):
+        """The latest plan p_{0:T} (N, 3) as the planner made it; None without a planner or before the first step."""
+        return None if self.follower is None else self.follower.plan
 
     def gripper_point(self, obs):
         """p_t: the grasp point obs["state"][:3] as a label's point (dtm.plan_points): its pixel and height (3,)."""
@@ -82,50 +81,66 @@ class PolicyAgent:
 
     def act(self, obs):
         if self.planner is not None:
-            current = self.gripper_point(obs)
+            p_t = self.gripper_point(obs)  # (3,)
             if self.t == 0 or (self.replan > 0 and self.t % self.replan == 0):
-                self.plan = self.planner(obs["rgb_static"], self.instruction, current, self.n_subtasks)  # (N, 3)
-                self.progress, self.deepest, self.mark, self.still = 0.0, np.inf, np.inf, 0
-                if self.t == 0 and len(self.generated) < 16:
-                    self.generated.append((obs["rgb_static"], self.instruction, self.plan))
-            self.deepest = min(self.deepest, current[2])  # the lowest the gripper has been since the plan was made
-            if dtm.height_m(current[2]) < dtm.height_m(self.mark) - STALL_M:  # it went 1 mm lower: not stalled
-                self.mark, self.still = current[2], 0
-            self.ntraj, self.progress = remaining_plan(self.plan, self.progress, current, obs["state"][6], self.deepest,
-                                                       stalled=self.still >= STALL_STEPS)
-            at_lowest = self.progress >= np.argmin(self.plan[:, 2]) - 0.25  # its place is the plan's lowest point
-            self.still = self.still + 1 if at_lowest else 0
+                plan = self.planner(obs["rgb_static"], self.instruction, p_t, self.n_subtasks)  # (N, 3)
+                self.follower = PlanFollower(plan)
+                if self.t == 0 and len(self.generated) < PICTURED_PLANS:
+                    self.generated.append((obs["rgb_static"], self.instruction, plan))
+            self.ntraj = self.follower.step(p_t, obs["state"][6])  # (N, 3)
         self.t += 1
         return self.runner.act(obs["rgb_static"], obs["rgb_gripper"], obs["state"], traj=self.ntraj)
 
 
-def remaining_plan(plan, progress, current, opening, deepest, stalled=False, window=PLAN_WINDOW):
-    """p_{t:T} from a plan made at an earlier step: the rest of the plan from where the gripper is now.
+class PlanFollower:
+    """p_{t:T} at every step from one plan made at an earlier step: the rest of the plan from where the gripper is now.
 
-    plan (N, 3): normalised points (pixel, height), evenly spaced in time as make_labels' are; progress: the
-    fractional plan index reached so far; current (3,): the gripper's point now. The gripper's place on the
-    plan is the point nearest `current` among indices [progress, progress + window]: it only moves forward,
-    so a path that comes back over itself (pressing the button: down, then up through the same points) is
-    not cut short. Its place stops at the plan's lowest point, where the task acts, until the act is done: a
-    lift's fingers have closed on the block (`opening`, obs["state"][6], between EMPTY_M and OPEN_M), or, for a
-    button, a handle, a push, the gripper has been down at that height (`deepest`, the lowest h since the plan
-    was made, within REACHED_M) or can go no lower (`stalled`: held there STALL_STEPS steps without going STALL_M
-    lower, as under a plan a few millimetres below a slider's handle). Descent and ascent pass through the
-    same points; a gripper still open above the block, or not yet down on the button, is never fed the way back
-    up. From its place to the end, the plan is resampled to N points and the first one is `current`, as the label
-    of a recorded path starts at the current point. Returns (ntraj (N, 3) float32, the new progress)."""
-    plan = np.asarray(plan, dtype=np.float64)
-    n, lowest = len(plan), int(np.argmin(plan[:, 2]))
-    hi = min(progress + window, n - 1.0)
-    not_yet_down = dtm.height_m(deepest) > dtm.height_m(plan[lowest, 2]) + REACHED_M
-    holding = EMPTY_M < opening <= OPEN_M  # closed on a block
-    if progress <= lowest and (opening > OPEN_M or (not_yet_down and not holding and not stalled)):
-        hi = max(progress, min(hi, float(lowest)))
-    candidates = np.linspace(progress, hi, int(round((hi - progress) * 8)) + 1)  # 1/8-point steps
-    progress = float(candidates[np.argmin(np.linalg.norm(dtm.interpolate_path(plan, candidates) - current, axis=1))])
-    rest = dtm.interpolate_path(plan, np.linspace(progress, n - 1.0, n))  # (N, 3)
-    rest[0] = current
-    return rest.astype(np.float32), progress
+    plan (N, 3): normalised points (pixel, height), evenly spaced in time as make_labels' are. The gripper's place on
+    the plan (`progress`, a fractional index) is the point nearest p_t among indices [progress, progress + WINDOW]:
+    it only moves forward, so a path that comes back over itself (pressing the button: down, then up through the
+    same points) is not cut short. Its place stops at the plan's lowest point, where the task acts, until the act is
+    done: a lift's fingers have closed on the block (the opening between EMPTY_M and OPEN_M), or, for a button, a
+    handle, a push, the gripper has been down at that height (`deepest` within REACHED_M) or can go no lower
+    (stalled: held there STALL_STEPS steps without going STALL_M lower, as under a plan a few millimetres below a
+    slider's handle). Descent and ascent pass through the same points; a gripper still open above the block, or not
+    yet down on the button, is never fed the way back up."""
+
+    WINDOW = 2.0  # plan points the gripper may advance along a plan in one step (the expert: about 0.27, 0.17-0.6)
+    CANDIDATES_PER_POINT = 8  # places tried per plan point in the window: 1/8 point, finer than the expert's least step
+    OPEN_M = 0.07  # a gripper whose opening (obs["state"][6], 0..0.08 m) is wider than this has not closed on anything
+    EMPTY_M = 0.01  # ... and one narrower than this holds nothing; in between it holds a block (about 0.05)
+    REACHED_M = 0.002  # this near the plan's lowest height, a gripper has been down (the LED toggles 9 mm down of 14)
+    STALL_M, STALL_STEPS = 0.001, 10  # at the lowest point, a gripper that has not gone 1 mm lower in 10 steps is down
+    AT_LOWEST = 0.25  # this few points before the lowest counts as there: a gripper over a too-deep dip stops short
+
+    def __init__(self, plan):
+        self.plan = plan  # (N, 3), as the planner made it
+        self.progress = 0.0  # the gripper's place: the fractional plan index reached so far
+        self.deepest = np.inf  # the lowest h the gripper has been since the plan was made
+        self.mark, self.still = np.inf, 0  # the h it last went STALL_M lower at; steps at the lowest point since
+
+    def step(self, p_t, opening):
+        """p_t (3,): the gripper's point now (PolicyAgent.gripper_point); opening: obs["state"][6], m between the
+        fingers. Moves the gripper's place on and returns p_{t:T} (N, 3) float32: the plan from that place to its end
+        resampled to N points, the first one p_t, as the label of a recorded path starts at the current point."""
+        plan = np.asarray(self.plan, dtype=np.float64)  # (N, 3)
+        n, lowest = len(plan), int(np.argmin(plan[:, 2]))
+        self.deepest = min(self.deepest, p_t[2])
+        if dtm.height_m(p_t[2]) < dtm.height_m(self.mark) - self.STALL_M:  # it went 1 mm lower: not stalled
+            self.mark, self.still = p_t[2], 0
+        stalled = self.still >= self.STALL_STEPS
+        not_yet_down = dtm.height_m(self.deepest) > dtm.height_m(plan[lowest, 2]) + self.REACHED_M
+        holding = self.EMPTY_M < opening <= self.OPEN_M  # closed on a block
+        hi = min(self.progress + self.WINDOW, n - 1.0)
+        if self.progress <= lowest and (opening > self.OPEN_M or (not_yet_down and not holding and not stalled)):
+            hi = max(self.progress, min(hi, float(lowest)))
+        candidates = np.linspace(self.progress, hi, int(round((hi - self.progress) * self.CANDIDATES_PER_POINT)) + 1)
+        distance = np.linalg.norm(dtm.interpolate_path(plan, candidates) - p_t, axis=1)  # (M,) M candidates
+        self.progress = float(candidates[np.argmin(distance)])
+        self.still = self.still + 1 if self.progress >= lowest - self.AT_LOWEST else 0
+        rest = dtm.interpolate_path(plan, np.linspace(self.progress, n - 1.0, n))  # (N, 3)
+        rest[0] = p_t
+        return rest.astype(np.float32)
 
 
 def dtm_planner(model, vocab, steps):
@@ -237,119 +252,6 @@ def plot_success(runs_dir=RUNS):
     return path
 
 
-# The paper's Table II rows without pre-training (CALVIN, 1000 chains each), quoted beside ours for scale only.
-PAPER_ROWS = [("GR-1 baseline (the paper's)", "ABC -> D", [0.815, 0.651, 0.498, 0.392, 0.297], 2.65),
-              ("DTP (the paper's)", "ABC -> D", [0.869, 0.751, 0.636, 0.549, 0.465], 3.27),
-              ("GR-1 baseline (the paper's)", "10 % ABCD -> D", [0.698, 0.415, 0.223, 0.133, 0.052], 1.52),
-              ("DTP (the paper's)", "10 % ABCD -> D", [0.742, 0.511, 0.372, 0.269, 0.188], 2.08)]
-ROW_ORDER = ("A-A", "ABC-D", "10pct", "expert")  # tools/table2.py's rows, then the expert's
-POLICY_NAMES = {"baseline": "GR-1 baseline (no pre-training)", "dtp": "DTP (no pre-training)",
-                "dtp_expert_path": "DTP given the expert's path (first subtasks)", "expert": "scripted expert (upper bound)"}
-
-
-def load_results(paths):
-    """tools/table2.py's result files -> {(row, policy, eval_scene): [result, one per seed]}, in ROW_ORDER."""
-    groups = {}
-    for path in paths:
-        try:
-            r = json.loads(pathlib.Path(path).read_text())
-            need = {"row", "policy", "eval_scene", "success_rates", "avg_len", "per_category"}
-            missing = need - r.keys() | ({"preset", "seed", "train_data"} - r.keys() if r.get("row") != "expert" else set())
-            if missing or r["row"] not in ROW_ORDER or r["policy"] not in POLICY_NAMES or len(r["success_rates"]) not in (1, 5):
-                raise ValueError(f"missing {', '.join(sorted(missing))}" if missing else "unknown row, policy or rates")
-        except (OSError, ValueError, TypeError, AttributeError) as err:
-            raise sim.FileError(f"{path} is not a result file of tools/table2.py ({err}); remove it or run its row again")
-        groups.setdefault((r["row"], r["policy"], r["eval_scene"]), []).append(r)
-    presets = sorted({r["preset"] for rs in groups.values() for r in rs if r["row"] != "expert"})
-    if len(presets) > 1:
-        raise sim.FileError(f"the files hold rows of the presets {', '.join(presets)}; give one preset's files "
-                            f"(docs/results/{presets[0]}_*.json docs/results/expert_*.json)")
-    return dict(sorted(groups.items(), key=lambda kv: (ROW_ORDER.index(kv[0][0]), list(POLICY_NAMES).index(kv[0][1]))))
-
-
-def spread(values, digits):
-    """mean, and (min-max) where the values differ: the table's cells."""
-    mean, low, high = (f"{x:.{digits}f}" for x in (np.mean(values), min(values), max(values)))
-    return mean if low == high else f"{mean} ({low}-{high})"
-
-
-def results_table(groups):
-    """The README's results table (markdown) from load_results' groups: tasks completed in a row 1..5 and Avg. Len.,
-    the mean and min-max over seeds, the paper's rows below for scale."""
-    lines = ["| method | data | seeds | 1 | 2 | 3 | 4 | 5 | Avg. Len. |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
-    for (row, policy, scene), rs in groups.items():
-        rates = np.array([r["success_rates"] for r in rs])  # (seeds, 5), or (seeds, 1): first subtasks only
-        cells = [spread(rates[:, i], 3) if i < rates.shape[1] else "-" for i in range(5)]
-        avg = spread([r["avg_len"] for r in rs], 2) if rs[0]["avg_len"] is not None else "-"
-        data = f"{rs[0]['train_data']} -> {scene}" if row != "expert" else f"-> {scene}"
-        seeds = ", ".join(str(r["seed"]) for r in rs) if rs[0].get("seed") is not None else "-"
-        lines.append(f"| {POLICY_NAMES[policy]} | {data} | {seeds} | {' | '.join(cells)} | {avg} |")
-    lines += [f"| {name} | {setting} | - | {' | '.join(f'{x:.3f}' for x in rates)} | {avg:.2f} |"
-              for name, setting, rates, avg in PAPER_ROWS]
-    return "\n".join(lines)
-
-
-def results_details(groups):
-    """What the README reads the table with: the DTP/baseline ratio of Avg. Len. per row, the success per category
-    (mean over seeds), the commits the numbers come from."""
-    lines = []
-    for (row, policy, scene), rs in groups.items():
-        if policy == "dtp" and (row, "baseline", scene) in groups:
-            base = np.mean([r["avg_len"] for r in groups[row, "baseline", scene]])
-            dtp = np.mean([r["avg_len"] for r in rs])
-            lines.append(f"{row}: DTP Avg. Len. {dtp:.2f} / baseline {base:.2f} = "
-                         + (f"{dtp / base:.2f}x" if base > 0 else "baseline completes nothing"))
-    categories = sorted({c for rs in groups.values() for r in rs for c in r["per_category"]})
-
-    def by_category(title, cells):  # cells(policy, results) -> one string per category, or None: no line
-        out = [f"\n{title}:\n", "| method | data | " + " | ".join(categories) + " |", "| --- | --- |" + " --- |" * len(categories)]
-        return out + [f"| {POLICY_NAMES[policy]} | {row}, {scene} | " + " | ".join(c) + " |"
-                      for (row, policy, scene), rs in groups.items() if (c := cells(policy, rs)) is not None]
-
-    def rates(policy, rs):  # the mean over seeds of the success rate of attempted subtasks
-        return [f"{np.mean([r['per_category'][c]['rate'] for r in rs if c in r['per_category']]):.2f}"
-                if any(c in r["per_category"] for r in rs) else "-" for c in categories]
-
-    def firsts(policy, rs):  # successes / attempts of the chains' first subtasks, summed over seeds
-        f = [r.get("first_per_category") for r in rs]
-        if not all(f):
-            return None
-        return [f"{sum(x[c]['successes'] for x in f if c in x)}/{sum(x[c]['attempts'] for x in f if c in x)}"
-                for c in categories]
-
-    lines += by_category("success per category (attempted subtasks, mean over seeds)", rates)
-    lines += by_category("first subtasks per category (what SR@1 counts; successes / attempts over all seeds)", firsts)
-    commits = sorted({r.get("commit", "?") for rs in groups.values() for r in rs})
-    return "\n".join(lines + [f"\ncommits: {', '.join(commits)}"])
-
-
-def plot_table2(groups, path):
-    """SR@1..5 per row, the DTP against the baseline (mean, the seeds' min-max shaded), the expert dashed, the DTP
-    given the expert's path as a star at 1. Returns path."""
-    rows = [row for row in ROW_ORDER[:-1] if any(key[0] == row for key in groups)]
-    fig, axes = plt.subplots(1, max(1, len(rows)), figsize=(3.6 * max(1, len(rows)), 3.3), squeeze=False)
-    for ax, row in zip(axes[0], rows):
-        for (r_row, policy, scene), rs in groups.items():
-            rates = np.array([r["success_rates"] for r in rs])
-            if policy == "expert" and any(k[0] == row and k[2] == scene for k in groups if k[1] != "expert"):
-                ax.plot(range(1, 6), rates.mean(0), "--", color="grey", label="expert")
-            elif r_row == row and policy == "dtp_expert_path":
-                ax.plot([1], [rates.mean()], "*", color="C1", ms=11, label="DTP, expert's path")
-            elif r_row == row:
-                color, x = ("C1" if policy == "dtp" else "C0"), range(1, 6)
-                label = f"{POLICY_NAMES[policy].split(' (')[0]} ({len(rs)} seed{'s' * (len(rs) > 1)})"
-                ax.plot(x, rates.mean(0), "o-", color=color, label=label)
-                ax.fill_between(x, rates.min(0), rates.max(0), color=color, alpha=0.2)
-        key = next(k for k in groups if k[0] == row)
-        ax.set(title=f"{row}: {groups[key][0]['train_data']} -> {key[2]}", xticks=range(1, 6),
-               xlabel="tasks completed in a row", ylim=(0, 1.02))
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-    axes[0][0].set_ylabel("success rate")
-    save_figure(fig, path)
-    return path
-
-
 def plot_generated(generated, path):
     """PolicyAgent.generated's (rgb, instruction, plan) -> each plan on its frame (start green, end red) at path."""
     rows, cols = (len(generated) + 3) // 4, min(len(generated), 4)
@@ -401,34 +303,24 @@ def main(argv=None):
     parser.add_argument("--scene", choices=sim.SCENES, default="A", help="evaluation scene (default A)")
     parser.add_argument("--replan", type=int, default=0, help="DTP: also a new DTM plan every K steps (default 0: "
                         "one per subtask, from its first frame); the policy gets the rest of the latest plan")
+    parser.add_argument("--validation", action="store_true", help="the validation chains (seeds 800,000 + i), on which "
+                        "settings are chosen, instead of the evaluation chains")
     parser.add_argument("--runs", default=RUNS, help="folder with the checkpoints; results are written there too")
     parser.add_argument("--json", default=None, help="where to write the numbers (default runs/eval_<policy>.json)")
     parser.add_argument("--gif", default=None, help="save a rollout GIF of the first chain here")
     parser.add_argument("--device", default="auto", help="auto (cuda, mps, cpu), or force one")
-    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1: fastest at batch 1)")
-    parser.add_argument("--table", nargs="+", metavar="JSON", help="instead: print the results table of tools/table2.py's "
-                        "result files (docs/results/*.json)")
-    parser.add_argument("--figure", help="with --table: also draw SR@1..5 per row here (docs/table2.png)")
     args = parser.parse_args(argv)
-    if args.table:
-        try:
-            groups = load_results(args.table)
-        except sim.FileError as err:
-            raise SystemExit(f"error: {err}") from None
-        print(results_table(groups) + "\n\n" + results_details(groups))
-        if args.figure:
-            print(f"wrote {plot_table2(groups, args.figure)}")
-        return groups
     if args.chains < 1 or args.replan < 0:
         parser.error(f"--chains must be >= 1 and --replan >= 0 (got {args.chains} and {args.replan})")
-    torch.set_num_threads(args.threads)  # batch 1: a second thread's hand-off costs more than its share of the work
+    torch.set_num_threads(1)  # batch 1: a second thread's hand-off costs more than its share of the work
     try:
         env, agent = make_agent(args.policy, scene=args.scene, runs_dir=args.runs, device=dtm.pick_device(args.device),
                                 replan=args.replan)
     except sim.FileError as err:  # a missing, stale or corrupt checkpoint: one line that says what to do
         raise SystemExit(f"error: {err}") from None
-    results = evaluate_chains(env, agent, n_chains=args.chains, gif_path=args.gif)
-    results.update(policy=args.policy, replan=args.replan)
+    offset = sim.VALIDATION_SEED_OFFSET if args.validation else sim.EVAL_SEED_OFFSET
+    results = evaluate_chains(env, agent, n_chains=args.chains, gif_path=args.gif, offset=offset)
+    results.update(policy=args.policy, replan=args.replan, seed_offset=offset)
     print_results(results, name=args.policy)
     written = [write_json(results, args.json or os.path.join(args.runs, f"eval_{args.policy}.json")),
                plot_success(args.runs)]

@@ -46,19 +46,16 @@ WORKSPACE_LOW = np.array([0.15, -0.45, 0.01])    # grasp-point targets are clamp
 WORKSPACE_HIGH = np.array([0.80, 0.45, 0.40])    # the fingertips, 9 mm below, stay off the table
 SCENES = ("A", "B", "C", "D")
 EVAL_SEED_OFFSET = 1_000_000        # evaluation chain i uses seed EVAL_SEED_OFFSET + i
+VALIDATION_SEED_OFFSET = 800_000    # validation chain i (the chains settings are chosen on) uses seed 800,000 + i
 FORMAT_VERSION = 4                  # of the demonstration file; bump when its keys or the expert change
 STEP_BUDGET = 160                   # control steps per subtask in evaluation: ~2x the expert's longest
 FOLLOW_THROUGH = 5                  # steps a demonstration goes on past the oracle's success, as the expert's motion does
 
-# Geometry (m). Fixtures sit at fixed places per scene; every one keeps its orientation.
+# Geometry (m): the blocks. The fixtures' shapes, joints and travels are the table FIXTURES (section 3).
 BLOCK_HALF = 0.025                  # 5 cm cubes: fit the 8 cm gripper opening at any yaw
 BLOCK_ROWS_X = (0.37, 0.47, 0.57)   # blocks stand in three rows so a push along y never hits another block
 BLOCK_Y_RANGE = 0.07                # |y| of a block's sampled position
 BLOCK_YAW_RAD = math.radians(15)    # small yaw range: the gripper grasps without turning
-DRAWER_TRAVEL = 0.12                # the drawer opens towards the robot (-x)
-SLIDER_TRAVEL = 0.20                # the sliding door moves to the left (-y)
-SWITCH_TRAVEL = 0.06                # the light switch slides away from the robot (+x)
-BUTTON_TRAVEL = 0.015               # the button is pressed down (-z)
 BUTTON_TRIGGER = 0.009              # the LED toggles when the button goes deeper than this
 # Oracle thresholds (m), CALVIN-like (CALVIN: 0.12 m on its drawer, 0.15 m on its slider, a lift of 0.05 m).
 DRAWER_SUCCESS, SLIDER_SUCCESS, PUSH_SUCCESS, LIFT_SUCCESS = 0.08, 0.15, 0.06, 0.05
@@ -224,48 +221,58 @@ def _boxes(client, parts):
     return col, vis
 
 
-def _fixture(client, base_xy, base_parts, link_parts, link_offset, axis, mass=0.3):
-    """A static base and one prismatic link (CALVIN's drawer, slider, button, switch are such joints)."""
-    bcol, bvis = _boxes(client, base_parts)
-    lcol, lvis = _boxes(client, link_parts)
-    return p.createMultiBody(0, bcol, bvis, basePosition=[base_xy[0], base_xy[1], 0.0],
-                             linkMasses=[mass], linkCollisionShapeIndices=[lcol], linkVisualShapeIndices=[lvis],
-                             linkPositions=[link_offset], linkOrientations=[[0, 0, 0, 1]],
-                             linkInertialFramePositions=[[0, 0, 0]], linkInertialFrameOrientations=[[0, 0, 0, 1]],
-                             linkParentIndices=[0], linkJointTypes=[p.JOINT_PRISMATIC], linkJointAxis=[axis], physicsClientId=client)
-
-
 WOOD, GREY, DARK = (0.55, 0.38, 0.22, 1), (0.6, 0.6, 0.62, 1), (0.2, 0.2, 0.22, 1)
-# Handle geometry the expert relies on (m, relative to the link's joint origin).
-DRAWER_BAR_X = -0.08 - 0.01 - 0.055 - 0.0075   # drawer front 1 cm proud of the cabinet, posts 5.5 cm, bar 1.5 cm
-DRAWER_BAR_Z = 0.065
-SLIDER_DOOR_X = -0.03 - 0.002 - 0.01           # the 2 cm door runs 2 mm in front of the cabinet
-SLIDER_POST_X = SLIDER_DOOR_X - 0.01 - 0.03     # its handle post sticks 6 cm out, towards the robot
-SLIDER_POST_Z = 0.06
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Fixture:
+    """A static base and one prismatic link at joint position q (m) in 0..travel (CALVIN's drawer, sliding door, button
+    and switch are such joints). Parts are (half extents, centre, rgba) boxes in m, the base's from its xy in
+    SCENE_LAYOUTS, the link's from its joint."""
+    base: list            # the static parts
+    link: list = ()       # the moving parts but the handle, built before it
+    handle: tuple         # the moving part the expert pushes
+    origin: tuple = (0, 0, 0)  # the joint, from the base (m)
+    axis: tuple           # the way the link moves as q grows, in the world too: no fixture turns
+    travel: float         # the upper joint limit (m)
+    motor: float          # N: joint friction, a weak velocity motor towards 0 (the button: its spring, a position motor)
+    mass: float = 0.3     # of the link (kg)
+
+
+FIXTURES = {  # built in this order
+    "drawer": Fixture(base=[((0.08, 0.09, 0.05), (0, 0, 0.05), GREY)],                      # the cabinet
+                      link=[((0.08, 0.08, 0.035), (-0.01, 0, 0.045), WOOD),                   # the drawer, 1 cm proud of it
+                            ((0.0275, 0.006, 0.006), (-0.09 - 0.0275, -0.045, 0.065), DARK),  # two 5.5 cm posts on its front
+                            ((0.0275, 0.006, 0.006), (-0.09 - 0.0275, 0.045, 0.065), DARK)],
+                      handle=((0.0075, 0.06, 0.0075), (-0.08 - 0.01 - 0.055 - 0.0075, 0, 0.065), DARK),  # the 1.5 cm bar on them
+                      axis=(-1, 0, 0), travel=0.12, motor=3.0),                               # opens towards the robot
+    "slider": Fixture(base=[((0.03, 0.22, 0.055), (0, 0, 0.055), GREY)],                    # the cabinet
+                      link=[((0.01, 0.10, 0.045), (-0.03 - 0.002 - 0.01, 0, 0.055), WOOD)],  # the 2 cm door, 2 mm before it
+                      handle=((0.03, 0.01, 0.015), (-0.03 - 0.002 - 0.01 - 0.01 - 0.03, 0, 0.06), DARK),  # a post, 6 cm out
+                      origin=(0, 0.10, 0), axis=(0, -1, 0), travel=0.20, motor=3.0),          # q = 0: right; opens to the left
+    "button": Fixture(base=[((0.04, 0.04, 0.015), (0, 0, 0.015), GREY)], handle=((0.02, 0.02, 0.01), (0, 0, 0.04), (0.1, 0.6, 0.1, 1)),
+                      axis=(0, 0, -1), travel=0.015, motor=3.0, mass=0.05),                   # pressed down
+    "switch": Fixture(base=[((0.05, 0.025, 0.01), (0, 0, 0.01), GREY)], handle=((0.012, 0.015, 0.025), (-0.03, 0, 0.045), (0.9, 0.8, 0.2, 1)),
+                      axis=(1, 0, 0), travel=0.06, motor=1.0, mass=0.05),                     # the knob slides away from the robot
+}
 
 
 def build_fixtures(client, layout):
-    """Drawer, sliding door, button + LED, switch + bulb. Returns {name: body id}."""
+    """The FIXTURES at their xy in `layout`, the LED beside the button, the bulb beside the switch. Returns {name: body id}."""
     ids = {}
-    ids["drawer"] = _fixture(client, layout["drawer"], [((0.08, 0.09, 0.05), (0, 0, 0.05), GREY)],
-        [((0.08, 0.08, 0.035), (-0.01, 0, 0.045), WOOD),                          # the drawer box
-         ((0.0275, 0.006, 0.006), (-0.09 - 0.0275, -0.045, DRAWER_BAR_Z), DARK),  # two posts
-         ((0.0275, 0.006, 0.006), (-0.09 - 0.0275, 0.045, DRAWER_BAR_Z), DARK),
-         ((0.0075, 0.06, 0.0075), (DRAWER_BAR_X, 0, DRAWER_BAR_Z), DARK)],        # the bar the fingers hook
-        [0, 0, 0], [-1, 0, 0])
-    ids["slider"] = _fixture(client, layout["slider"], [((0.03, 0.22, 0.055), (0, 0, 0.055), GREY)],
-        [((0.01, 0.10, 0.045), (SLIDER_DOOR_X, 0, 0.055), WOOD),
-         ((0.03, 0.01, 0.015), (SLIDER_POST_X, 0, SLIDER_POST_Z), DARK)], [0, 0.10, 0], [0, -1, 0])  # q = 0: right
-    ids["button"] = _fixture(client, layout["button"], [((0.04, 0.04, 0.015), (0, 0, 0.015), GREY)],
-        [((0.02, 0.02, 0.01), (0, 0, 0.04), (0.1, 0.6, 0.1, 1))], [0, 0, 0], [0, 0, -1], mass=0.05)
-    ids["switch"] = _fixture(client, layout["switch"], [((0.05, 0.025, 0.01), (0, 0, 0.01), GREY)],
-        [((0.012, 0.015, 0.025), (-0.03, 0, 0.045), (0.9, 0.8, 0.2, 1))], [0, 0, 0], [1, 0, 0], mass=0.05)
-    for name, travel in (("drawer", DRAWER_TRAVEL), ("slider", SLIDER_TRAVEL), ("button", BUTTON_TRAVEL), ("switch", SWITCH_TRAVEL)):
-        p.changeDynamics(ids[name], 0, jointLowerLimit=0.0, jointUpperLimit=travel, physicsClientId=client)
-    # Joint friction: a weak velocity motor towards 0. The button's spring: a weak position motor towards 0.
-    for name, force in (("drawer", 3.0), ("slider", 3.0), ("switch", 1.0)):
-        p.setJointMotorControl2(ids[name], 0, p.VELOCITY_CONTROL, targetVelocity=0, force=force, physicsClientId=client)
-    p.setJointMotorControl2(ids["button"], 0, p.POSITION_CONTROL, targetPosition=0, force=3.0, physicsClientId=client)
+    for name, f in FIXTURES.items():
+        (bcol, bvis), (lcol, lvis) = _boxes(client, f.base), _boxes(client, [*f.link, f.handle])
+        ids[name] = p.createMultiBody(0, bcol, bvis, basePosition=[*layout[name], 0.0], linkMasses=[f.mass],
+                                      linkCollisionShapeIndices=[lcol], linkVisualShapeIndices=[lvis],
+                                      linkPositions=[f.origin], linkOrientations=[[0, 0, 0, 1]],
+                                      linkInertialFramePositions=[[0, 0, 0]], linkInertialFrameOrientations=[[0, 0, 0, 1]],
+                                      linkParentIndices=[0], linkJointTypes=[p.JOINT_PRISMATIC], linkJointAxis=[f.axis],
+                                      physicsClientId=client)
+    # Joint limits once every body is built: set between the builds, they change PyBullet's results.
+    for name, f in FIXTURES.items():
+        p.changeDynamics(ids[name], 0, jointLowerLimit=0.0, jointUpperLimit=f.travel, physicsClientId=client)
+        mode = p.POSITION_CONTROL if name == "button" else p.VELOCITY_CONTROL  # the button's motor is its spring
+        p.setJointMotorControl2(ids[name], 0, mode, targetPosition=0, targetVelocity=0, force=f.motor, physicsClientId=client)
     # The LED and the bulb are visual-only bodies (nothing can bump into them) beside their controls.
     (bx, by), (sx, sy) = layout["button"], layout["switch"]
     bulb_x, bulb_y = sx + 0.02, sy + np.sign(sy) * 0.07  # on a post beside the switch, on the table's outer side
@@ -278,8 +285,8 @@ def build_fixtures(client, layout):
 
 
 # The point of each fixture category where the DTM's grounding is taught to look (train.fixture_masks): the fixture
-# the task moves, at a part that never moves: (its SCENE_LAYOUTS key, the height of that part's top in m, as
-# build_fixtures makes them). The drawer's and the door's cabinets, the button's top, the switch's knob at mid-travel
+# the task moves, at a part that never moves: (its SCENE_LAYOUTS key, the height of that part's top in FIXTURES,
+# in m). The drawer's and the door's cabinets, the button's top, the switch's knob at mid-travel
 # (above its base's centre); a test checks each against PyBullet's segmentation mask.
 FIXTURE_ANCHORS = {"drawer": ("drawer", 0.10), "slider": ("slider", 0.11), "led": ("button", 0.05), "lightbulb": ("switch", 0.045)}
 
@@ -402,7 +409,7 @@ class TabletopEnv:
         self.fixtures = build_fixtures(c, self.layout)
         # Bodies that rest on or hang above the table never need contacts with it, which saves physics time.
         p.setCollisionFilterPair(self.robot, self.table, -1, -1, 0, physicsClientId=c)
-        for name in ("drawer", "slider", "button", "switch"):
+        for name in FIXTURES:
             p.setCollisionFilterPair(self.fixtures[name], self.table, 0, -1, 0, physicsClientId=c)
         self._set_fixture_state(sym)
         self.blocks = self._place_blocks(sym["block_rows"], rng)
@@ -417,10 +424,8 @@ class TabletopEnv:
         return self._obs(), {"initial_state": sym}
 
     def _set_fixture_state(self, sym):
-        c, f = self.client, self.fixtures
-        p.resetJointState(f["drawer"], 0, DRAWER_TRAVEL if sym["drawer"] == "open" else 0.0, physicsClientId=c)
-        p.resetJointState(f["slider"], 0, SLIDER_TRAVEL if sym["slider"] == "left" else 0.0, physicsClientId=c)
-        p.resetJointState(f["switch"], 0, SWITCH_TRAVEL if sym["lightbulb"] else 0.0, physicsClientId=c)
+        for name, at_travel in (("drawer", sym["drawer"] == "open"), ("slider", sym["slider"] == "left"), ("switch", sym["lightbulb"])):
+            p.resetJointState(self.fixtures[name], 0, FIXTURES[name].travel if at_travel else 0.0, physicsClientId=self.client)
         self.led, self.button_down, self.shown = int(sym["led"]), False, {}
         self._update_lights()
 
@@ -470,7 +475,7 @@ class TabletopEnv:
         if depth > BUTTON_TRIGGER and not self.button_down:
             self.led = 1 - self.led
         self.button_down = depth > BUTTON_TRIGGER / 2 if self.button_down else depth > BUTTON_TRIGGER
-        self.bulb = int(p.getJointState(self.fixtures["switch"], 0, physicsClientId=self.client)[0] > SWITCH_TRAVEL / 2)
+        self.bulb = int(p.getJointState(self.fixtures["switch"], 0, physicsClientId=self.client)[0] > FIXTURES["switch"].travel / 2)
         for name, on, rgba in (("led", self.led, (0.1, 1.0, 0.1, 1)), ("bulb", self.bulb, (1.0, 0.95, 0.3, 1))):
             if self.shown.get(name) != on:  # recolour only on a change
                 p.changeVisualShape(self.fixtures[name], -1, rgbaColor=rgba if on else DARK, physicsClientId=self.client)
@@ -517,13 +522,26 @@ class TabletopEnv:
 TRAVEL_Z = 0.14          # the grasp point travels at this height between fixtures (m)
 EXPERT_SPEED = 0.7       # action units per step: 1.4 cm per step, 28 cm/s, in straight lines
 REACHED_M = 0.004        # a waypoint counts as reached within this distance
-FINGER_HALF_Y = 0.025    # closed fingers' half width along y (AABB 0.030, which overstates by ~4 mm)
-FINGER_HALF_X = 0.0135   # the fingers' half thickness along x
-FINGER_TIP_BELOW = 0.009 # fingertips sit this far below the grasp point (measured on the button)
-BLOCK_REACH = BLOCK_HALF * (math.cos(BLOCK_YAW_RAD) + math.sin(BLOCK_YAW_RAD))  # a yawed cube's half extent
-PUSH_DISTANCE = 0.09     # how far the expert pushes a block (success at PUSH_SUCCESS)
 GRASP_HOLD = 2           # steps held after a grasp or release: fingers settle in one; a longer pause is unobservable
 OPEN, CLOSE = 1.0, -1.0
+# Where the grasp point, between the closed fingers, goes (m).
+FINGER_HALF_X = 0.0135   # the fingers' half thickness along x
+FINGER_HALF_Y = 0.025    # closed fingers' half width along y (AABB 0.030, which overstates by ~4 mm)
+FINGER_TIP_BELOW = 0.009 # fingertips sit this far below the grasp point (measured on the button)
+PUSH_GAP = 0.015         # a handle's push starts with the fingers this far from it
+STOP_SHORT = 0.005       # and ends with its joint this far short of the limit
+HOOK_BEHIND = 0.0275     # to open the drawer the fingers go down behind its bar, halfway along the 5.5 cm posts
+BAR_BELOW = 0.005        # the fingers meet the drawer's bar this far below its centre
+POST_IN, POST_UP = 0.01, 0.005  # and the door's post this far from its centre towards its tip, and above it
+KNOB_Z = 0.05            # and the switch's knob at this height, 5 mm above its centre
+HOVER, PRESS, RELEASE = 0.01, 0.014, 0.03  # fingertips above, into (past BUTTON_TRIGGER) and above the button's top
+PRESS_HOLD = 4           # steps the button is held in
+GRASP_Z, LIFT_Z = BLOCK_HALF + 0.003, 0.13  # a lift closes the fingers 3 mm above the cube's centre, then rises to 13 cm
+PUT_DOWN_Z = BLOCK_HALF + 0.004  # a lifted cube is let go from here: ~1 mm above the table
+BLOCK_GAP = 0.012        # a block's push starts with the fingers this far from the cube
+PUSH_Z = 0.022           # fingertips 13 mm above the table: push low, the cube must not tip
+BLOCK_REACH = BLOCK_HALF * (math.cos(BLOCK_YAW_RAD) + math.sin(BLOCK_YAW_RAD))  # a yawed cube's half extent
+PUSH_DISTANCE = 0.09     # how far the expert pushes a block (success at PUSH_SUCCESS)
 
 
 class Expert:
@@ -564,7 +582,7 @@ class Expert:
         e, plan = self.env.grasp_pose()[0], []
         held = self.env.held_block() is not None
         if held:
-            down = np.array([e[0], e[1], BLOCK_HALF + 0.004])
+            down = np.array([e[0], e[1], PUT_DOWN_Z])
             plan += [(down, CLOSE, 0), (down, OPEN, GRASP_HOLD)]
         # Rise with the fingers open after a put-down, so they do not grab the block again.
         plan.append((np.array([e[0], e[1], TRAVEL_Z]), OPEN if held else self.grip, 0))
@@ -577,46 +595,46 @@ class Expert:
         return [(above, self.grip, 0), (np.array(approach), self.grip, 0)] + act
 
     def _approach_and_act(self, name, s):
-        """Where to descend to, and the waypoints that do the task from there."""
-        L = self.env.layout
+        """Where to descend to, and the waypoints that do the task from there. A handle is pushed from the side away
+        from where it goes, from PUSH_GAP short of it until its joint is STOP_SHORT of the limit it goes to."""
+        L, far = self.env.layout, lambda fixture: FIXTURES[fixture].travel - STOP_SHORT   # near the upper limit
         if name.endswith("_drawer"):
-            bar = lambda q: L["drawer"][0] - q + DRAWER_BAR_X   # the handle bar's x at drawer position q
-            y, z = L["drawer"][1], DRAWER_BAR_Z - 0.005
+            (half, _, _), (bar_x, _, bar_z), _ = FIXTURES["drawer"].handle
+            bar = lambda q: L["drawer"][0] - q + bar_x   # the bar's centre x at drawer position q
+            y, z = L["drawer"][1], bar_z - BAR_BELOW
             if name == "open_drawer":  # hook the bar from behind, pull towards the robot
-                start, end = bar(s["drawer"]) + 0.0075 + 0.0275, bar(DRAWER_TRAVEL - 0.005) + 0.0075 + FINGER_HALF_X
+                start, end = bar(s["drawer"]) + half + HOOK_BEHIND, bar(far("drawer")) + half + FINGER_HALF_X
             else:                       # push the bar from the robot's side
-                start, end = bar(s["drawer"]) - 0.0075 - FINGER_HALF_X - 0.015, bar(0.005) - 0.0075 - FINGER_HALF_X
+                start, end = bar(s["drawer"]) - half - FINGER_HALF_X - PUSH_GAP, bar(STOP_SHORT) - half - FINGER_HALF_X
             return (start, y, z), [(np.array([end, y, z]), CLOSE, 0)]
         if name.startswith("move_slider"):
-            post = lambda q: L["slider"][1] + 0.10 - q   # the handle post's y at door position q
-            x, z, side = L["slider"][0] + SLIDER_POST_X - 0.01, SLIDER_POST_Z + 0.005, 0.01 + FINGER_HALF_Y
-            if name.endswith("left"):
-                start, end = post(s["slider"]) + side + 0.015, post(SLIDER_TRAVEL - 0.005) + side
-            else:
-                start, end = post(s["slider"]) - side - 0.015, post(0.005) - side
+            (_, half, _), (post_x, _, post_z), _ = FIXTURES["slider"].handle
+            post = lambda q: L["slider"][1] + FIXTURES["slider"].origin[1] - q   # the post's centre y at door position q
+            x, z, side = L["slider"][0] + post_x - POST_IN, post_z + POST_UP, half + FINGER_HALF_Y
+            sign, goal = (1.0, far("slider")) if name.endswith("left") else (-1.0, STOP_SHORT)   # left is -y: from the +y side
+            start, end = post(s["slider"]) + sign * side + sign * PUSH_GAP, post(goal) + sign * side
             return (x, start, z), [(np.array([x, end, z]), CLOSE, 0)]
-        if name.endswith("_led"):       # press the button (top at z = 0.05) by 14 mm, hold 4 steps, let it go
-            (bx, by), top = L["button"], 0.05 + FINGER_TIP_BELOW
-            return (bx, by, top + 0.01), [(np.array([bx, by, top - 0.014]), CLOSE, 4),
-                                          (np.array([bx, by, top + 0.03]), CLOSE, 0)]
+        if name.endswith("_led"):       # press the button, hold it PRESS_HOLD steps, let it go
+            (_, _, half), (_, _, centre), _ = FIXTURES["button"].handle
+            (bx, by), top = L["button"], centre + half + FINGER_TIP_BELOW   # the grasp point with the fingertips on the top
+            return (bx, by, top + HOVER), [(np.array([bx, by, top - PRESS]), CLOSE, PRESS_HOLD),
+                                          (np.array([bx, by, top + RELEASE]), CLOSE, 0)]
         if name.endswith("_lightbulb"):
-            knob = lambda q: L["switch"][0] + q - 0.03   # the knob's centre x at switch position q
-            y, z, side = L["switch"][1], 0.05, 0.012 + FINGER_HALF_X
-            if name.startswith("turn_on"):
-                start, end = knob(s["switch"]) - side - 0.015, knob(SWITCH_TRAVEL - 0.005) - side
-            else:
-                start, end = knob(s["switch"]) + side + 0.015, knob(0.005) + side
-            return (start, y, z), [(np.array([end, y, z]), CLOSE, 0)]
+            (half, _, _), (knob_x, _, _), _ = FIXTURES["switch"].handle
+            knob = lambda q: L["switch"][0] + q + knob_x   # the knob's centre x at switch position q
+            y, side = L["switch"][1], half + FINGER_HALF_X
+            sign, goal = (-1.0, far("switch")) if name.startswith("turn_on") else (1.0, STOP_SHORT)   # on is +x: from the -x side
+            start, end = knob(s["switch"]) + sign * side + sign * PUSH_GAP, knob(goal) + sign * side
+            return (start, y, KNOB_Z), [(np.array([end, y, KNOB_Z]), CLOSE, 0)]
         colour = name.split("_")[1]
         bx, by, _ = s["blocks"][colour]["pos"]
         if name.startswith("lift"):
-            grasp = np.array([bx, by, BLOCK_HALF + 0.003])
-            return grasp, [(grasp, CLOSE, GRASP_HOLD), (np.array([bx, by, 0.13]), CLOSE, 0)]
+            grasp = np.array([bx, by, GRASP_Z])
+            return grasp, [(grasp, CLOSE, GRASP_HOLD), (np.array([bx, by, LIFT_Z]), CLOSE, 0)]
         side = BLOCK_REACH + FINGER_HALF_Y
         sign = 1.0 if name.endswith("left") else -1.0   # left is -y: start on the +y side
-        z = 0.022  # fingertips 13 mm above the table: push low, the cube must not tip
-        start, end = by + sign * (side + 0.012), by - sign * (PUSH_DISTANCE - side)
-        return (bx, start, z), [(np.array([bx, end, z]), CLOSE, 0)]
+        start, end = by + sign * (side + BLOCK_GAP), by - sign * (PUSH_DISTANCE - side)
+        return (bx, start, PUSH_Z), [(np.array([bx, end, PUSH_Z]), CLOSE, 0)]
 
 
 # 6. the subtask loop, demonstrations --------------------------------------------------------------------

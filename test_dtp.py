@@ -8,6 +8,10 @@ import numpy as np
 import pytest
 import torch
 
+# One thread: the suite's time and its numbers do not depend on the host's cores or on what else runs there.
+torch.set_num_threads(1)
+os.environ["OMP_NUM_THREADS"] = "1"  # and in the subprocesses the tests start
+
 
 # ==== sim ====
 import pybullet  # noqa: E402
@@ -17,8 +21,8 @@ from dtm import project_points  # noqa: E402
 
 def symbolic_state(s):
     """The symbolic state (as in a sim.Chain) that a scene state from env.scene_state() is in."""
-    sym = {"drawer": "open" if s["drawer"] > sim.DRAWER_TRAVEL / 2 else "closed",
-           "slider": "left" if s["slider"] > sim.SLIDER_TRAVEL / 2 else "right", "led": s["led"], "lightbulb": s["lightbulb"]}
+    sym = {"drawer": "open" if s["drawer"] > sim.FIXTURES["drawer"].travel / 2 else "closed",
+           "slider": "left" if s["slider"] > sim.FIXTURES["slider"].travel / 2 else "right", "led": s["led"], "lightbulb": s["lightbulb"]}
     for colour, b in s["blocks"].items():
         sym[f"{colour}_block"] = "lifted" if b["grasped"] and b["pos"][2] > sim.BLOCK_HALF + sim.LIFT_SUCCESS / 2 else "table"
     return sym
@@ -1008,47 +1012,65 @@ class _Recorder:
         self.fed.append(traj)
 
 
-def test_remaining_plan_follows_the_gripper_forward_along_the_plan():
-    from evaluate import PLAN_WINDOW, remaining_plan
+def _step_from(plan, progress, p_t, opening, deepest=np.inf):
+    """One PlanFollower.step along `plan` from the place `progress` (a fractional index), the gripper now at p_t with
+    the fingers `opening` m apart, having been down to height `deepest` since the plan was made. Returns
+    (p_{t:T}, the gripper's new place)."""
+    from evaluate import PlanFollower
+    follower = PlanFollower(plan)
+    follower.progress, follower.deepest = progress, deepest
+    rest = follower.step(np.asarray(p_t), opening)
+    return rest, follower.progress
+
+
+def test_the_plan_follower_follows_the_gripper_forward_along_the_plan():
+    from evaluate import PlanFollower
     # A straight level plan along u, 11 points 0.1 apart; the gripper, at index 1 so far, is 0.03 off it, level with
     # index 2.2. Points are (u, v, h): pixel and height.
     line = np.stack([np.linspace(-0.5, 0.5, 11), np.zeros(11), np.zeros(11)], -1)
-    rest, progress = remaining_plan(line, 1.0, np.array([-0.28, 0.03, 0.0]), 0.0, 0.0)
+    rest, progress = _step_from(line, 1.0, [-0.28, 0.03, 0.0], 0.0)
     assert progress == pytest.approx(2.25, abs=0.07)  # candidates are 1/8 point apart
-    assert rest.shape == (11, 3) and np.allclose(rest[0], [-0.28, 0.03, 0.0])  # p_t first, as in the labels
+    assert rest.shape == (11, 3) and rest.dtype == np.float32 and np.allclose(rest[0], [-0.28, 0.03, 0.0])  # p_t first
     assert np.allclose(rest[-1], [0.5, 0.0, 0.0]) and np.allclose(rest[1:, 1:], 0.0)
     assert np.all(np.diff(rest[1:, 0]) > 0)  # the rest of the plan, in order, evenly spaced in time
     assert np.allclose(np.diff(rest[1:, 0]), (0.5 - rest[1, 0]) / 9, atol=1e-6)
-    # It advances at most PLAN_WINDOW points a step, even when the gripper is level with a point further on.
-    assert remaining_plan(line, 0.0, line[8], 0.0, 0.0)[1] == PLAN_WINDOW
+    # It advances at most WINDOW points a step, even when the gripper is level with a point further on.
+    assert _step_from(line, 0.0, line[8], 0.0)[1] == PlanFollower.WINDOW == 2.0
     # The gripper never moves backwards along the plan, even when it is back at the start.
-    _, again = remaining_plan(line, progress, np.array([-0.5, 0.0, 0.0]), 0.0, 0.0)
+    _, again = _step_from(line, progress, [-0.5, 0.0, 0.0], 0.0)
     assert again == progress
     # Pressing a button: straight down (indices 0-5), then back up through the same points (5-10). Near the
     # start, the gripper is on the way down, not almost done (index 9 is as near, but out of the window).
     press = np.stack([np.zeros(11), np.zeros(11), np.r_[np.linspace(0, -0.5, 6), np.linspace(-0.4, 0, 5)]], -1)
-    rest, progress = remaining_plan(press, 0.0, np.array([0.0, 0.0, -0.1]), 0.0, -0.1)
+    rest, progress = _step_from(press, 0.0, [0.0, 0.0, -0.1], 0.0)
     assert progress == pytest.approx(1.0) and np.allclose(rest[-1], 0.0)
     assert rest[:, 2].min() < -0.4  # the rest still goes down to the button (resampled, so not exactly -0.5)
     # Nearly down (h = -0.4), the nearest point in the window is on the way up (index 6): a gripper that has not been
     # down at the plan's lowest point (index 5) is held before it, and fed the rest of the press.
-    rest, progress = remaining_plan(press, 4.5, np.array([0.0, 0.0, -0.4]), 0.0, -0.4)
+    rest, progress = _step_from(press, 4.5, [0.0, 0.0, -0.4], 0.0)
     assert progress <= 5.0 and rest[:, 2].min() < -0.45
     # Once it has been down there (deepest -0.5), it follows the way back up.
-    assert remaining_plan(press, 5.0, np.array([0.0, 0.0, -0.4]), 0.0, -0.5)[1] == pytest.approx(6.0)
+    assert _step_from(press, 5.0, [0.0, 0.0, -0.4], 0.0, deepest=-0.5)[1] == pytest.approx(6.0)
 
 
 def test_a_gripper_that_can_go_no_lower_is_let_past_the_plans_lowest_point():
     """A slider's plan by hand (points (u, v, h)): along at h = 0 (points 0-3), down to the handle (4), a dip below it
     (5, h = -0.3: the plan is too low, as a DTM's can be), then the slide along u at the handle's -0.2
-    (6-10). The gripper, closed, cannot go below -0.2. remaining_plan holds its place at the dip until it is down
-    there or `stalled`; PolicyAgent calls it stalled after STALL_STEPS steps held there without going STALL_M lower."""
-    from evaluate import PolicyAgent, STALL_STEPS, remaining_plan
+    (6-10). The gripper, closed, cannot go below -0.2. PlanFollower holds its place at the dip until it is down
+    there or stalled: held there STALL_STEPS steps without going STALL_M lower."""
+    from evaluate import PlanFollower, PolicyAgent
+    STALL_STEPS = PlanFollower.STALL_STEPS
     u = np.linspace(-0.5, 0.5, 11)
     plan = np.stack([u, np.zeros(11), np.r_[np.zeros(4), -0.2, -0.3, np.full(5, -0.2)]], -1)  # (11, 3)
     stuck = np.array([u[5] + 0.05, 0.0, -0.2])                      # beside the dip, nearer point 6 than 5
-    assert remaining_plan(plan, 5.0, stuck, 0.0, -0.2)[1] == 5.0   # not yet down: held at the dip
-    assert remaining_plan(plan, 5.0, stuck, 0.0, -0.2, stalled=True)[1] == pytest.approx(5.75, abs=0.07)
+    assert _step_from(plan, 5.0, stuck, 0.0)[1] == 5.0              # not yet down: held at the dip
+    follower, places = PlanFollower(plan), []
+    follower.progress = 5.0
+    for _ in range(STALL_STEPS + 1):                                # stuck there, never going lower
+        follower.step(stuck, 0.0)
+        places.append(follower.progress)
+    assert places[:STALL_STEPS] == [5.0] * STALL_STEPS              # held STALL_STEPS steps, then stalled:
+    assert places[STALL_STEPS] == pytest.approx(5.75, abs=0.07)     # let past to the point nearest it
     agent = PolicyAgent(_Recorder(), sim.Camera(64), lambda *_: plan)
     agent.reset("move_slider_right", "move the slider right")
     agent.gripper_point = lambda obs: obs["point"]                  # the gripper's point, given by hand here
@@ -1056,7 +1078,8 @@ def test_a_gripper_that_can_go_no_lower_is_let_past_the_plans_lowest_point():
     for point in list(plan[:5]) + [stuck] * (STALL_STEPS + 3):      # along the plan, then stuck at the handle
         agent.act({"point": np.array(point), "rgb_static": None, "rgb_gripper": None,
                    "state": np.array([0, 0, 0, 0, 0, 0, 0.0], np.float32)})
-        places.append(agent.progress)
+        places.append(agent.follower.progress)                      # the agent's follower counts the stall
+    assert agent.plan is plan                                       # made once, at the first step
     held = [i for i, p in enumerate(places) if p >= 4.75]           # steps its place was at the dip or beyond
     first_past = next(i for i, p in enumerate(places) if p > 5.0)
     assert all(places[i] <= 5.0 for i in range(held[0], held[0] + STALL_STEPS))  # held STALL_STEPS steps
@@ -1064,30 +1087,30 @@ def test_a_gripper_that_can_go_no_lower_is_let_past_the_plans_lowest_point():
 
 
 def test_an_open_gripper_is_never_handed_the_ascent_of_a_lift():
-    from evaluate import remaining_plan
+    from evaluate import PlanFollower
     # A lift by hand, points (u, v, h): across along u (points 0-6), down (6-9), held while the fingers close (9-10:
     # the same point), back up through nearly the same points (10-13, 0.01 to the side). h: 0.1 = 1.25 cm.
     u = np.r_[np.linspace(-0.6, 0.0, 7), np.zeros(4), np.full(3, 0.01)]
     h = np.r_[np.zeros(7), -0.1, -0.2, -0.3, -0.3, -0.2, -0.1, 0.0]
     lift = np.stack([u, np.zeros(14), h], -1)  # (14, 3); its lowest point, the grasp, is index 9
-    progress, places = 0.0, []
+    follower, places = PlanFollower(lift), []
     for gripper in np.stack([np.r_[np.linspace(-0.6, 0.0, 7), np.zeros(3), np.full(3, 0.01)], np.zeros(13),  # along,
                              np.r_[np.zeros(7), -0.05, -0.1, -0.15, -0.2, -0.2, -0.2]], -1):  # down, stuck 1.25 cm above
-        rest, progress = remaining_plan(lift, progress, gripper, 0.08, gripper[2])
-        places.append(progress)
-        assert progress <= 9.0 and rest[1:, 2].min() <= -0.29  # the rest always goes down to the grasp first
+        rest = follower.step(gripper, 0.08)  # open
+        places.append(follower.progress)
+        assert follower.progress <= 9.0 and rest[1:, 2].min() <= -0.29  # the rest always goes down to the grasp first
     assert places[-1] == pytest.approx(8.0, abs=0.07)  # on the descent, level with the gripper (index 8 is h = -0.2)
     # Held at the grasp (index 9), the plan point nearest that gripper is on the ascent (index 11): without the gate
     # it would be handed the ascent.
-    assert remaining_plan(lift, 9.0, np.array([0.01, 0.0, -0.2]), 0.05, -0.3)[1] == pytest.approx(11.0, abs=0.07)
+    assert _step_from(lift, 9.0, [0.01, 0.0, -0.2], 0.05, deepest=-0.3)[1] == pytest.approx(11.0, abs=0.07)
     # Fingers closed on the block (0.05 m) 1.25 cm above the plan's grasp: the grasp is done, the ascent follows. Closed
     # on nothing (0.0 m) that high, it has not been down yet: held at the grasp.
-    assert remaining_plan(lift, 9.0, np.array([0.01, 0.0, -0.2]), 0.05, -0.2)[1] == pytest.approx(11.0, abs=0.07)
-    assert remaining_plan(lift, 9.0, np.array([0.01, 0.0, -0.2]), 0.0, -0.2)[1] == 9.0
+    assert _step_from(lift, 9.0, [0.01, 0.0, -0.2], 0.05)[1] == pytest.approx(11.0, abs=0.07)
+    assert _step_from(lift, 9.0, [0.01, 0.0, -0.2], 0.0)[1] == 9.0
     # A plan that wiggles back along u at its start (as DTM plans do) still holds an open gripper only at the grasp.
     wiggle = lift.copy()
     wiggle[1, 0] = -0.65
-    assert remaining_plan(wiggle, 1.0, lift[3], 0.08, 0.0)[1] == pytest.approx(3.0)
+    assert _step_from(wiggle, 1.0, lift[3], 0.08)[1] == pytest.approx(3.0)
     # PolicyAgent reads the gate from the observed opening: open (0.08 m) holds it, closed on a block (0.05 m) not.
     from evaluate import PolicyAgent
 
@@ -1098,16 +1121,16 @@ def test_an_open_gripper_is_never_handed_the_ascent_of_a_lift():
         for point in lift[1:]:  # the gripper goes along the plan, a point per step
             agent.act({"point": np.array(point), "rgb_static": None, "rgb_gripper": None,
                        "state": np.array([0, 0, 0, 0, 0, 0, opening], np.float32)})
-        assert agent.progress <= most and (agent.progress > 9.0) == (opening < 0.07)
+        assert agent.follower.progress <= most and (agent.follower.progress > 9.0) == (opening < 0.07)
     # Closed at the grasp, it is handed the ascent: from there on, only up.
-    rest, progress = remaining_plan(lift, 9.0, np.array([0.01, 0.0, -0.2]), 0.05, -0.3)
+    rest, progress = _step_from(lift, 9.0, [0.01, 0.0, -0.2], 0.05, deepest=-0.3)
     assert progress == pytest.approx(11.0, abs=0.07) and np.all(np.diff(rest[1:, 2]) >= -1e-6)
 
 
 def test_the_policy_is_fed_at_test_time_what_it_was_trained_on():
     """An expert's recorded run, as the demonstrations record it: what training feeds the policy at step t (the label
     p_{t:T}, dtm.make_labels) and what PolicyAgent feeds it at test time in the same state (the plan made at the first
-    step, followed by remaining_plan) agree, for a lift (down, grasp, up), a push and a button press (down, up)."""
+    step, followed by its PlanFollower) agree, for a lift (down, grasp, up), a push and a button press (down, up)."""
     from evaluate import PolicyAgent
 
     env = sim.TabletopEnv("A")
@@ -1342,8 +1365,8 @@ def test_diagnosis_picks_chains_by_their_first_task():
     assert diagnose.first_tasks("", 3) == [0, 1, 2]
     with pytest.raises(SystemExit):  # a prefix no task has would search for ever
         diagnose.main(["--only", "lifts"])
-    picked = diagnose.per_category(3, diagnose.VALIDATION_SEED_OFFSET)  # 3 first subtasks of every category
-    categories = [sim.TASKS[sim.sample_chain(diagnose.VALIDATION_SEED_OFFSET + i).tasks[0]].category for i in picked]
+    picked = diagnose.per_category(3, sim.VALIDATION_SEED_OFFSET)  # 3 first subtasks of every category
+    categories = [sim.TASKS[sim.sample_chain(sim.VALIDATION_SEED_OFFSET + i).tasks[0]].category for i in picked]
     assert picked == sorted(picked) and sorted(categories) == sorted(sim.CATEGORIES * 3)
 
 
@@ -1407,15 +1430,15 @@ def _result(row, policy, seed, rates, avg_len, scene="A"):
 
 def test_the_results_table_is_built_from_result_files(tmp_path):
     import json
-    import evaluate
+    table2 = _tool("table2")
     files = []
     for name, r in {"dtp_s0": _result("A-A", "dtp", 0, [0.8, 0.6, 0.4, 0.2, 0.1], 2.1),
                     "dtp_s1": _result("A-A", "dtp", 1, [0.6, 0.4, 0.2, 0.1, 0.0], 1.3),
                     "baseline_s0": _result("A-A", "baseline", 0, [0.3, 0.1, 0.0, 0.0, 0.0], 0.4)}.items():
         files.append(tmp_path / f"{name}.json")
         files[-1].write_text(json.dumps(r))
-    groups = evaluate.load_results(files)
-    table = evaluate.results_table(groups).splitlines() + evaluate.results_details(groups).splitlines()
+    groups = table2.load_results(files)
+    table = table2.results_table(groups).splitlines() + table2.results_details(groups).splitlines()
     # by hand: the mean over the two seeds, their min-max in brackets; a single seed's value alone
     assert "| DTP (no pre-training) | 40 chains, A -> A | 0, 1 | 0.700 (0.600-0.800) | 0.500 (0.400-0.600) | " \
            "0.300 (0.200-0.400) | 0.150 (0.100-0.200) | 0.050 (0.000-0.100) | 1.70 (1.30-2.10) |" in table
@@ -1425,14 +1448,14 @@ def test_the_results_table_is_built_from_result_files(tmp_path):
     assert "A-A: DTP Avg. Len. 1.70 / baseline 0.40 = 4.25x" in table
     assert "| DTP (no pre-training) | A-A, A | 0.38 |" in table  # lift: 1/4 and 2/4 -> 0.375
     assert any(line.startswith("| DTP (the paper's) | ABC -> D | - | 0.869 ") for line in table)  # quoted for scale
-    assert evaluate.main(["--table", *map(str, files), "--figure", str(tmp_path / "t.png")])
+    assert table2.main(["--table", *map(str, files), "--figure", str(tmp_path / "t.png")])
     assert (tmp_path / "t.png").stat().st_size > 0
     (tmp_path / "other.json").write_text(json.dumps({**_result("A-A", "dtp", 2, [0.5] * 5, 2.5), "preset": "table2"}))
     with pytest.raises(SystemExit, match="presets table2, tiny; give one preset's files"):
-        evaluate.main(["--table", *map(str, files), str(tmp_path / "other.json")])
+        table2.main(["--table", *map(str, files), str(tmp_path / "other.json")])
     (tmp_path / "bad.json").write_text('{"row": "A-A"}')
     with pytest.raises(SystemExit, match="bad.json is not a result file"):
-        evaluate.main(["--table", str(tmp_path / "bad.json")])
+        table2.main(["--table", str(tmp_path / "bad.json")])
 
 
 def test_table2_rows_plan_the_papers_settings():
@@ -1507,24 +1530,24 @@ def test_table2_writes_results_the_table_reads(tmp_path):
     assert sorted(os.path.basename(p) for p in paths) == ["expert_D.json", "tiny_ABC-D_dtp_expert_path_s1.json",
                                                           "tiny_ABC-D_dtp_s1.json"]
     assert "chains" not in json.loads(open(paths[0]).read())  # small files: no per-chain lists
-    table = evaluate.results_table(evaluate.load_results(paths))
+    table = table2.results_table(table2.load_results(paths))
     assert "| DTP (no pre-training) | 120 chains, ABC -> D | 1 | 0.500 | 0.200 | 0.100 | 0.000 | 0.000 | 0.80 |" in table
     assert "| DTP given the expert's path (first subtasks) | 120 chains, ABC -> D | 1 | 0.700 | - | - | - | - | - |" in table
     assert "| scripted expert (upper bound) | -> D | - | 1.000 |" in table
-    first = evaluate.results_details(evaluate.load_results(paths)).splitlines()
+    first = table2.results_details(table2.load_results(paths)).splitlines()
     assert "| DTP (no pre-training) | ABC-D, D | 50/100 |" in first  # the chains' first subtasks: 50 of 100 lifts
     assert "| DTP given the expert's path (first subtasks) | ABC-D, D | 1/2 |" in first  # its own per_category
 
 
 def test_the_readme_table_is_the_table_command_on_docs_results():
     import glob
-    import evaluate
+    table2 = _tool("table2")
     here = os.path.dirname(os.path.abspath(__file__))
     readme = open(os.path.join(here, "README.md")).read()
-    start, end = "<!-- table2: python evaluate.py --table docs/results/tiny_*.json docs/results/expert_*.json -->", \
+    start, end = "<!-- table2: python tools/table2.py --table docs/results/tiny_*.json docs/results/expert_*.json -->", \
         "<!-- /table2 -->"
     assert start in readme and end in readme, "the README's results table lost its markers"
     shown = readme.split(start)[1].split(end)[0].strip()
     files = sorted(glob.glob(os.path.join(here, "docs", "results", "tiny_*.json"))) + \
         sorted(glob.glob(os.path.join(here, "docs", "results", "expert_*.json")))
-    assert shown == evaluate.results_table(evaluate.load_results(files)), "rebuild the README's table from docs/results/"
+    assert shown == table2.results_table(table2.load_results(files)), "rebuild the README's table from docs/results/"

@@ -291,6 +291,103 @@ def augment(rgb, index, tokens, table, fixture, colours, colour_tokens, generato
     return repaint_table(rgb, table, paint), tokens, named | fixture, rgb  # nor the table which scene
 
 
+def prepare_dtm_data(demos, config, device):
+    """Stage 1's data, computed once: the labels, the split by chain and the per-frame inputs of `dtm_batch`, on
+    `device`. demos: sim.load_demonstrations' dict. Returns a dict: ntraj (T, N, 3) numpy labels p_{t:T}; frame_seg
+    (T,) numpy segment of each frame; train, val (numpy frame indices) and val_chains; vocab; and the tensors rgb
+    (T, 3, I, I) uint8, blocks (T, I, I) uint8 (`frame_blocks`), tokens (S, L), table (S, 3) and fixture (S, I, I)
+    per segment, colours (C, 3) and colour_tokens (C,) for `augment`."""
+    seg_start, seg_end = demos["seg_start"], demos["seg_end"]
+    frame_seg = np.repeat(np.arange(len(seg_start)), seg_end - seg_start)  # (T,) segment of each frame
+    chains = np.unique(demos["seg_chain"])
+    if len(chains) < 2:
+        raise SystemExit(f"error: the demonstrations hold {len(chains)} chain(s); need >= 2 to hold some out (raise --n_chains)")
+    val_chains = chains[-max(1, round(config.val_fraction * len(chains))):]  # the last chains: never trained on
+    is_val = np.isin(demos["seg_chain"][frame_seg], val_chains)  # (T,)
+    vocab = dtm_vocabulary(demos)
+    colours = torch.tensor([rgba[:3] for rgba in sim.BLOCK_COLOURS.values()])  # (C, 3)
+    ntraj = dtm.make_labels(demos["ee_xyz"], seg_start, seg_end, demos["intrinsics"], demos["extrinsics"],
+                            config.image_size, config.n_points)  # (T, N, 3)
+    tensors = {"rgb": torch.from_numpy(demos["rgb_static"]).permute(0, 3, 1, 2),  # (T, 3, I, I) uint8
+               "blocks": frame_blocks(demos["rgb_static"], colours),  # (T, I, I) uint8
+               "ntraj_t": torch.from_numpy(ntraj), "frame_seg_t": torch.from_numpy(frame_seg),  # (T, N, 3), (T,)
+               "tokens": torch.stack([vocab.encode(str(s)) for s in demos["seg_instruction"]]),  # (S, L)
+               "table": torch.tensor([sim.SCENE_LAYOUTS[str(s)]["table"][:3] for s in demos["seg_scene"]]),  # (S, 3)
+               "fixture": fixture_masks(demos["seg_scene"], demos["seg_task"], demos["task_names"], demos["intrinsics"],
+                                        demos["extrinsics"], config.image_size),  # (S, I, I)
+               "colours": colours, "colour_tokens": torch.stack([vocab.encode(c)[0] for c in sim.BLOCK_COLOURS])}  # (C,)
+    return {"ntraj": ntraj, "frame_seg": frame_seg, "train": np.flatnonzero(~is_val), "val": np.flatnonzero(is_val),
+            "val_chains": val_chains, "vocab": vocab, **{k: v.to(device) for k, v in tensors.items()}}
+
+
+def dtm_batch(data, idx, generator=None):
+    """Frames idx of `prepare_dtm_data`'s data -> rgb (B, 3, I, I) in [0, 1], tokens (B, L), ntraj (B, N, 3); with a
+    generator, the training batch: `augment`ed, and also named (B, I, I) and own (B, 3, I, I)."""
+    idx = torch.as_tensor(idx, device=data["rgb"].device)
+    seg = data["frame_seg_t"][idx]  # (B,)
+    rgb, tokens, ntraj = data["rgb"][idx].float() / 255.0, data["tokens"][seg], data["ntraj_t"][idx]
+    if generator is None:
+        return rgb, tokens, ntraj
+    rgb, tokens, named, own = augment(rgb, data["blocks"][idx], tokens, data["table"][seg], data["fixture"][seg],
+                                      data["colours"], data["colour_tokens"], generator)
+    return rgb, tokens, ntraj, named, own
+
+
+def held_out_frames(demos, data, config):
+    """The held-out frames validation (val_pick) and the final table (eval_pick) use, and the mean training trajectory
+    of each eval_pick frame's task (F, N, 3) numpy, one of the table's baselines (so only tasks seen in training)."""
+    rng = np.random.default_rng(config.seed)
+    val_pick = np.sort(rng.choice(data["val"], min(config.val_frames, len(data["val"])), replace=False))
+    frame_task, train_idx = demos["seg_task"][data["frame_seg"]], data["train"]  # (T,)
+    mean_traj = {task: data["ntraj"][train_idx[frame_task[train_idx] == task]].mean(0) for task in np.unique(frame_task[train_idx])}
+    table_idx = data["val"][np.isin(frame_task[data["val"]], list(mean_traj))]
+    eval_pick = np.sort(rng.choice(table_idx, min(config.eval_frames, len(table_idx)), replace=False))
+    task_mean = np.stack([mean_traj[t] for t in frame_task[eval_pick]]) if len(eval_pick) else None
+    return val_pick, eval_pick, task_mean, len(data["val"]) - len(table_idx)
+
+
+def save_label_figure(demos, data, config):
+    """runs/dtm_labels.png: the labels of two training segments at four moments each (p_{t:T} shrinks to the end)."""
+    seg_start, seg_end, frame_seg = demos["seg_start"], demos["seg_end"], data["frame_seg"]
+    shown = [int(start + f * (end - 1 - start)) for start, end in zip(seg_start[:2], seg_end[:2]) for f in (0, 0.33, 0.66, 0.9)]
+    save_trajectory_grid(os.path.join("runs", "dtm_labels.png"), demos["rgb_static"][shown],
+                         [f"{demos['seg_instruction'][frame_seg[t]]}, t={t - seg_start[frame_seg[t]]}" for t in shown],
+                         data["ntraj"][shown], np.zeros((len(shown), 0)),
+                         f"labels p_{{t:T}}: end-effector pixels from t to the subtask's end, N={config.n_points} points")
+
+
+def save_sample_figure(model, demos, data, config):
+    """runs/dtm_samples.png: three DDIM samples at each of the first 8 held-out subtask starts, with the heat map."""
+    show = [int(demos["seg_start"][s]) for s in np.flatnonzero(np.isin(demos["seg_chain"], data["val_chains"]))[:8]]
+    rgb, tokens, ntraj = dtm_batch(data, show)
+    samples = torch.stack([model.sample(rgb, tokens, method="ddim", steps=config.ddim_steps,
+                                        generator=torch.Generator(device=rgb.device).manual_seed(seed))
+                           for seed in range(3)], 1)  # (F, 3, N, 3)
+    _, _, ends, heat = model.condition(rgb, tokens)  # end (F, 3), heat map (F, I, I)
+    save_trajectory_grid(os.path.join("runs", "dtm_samples.png"), demos["rgb_static"][show],
+                         [str(demos["seg_instruction"][data["frame_seg"][t]]) for t in show], ntraj.cpu(), samples.cpu(),
+                         "DTM: generated p_{t:T} (DDIM, one colour per noise seed) vs. true (white), held-out frames;\n"
+                         "cyan: where the instruction's word points (WordGrounding's heat map), x: the predicted end",
+                         heat=heat.cpu(), ends=ends.cpu())
+
+
+def dtm_step(model, ema_model, optimiser, schedule, batch, step, config):
+    """One optimiser step of Eq. (6) on a training batch (`dtm_batch` with a generator), then the weights' moving
+    average; returns the loss."""
+    rgb, tokens, ntraj, named, own = batch
+    loss = model.loss(rgb, tokens, ntraj, named=named, colour_rgb=own)
+    check_finite(step, {"loss": loss})
+    optimiser.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+    optimiser.step()
+    schedule.step()
+    decay = min(config.ema, (1 + step) / (10 + step))  # EMA decay warm-up (Diffusion Policy's EMAModel): forget the init
+    with torch.no_grad():  # one call for all tensors: ema <- ema + (1 - decay) (weights - ema)
+        torch._foreach_lerp_(list(ema_model.parameters()), list(model.parameters()), 1.0 - decay)
+    return loss.item()
+
+
 def train_dtm(preset, overrides, device, resume=False):
     """Stage 1: label the demonstrations, train the DTM (Eq. 6), compare it with baselines, save it; returns the table."""
     if preset not in dtm.DTM_PRESETS:
@@ -303,46 +400,13 @@ def train_dtm(preset, overrides, device, resume=False):
     path = config.data or os.path.join("data", f"demos_{preset}.npz")
     demos = load_or_collect_demos(path, n_chains=config.n_chains, scenes=config.scenes, image_size=config.image_size,
                                   gripper_size=config.gripper_size)
-    seg_start, seg_end = demos["seg_start"], demos["seg_end"]
-    ntraj_all = dtm.make_labels(demos["ee_xyz"], seg_start, seg_end, demos["intrinsics"], demos["extrinsics"],
-                                config.image_size, config.n_points)  # (T, N, 3)
-    frame_seg = np.repeat(np.arange(len(seg_start)), seg_end - seg_start)  # (T,) segment of each frame
-    chains = np.unique(demos["seg_chain"])
-    if len(chains) < 2:
-        raise SystemExit(f"error: {path} holds {len(chains)} chain(s); need >= 2 to hold some out (raise --n_chains)")
-    val_chains = chains[-max(1, round(config.val_fraction * len(chains))):]  # the last chains: never trained on
-    is_val = np.isin(demos["seg_chain"][frame_seg], val_chains)  # (T,)
-    train_idx, val_idx = np.flatnonzero(~is_val), np.flatnonzero(is_val)
-    vocab = dtm_vocabulary(demos)
-    colours = torch.tensor([rgba[:3] for rgba in sim.BLOCK_COLOURS.values()], device=device)  # (C, 3)
-    colour_tokens = torch.stack([vocab.encode(c)[0] for c in sim.BLOCK_COLOURS]).to(device)   # (C,) the words' ids
-    rgb_all = torch.from_numpy(demos["rgb_static"]).permute(0, 3, 1, 2).to(device)  # (T, 3, I, I) uint8
-    index_all = frame_blocks(demos["rgb_static"], colours.cpu()).to(device)  # (T, I, I) uint8
-    table_of = torch.tensor([sim.SCENE_LAYOUTS[str(s)]["table"][:3] for s in demos["seg_scene"]], device=device)  # (S, 3)
-    tokens_seg = torch.stack([vocab.encode(str(s)) for s in demos["seg_instruction"]]).to(device)  # (S, L)
-    fixture_of = fixture_masks(demos["seg_scene"], demos["seg_task"], demos["task_names"], demos["intrinsics"],
-                               demos["extrinsics"], config.image_size).to(device)  # (S, I, I)
-    ntraj_t, frame_seg_t = torch.from_numpy(ntraj_all).to(device), torch.from_numpy(frame_seg).to(device)  # (T, N, 3), (T,)
-    print(f"data: {path}: {len(ntraj_all)} frames, {len(seg_start)} segments, {len(chains)} chains; train {len(train_idx)} "
-          f"frames, held out {len(val_idx)} frames of {len(val_chains)} chains; vocabulary {len(vocab)} words")
-
-    def batch(idx):
-        idx = torch.as_tensor(idx, device=device)
-        return rgb_all[idx].float() / 255.0, tokens_seg[frame_seg_t[idx]], ntraj_t[idx]  # (B, 3, I, I) in [0, 1], (B, L), (B, N, 3)
-
-    # The labels of two training segments at four moments each: p_{t:T} shrinks towards the segment's end.
-    shown = [int(start + f * (end - 1 - start)) for start, end in zip(seg_start[:2], seg_end[:2]) for f in (0, 0.33, 0.66, 0.9)]
-    save_trajectory_grid(os.path.join("runs", "dtm_labels.png"), demos["rgb_static"][shown],
-                         [f"{demos['seg_instruction'][frame_seg[t]]}, t={t - seg_start[frame_seg[t]]}" for t in shown],
-                         ntraj_all[shown], np.zeros((len(shown), 0)),
-                         f"labels p_{{t:T}}: end-effector pixels from t to the subtask's end, N={config.n_points} points")
-    rng = np.random.default_rng(config.seed)
-    val_pick = np.sort(rng.choice(val_idx, min(config.val_frames, len(val_idx)), replace=False))
-    # The baselines need the task's training trajectories: the table uses held-out frames of tasks seen in training.
-    frame_task = demos["seg_task"][frame_seg]  # (T,)
-    mean_traj = {task: ntraj_all[train_idx[frame_task[train_idx] == task]].mean(0) for task in np.unique(frame_task[train_idx])}
-    table_idx = val_idx[np.isin(frame_task[val_idx], list(mean_traj))]
-    eval_pick = np.sort(rng.choice(table_idx, min(config.eval_frames, len(table_idx)), replace=False))
+    data = prepare_dtm_data(demos, config, device)
+    vocab, train_idx = data["vocab"], data["train"]
+    print(f"data: {path}: {len(data['ntraj'])} frames, {len(demos['seg_start'])} segments, {len(np.unique(demos['seg_chain']))} "
+          f"chains; train {len(train_idx)} frames, held out {len(data['val'])} frames of {len(data['val_chains'])} chains; "
+          f"vocabulary {len(vocab)} words")
+    save_label_figure(demos, data, config)
+    val_pick, eval_pick, task_mean, left_out = held_out_frames(demos, data, config)
 
     # 2. model, its weights' moving average and a warm-up + cosine learning-rate schedule
     model_kwargs = dict(image_size=config.image_size, vocab_size=len(vocab), max_len=vocab.max_len, n_points=config.n_points,
@@ -362,58 +426,34 @@ def train_dtm(preset, overrides, device, resume=False):
     done = load_training_state(resume_path, config, parts, generator, "python train.py --stage dtm") if resume else 0
     t0, losses = time.time(), []
     for step in range(done + 1, config.steps + 1):
-        idx = torch.as_tensor(train_idx[torch.randint(len(train_idx), (config.batch_size,), generator=generator)], device=device)
-        rgb, tokens, ntraj = batch(idx)
-        seg = frame_seg_t[idx]
-        rgb, tokens, named, own = augment(rgb, index_all[idx], tokens, table_of[seg], fixture_of[seg], colours, colour_tokens,
-                                          generator)
-        loss = model.loss(rgb, tokens, ntraj, named=named, colour_rgb=own)
-        check_finite(step, {"loss": loss})
-        optimiser.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-        optimiser.step()
-        schedule.step()
-        losses.append(loss.item())
-        decay = min(config.ema, (1 + step) / (10 + step))  # EMA decay warm-up (Diffusion Policy's EMAModel): forget the init
-        with torch.no_grad():  # one call for all tensors: ema <- ema + (1 - decay) (weights - ema)
-            torch._foreach_lerp_(list(ema_model.parameters()), list(model.parameters()), 1.0 - decay)
+        idx = train_idx[torch.randint(len(train_idx), (config.batch_size,), generator=generator)]
+        losses.append(dtm_step(model, ema_model, optimiser, schedule, dtm_batch(data, idx, generator), step, config))
         if step % config.log_every == 0 or step == config.steps:
             ms = (time.time() - t0) / (step - done) * 1000
             print(f"step {step:5d}/{config.steps}  loss {np.mean(losses[-config.log_every:]):.4f}  "
                   f"{ms:.0f} ms/step  ETA {ms * (config.steps - step) / 1000:.0f} s", flush=True)
         if step % config.val_every == 0 or step == config.steps:
-            (ade, fde), _ = dtm_errors(ema_model, *batch(val_pick), method="ddim", steps=config.ddim_steps, seed=config.seed)
+            (ade, fde), _ = dtm_errors(ema_model, *dtm_batch(data, val_pick), method="ddim", steps=config.ddim_steps,
+                                       seed=config.seed)
             print(f"  validation ({len(val_pick)} held-out frames, DDIM-{config.ddim_steps}): ADE {ade:.2f} px  FDE {fde:.2f} px",
                   flush=True)
         if step % config.save_every == 0 and step < config.steps:
             save_training_state(resume_path, config, step, parts, generator)
 
     # 4. evaluate on held-out frames: DDPM-K and DDIM against two baselines that know the task
-    left_out = len(val_idx) - len(table_idx)
-    print(f"\nheld-out frames: {len(eval_pick)} from {len(val_chains)} chains never trained on, errors in pixels of "
+    print(f"\nheld-out frames: {len(eval_pick)} from {len(data['val_chains'])} chains never trained on, errors in pixels of "
           f"the {config.image_size} x {config.image_size} image" +
           (f" ({left_out} frames of tasks absent from training left out)" if left_out else ""))
     metrics = {}
     if len(eval_pick):
-        task_mean = torch.from_numpy(np.stack([mean_traj[t] for t in frame_task[eval_pick]])).to(device)  # (F, N, 3)
-        metrics = dtm_table(ema_model, *batch(eval_pick), task_mean, ddim_steps=config.ddim_steps, seed=config.seed)
+        metrics = dtm_table(ema_model, *dtm_batch(data, eval_pick), torch.from_numpy(task_mean).to(device),
+                            ddim_steps=config.ddim_steps, seed=config.seed)
 
     # 5. save the checkpoint (everything load_dtm needs) and the picture: three noise seeds per held-out frame
     save_checkpoint({"format": dtm.CHECKPOINT_FORMAT, "config": dataclasses.asdict(config), "model_kwargs": model_kwargs,
                      "model": ema_model.state_dict(), "vocab": vocab.to_dict(), "data": path, "metrics": metrics},
                     os.path.join("runs", "dtm.pt"))
-    show = [int(seg_start[s]) for s in np.flatnonzero(np.isin(demos["seg_chain"], val_chains))[:8]]  # subtask starts
-    rgb, tokens, ntraj = batch(show)
-    samples = torch.stack([ema_model.sample(rgb, tokens, method="ddim", steps=config.ddim_steps,
-                                            generator=torch.Generator(device=device).manual_seed(seed))
-                           for seed in range(3)], 1)  # (F, 3, N, 3)
-    _, _, ends, heat = ema_model.condition(rgb, tokens)  # end (F, 3), heat map (F, I, I)
-    save_trajectory_grid(os.path.join("runs", "dtm_samples.png"), demos["rgb_static"][show],
-                         [str(demos["seg_instruction"][frame_seg[t]]) for t in show], ntraj.cpu(), samples.cpu(),
-                         "DTM: generated p_{t:T} (DDIM, one colour per noise seed) vs. true (white), held-out frames;\n"
-                         "cyan: where the instruction's word points (WordGrounding's heat map), x: the predicted end",
-                         heat=heat.cpu(), ends=ends.cpu())
+    save_sample_figure(ema_model, demos, data, config)
     print(f"saved runs/dtm.pt, runs/dtm_labels.png and runs/dtm_samples.png ({time.time() - t0:.0f} s since training started)")
     return metrics
 
@@ -473,6 +513,19 @@ def validate_policy(policy, data, frames, config, device, n_batches=8):
     return torch.cat(arm_err).mean().item(), torch.cat(gripper_ok).mean().item()
 
 
+def policy_step(policy, optimizer, scheduler, batch, step):
+    """One optimiser step of Eq. (7) on a batch of `sample_windows`; returns the loss terms."""
+    out = policy(batch["patches"], batch["hand"], batch["state"], batch["tokens"], batch["ntraj"], batch["valid"])
+    terms = policy_loss(out, batch["action"], batch["video"], batch["ntraj"], batch["valid"], policy.config)
+    check_finite(step, terms)
+    optimizer.zero_grad(set_to_none=True)
+    terms["loss"].backward()
+    torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+    optimizer.step()
+    scheduler.step()
+    return terms
+
+
 def train_policy(preset, overrides, device, use_traj, resume=False):
     """Stage 2: train the DTP (use_traj) or the GR-1 baseline (Eq. 7) on runs/dtm.pt's demonstrations; returns the path."""
     # 1. data: the DTM's demonstrations, frozen image encoder and vocabulary (every phrasing of every task), a split by chain
@@ -521,14 +574,7 @@ def train_policy(preset, overrides, device, use_traj, resume=False):
     t0, sums = time.time(), {}
     for step in range(done + 1, config.steps + 1):
         batch = {k: v.to(device) for k, v in sample_windows(data, train_frames, config, generator).items()}
-        out = policy(batch["patches"], batch["hand"], batch["state"], batch["tokens"], batch["ntraj"], batch["valid"])
-        terms = policy_loss(out, batch["action"], batch["video"], batch["ntraj"], batch["valid"], config)
-        check_finite(step, terms)
-        optimizer.zero_grad(set_to_none=True)
-        terms["loss"].backward()
-        torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
-        optimizer.step()
-        scheduler.step()
+        terms = policy_step(policy, optimizer, scheduler, batch, step)
         sums = {k: sums.get(k, 0.0) + v.item() for k, v in terms.items()}
         if step % config.log_every == 0 or step == config.steps:
             ms, n = 1000 * (time.time() - t0) / (step - done), (step - 1) % config.log_every + 1  # n: steps since the last line

@@ -1,10 +1,12 @@
 """Speed of what a closed-loop step runs, on this CPU: the simulator with the scripted expert, the DTM's
-batch-1 sampling, one control step of the policy. Median and minimum of many calls: on a shared machine
-the minimum is the cost without preemption.
+batch-1 sampling, one control step of the policy; and, with --only train, one optimiser step of each stage.
+Median and minimum of many calls: on a shared machine the minimum is the cost without preemption.
 
     taskset -c 0 python tools/benchmark.py      # one core; --only expert|dtm|policy for one of them
+    python tools/benchmark.py --only train --profile   # ms per training step of both stages, and where it goes
 """
 import argparse
+import copy
 import os
 import sys
 import time
@@ -16,6 +18,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import dtm  # noqa: E402
 import evaluate  # noqa: E402
 import sim  # noqa: E402
+import train  # noqa: E402
 from policy import DTPPolicy, PolicyConfig, PolicyRunner  # noqa: E402
 
 
@@ -30,12 +33,54 @@ def timed(fn, repeats):
     return np.median(times), min(times)
 
 
+def training_steps(dtm_path, profile, repeats=30):
+    """ms per optimiser step of both stages at the tiny defaults, on the demonstrations of `dtm_path`, with train.py's
+    own batches and steps (train.dtm_step, train.policy_step); the data prepared once, as train.py does."""
+    try:
+        dtm_model, vocab, _, path = dtm.load_dtm(dtm_path)
+        demos = sim.load_demonstrations(path)
+    except sim.FileError as err:
+        raise SystemExit(f"error: {err}") from None
+    generator, cpu = torch.Generator().manual_seed(0), torch.device("cpu")
+    config = dtm.DTMConfig()  # stage 1
+    data = train.prepare_dtm_data(demos, config, cpu)
+    model = dtm.DiffusionTrajectoryModel(image_size=config.image_size, vocab_size=len(vocab), max_len=vocab.max_len,
+                                         n_points=config.n_points, dim=config.dim, layers=config.layers,
+                                         heads=config.heads, K=config.K, prediction=config.prediction)
+    ema, optimiser = copy.deepcopy(model).requires_grad_(False), torch.optim.AdamW(model.parameters(), fused=True)
+    constant = torch.optim.lr_scheduler.LambdaLR(optimiser, lambda step: 1.0)
+    pick = lambda n: data["train"][torch.randint(len(data["train"]), (n,), generator=generator)]  # noqa: E731
+    step_dtm = lambda: train.dtm_step(model, ema, optimiser, constant, train.dtm_batch(data, pick(config.batch_size),  # noqa: E731
+                                                                                    generator), 1, config)
+    pconfig = PolicyConfig(image_size=config.image_size, gripper_size=config.gripper_size, image_dim=config.dim,  # stage 2
+                           vocab_size=len(vocab), max_len=vocab.max_len, n_points=config.n_points)
+    policy = DTPPolicy(pconfig)
+    policy.image_encoder.load_state_dict(dtm_model.image_encoder.state_dict())
+    pdata = train.prepare_policy_data(demos, policy, vocab, cpu)
+    policy.state_encoder.set_stats(pdata["state"])
+    popt = torch.optim.AdamW([p for p in policy.parameters() if p.requires_grad], fused=True)
+    pconstant, frames = torch.optim.lr_scheduler.LambdaLR(popt, lambda step: 1.0), torch.arange(len(pdata["state"]))
+    step_policy = lambda: train.policy_step(policy, popt, pconstant, train.sample_windows(pdata, frames, pconfig, generator), 1)  # noqa: E731
+    for name, fn in (("DTM", step_dtm), ("policy (DTP)", step_policy)):
+        med, low = timed(fn, repeats)
+        print(f"{name} training step at {torch.get_num_threads()} threads: median {med:.1f} ms, min {low:.1f} ms", flush=True)
+        if profile:
+            with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU], record_shapes=True) as prof:
+                for _ in range(10):
+                    fn()
+            print(prof.key_averages(group_by_input_shape=True).table(sort_by="self_cpu_time_total", row_limit=12,
+                                                                     max_name_column_width=40, max_shapes_column_width=60))
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--only", choices=["expert", "dtm", "policy"], help="run one benchmark")
+    parser.add_argument("--only", choices=["expert", "dtm", "policy", "train"], help="run one benchmark")
+    parser.add_argument("--profile", action="store_true", help="with --only train: torch.profiler's top operators")
     parser.add_argument("--chains", type=int, default=20, help="evaluation chains the expert plays")
     parser.add_argument("--dtm", default="runs/dtm.pt", help="the trained DTM to time")
     args = parser.parse_args(argv)
+    if args.only == "train":  # at torch's default threads, as train.py runs
+        return training_steps(args.dtm, args.profile)
     torch.set_num_threads(1)  # as evaluate.py runs the networks
     if args.only in (None, "expert"):  # env.step (physics, IK, rendering), the expert and the oracle, as evaluated
         env, frames = sim.TabletopEnv("A"), {"state": []}

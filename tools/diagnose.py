@@ -29,8 +29,6 @@ import evaluate  # noqa: E402
 import sim  # noqa: E402
 import train  # noqa: E402
 
-VALIDATION_SEED_OFFSET = 800_000  # validation chain i uses seed 800,000 + i: the chains settings are chosen on
-
 
 def expert_plan(env, chain, seed, task, instruction, n_points, actions=()):
     """The expert's path for a subtask of the chain from the state `actions` lead to from the chain's reset (none: its
@@ -155,17 +153,8 @@ def probe_grounding(scene, steps, seed, data):
     d = train.load_or_collect_demos(data, n_chains=config.n_chains,
                                     scenes=config.scenes, image_size=config.image_size, gripper_size=config.gripper_size)
     rgb_eval, labels, instructions, kinds = grounding_chains(scene, config)
-    vocab = train.dtm_vocabulary(d)
-    colours = torch.tensor([rgba[:3] for rgba in sim.BLOCK_COLOURS.values()])               # (C, 3)
-    colour_tokens = torch.stack([vocab.encode(c)[0] for c in sim.BLOCK_COLOURS])            # (C,)
-    ends = torch.from_numpy(dtm.make_labels(d["ee_xyz"], d["seg_start"], d["seg_end"], d["intrinsics"],
-                                            d["extrinsics"], config.image_size, config.n_points)[:, -1])  # (T, 3) the labels' ends
-    frame_seg = np.repeat(np.arange(len(d["seg_start"])), d["seg_end"] - d["seg_start"])    # (T,)
-    tokens_seg = torch.stack([vocab.encode(str(s)) for s in d["seg_instruction"]])          # (S, L)
-    table_of = torch.tensor([sim.SCENE_LAYOUTS[str(s)]["table"][:3] for s in d["seg_scene"]])  # (S, 3)
-    fixture_of = train.fixture_masks(d["seg_scene"], d["seg_task"], d["task_names"], d["intrinsics"], d["extrinsics"],
-                                     config.image_size)                                      # (S, I, I)
-    rgb_all = torch.from_numpy(d["rgb_static"]).permute(0, 3, 1, 2)                          # (T, 3, I, I) uint8
+    data = train.prepare_dtm_data(d, config, torch.device("cpu"))  # what train_dtm trains on, every frame drawn
+    vocab = data["vocab"]
     model = dtm.DiffusionTrajectoryModel(image_size=config.image_size, vocab_size=len(vocab), max_len=vocab.max_len,
                                          n_points=config.n_points, dim=config.dim, layers=config.layers,
                                          heads=config.heads, K=config.K, prediction=config.prediction)
@@ -177,13 +166,10 @@ def probe_grounding(scene, steps, seed, data):
     optimiser = torch.optim.AdamW(params.values(), lr=config.lr, weight_decay=config.weight_decay)
     generator = torch.Generator().manual_seed(seed)
     for _ in range(steps):
-        idx = torch.randint(len(frame_seg), (config.batch_size,), generator=generator)
-        seg = torch.from_numpy(frame_seg[idx.numpy()])
-        rgb = rgb_all[idx].float() / 255.0
-        rgb, tokens, named, own = train.augment(rgb, train.block_index(rgb, colours), tokens_seg[seg], table_of[seg],
-                                                fixture_of[seg], colours, colour_tokens, generator)  # as train_dtm draws them
+        idx = torch.randint(len(data["frame_seg"]), (config.batch_size,), generator=generator)
+        rgb, tokens, ntraj, named, own = train.dtm_batch(data, idx, generator)  # augmented as train_dtm's batches
         end, heat = end_hat(rgb, tokens, own)
-        loss = model.end_loss(end, heat, ends[idx], named)
+        loss = model.end_loss(end, heat, ntraj[:, -1], named)
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
         optimiser.step()
@@ -243,7 +229,7 @@ def main(argv=None):
         env, dtm_agent = evaluate.make_agent("dtp", scene=args.scene, runs_dir=args.runs, device=device, replan=args.replan)
     except sim.FileError as err:
         raise SystemExit(f"error: {err}") from None
-    offset, runner, attempts = VALIDATION_SEED_OFFSET if args.validation else sim.EVAL_SEED_OFFSET, dtm_agent.runner, []
+    offset, runner, attempts = sim.VALIDATION_SEED_OFFSET if args.validation else sim.EVAL_SEED_OFFSET, dtm_agent.runner, []
     if args.whole:  # evaluate.py's chains and tables, the expert's path as every plan
         results = evaluate.evaluate_chains(env, ExpertPathAgent(runner, env), n_chains=args.chains, offset=offset)
         evaluate.print_results(results, "expert path")

@@ -5,7 +5,7 @@ expert, and writes the row's numbers to docs/results/ as small JSON files, one p
     python tools/table2.py --row A-A                    # 3 policy seeds of DTP and baseline, tiny preset
     python tools/table2.py --row ABC-D --seeds 0        # the unseen scene D, one seed
     python tools/table2.py --row 10pct --seeds 0        # a tenth of A-A's demonstration chains
-    python evaluate.py --table docs/results/tiny_*.json docs/results/expert_*.json --figure docs/table2.png
+    python tools/table2.py --table docs/results/tiny_*.json docs/results/expert_*.json --figure docs/table2.png
 
 The rows share one recipe. Collection and the DTM (one per row) come first, with all cores; then the
 DTP and the baseline of every seed, and their 100-chain evaluations, run as one-thread jobs side by side
@@ -13,7 +13,8 @@ DTP and the baseline of every seed, and their 100-chain evaluations, run as one-
 subtasks (tools/diagnose.py's oracle: what the DTM's plans cost) and the expert on its evaluation scene (the
 upper bound). Work happens in rows/<preset>/<row>/ (logs in its logs/): a job whose output is there already
 is skipped, so running the command again after an interruption carries on, a killed training job from its
-last checkpoint (train.py --resume). Delete the folder to start a row again.
+last checkpoint (train.py --resume). Delete the folder to start a row again. --table prints the table from the
+result files (the mean and min-max over seeds, the paper's rows for scale) and --figure draws it.
 """
 import argparse
 import dataclasses
@@ -26,12 +27,15 @@ import subprocess
 import sys
 import time
 
+import matplotlib.pyplot as plt
+import numpy as np
 import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 import dtm  # noqa: E402
-import evaluate  # noqa: E402
+import evaluate  # noqa: E402  (it sets matplotlib's Agg backend)
+import sim  # noqa: E402
 
 
 @dataclasses.dataclass(frozen=True)
@@ -179,9 +183,127 @@ def run(jobs, workers, estimate, on_done, log_dir):
             on_done(j, time.time() - start)
 
 
+# the table: the result files -> the README's Table II and docs/table2.png ----------------------------------
+# The paper's Table II rows without pre-training (CALVIN, 1000 chains each), quoted beside ours for scale only.
+PAPER_ROWS = [("GR-1 baseline (the paper's)", "ABC -> D", [0.815, 0.651, 0.498, 0.392, 0.297], 2.65),
+              ("DTP (the paper's)", "ABC -> D", [0.869, 0.751, 0.636, 0.549, 0.465], 3.27),
+              ("GR-1 baseline (the paper's)", "10 % ABCD -> D", [0.698, 0.415, 0.223, 0.133, 0.052], 1.52),
+              ("DTP (the paper's)", "10 % ABCD -> D", [0.742, 0.511, 0.372, 0.269, 0.188], 2.08)]
+ROW_ORDER = (*ROWS, "expert")  # the rows, then the expert's
+POLICY_NAMES = {"baseline": "GR-1 baseline (no pre-training)", "dtp": "DTP (no pre-training)",
+                "dtp_expert_path": "DTP given the expert's path (first subtasks)", "expert": "scripted expert (upper bound)"}
+
+
+def load_results(paths):
+    """write_result's files -> {(row, policy, eval_scene): [result, one per seed]}, in ROW_ORDER."""
+    groups = {}
+    for path in paths:
+        try:
+            r = json.loads(pathlib.Path(path).read_text())
+            need = {"row", "policy", "eval_scene", "success_rates", "avg_len", "per_category"}
+            missing = need - r.keys() | ({"preset", "seed", "train_data"} - r.keys() if r.get("row") != "expert" else set())
+            if missing or r["row"] not in ROW_ORDER or r["policy"] not in POLICY_NAMES or len(r["success_rates"]) not in (1, 5):
+                raise ValueError(f"missing {', '.join(sorted(missing))}" if missing else "unknown row, policy or rates")
+        except (OSError, ValueError, TypeError, AttributeError) as err:
+            raise sim.FileError(f"{path} is not a result file of tools/table2.py ({err}); remove it or run its row again")
+        groups.setdefault((r["row"], r["policy"], r["eval_scene"]), []).append(r)
+    presets = sorted({r["preset"] for rs in groups.values() for r in rs if r["row"] != "expert"})
+    if len(presets) > 1:
+        raise sim.FileError(f"the files hold rows of the presets {', '.join(presets)}; give one preset's files "
+                            f"(docs/results/{presets[0]}_*.json docs/results/expert_*.json)")
+    return dict(sorted(groups.items(), key=lambda kv: (ROW_ORDER.index(kv[0][0]), list(POLICY_NAMES).index(kv[0][1]))))
+
+
+def spread(values, digits):
+    """mean, and (min-max) where the values differ: the table's cells."""
+    mean, low, high = (f"{x:.{digits}f}" for x in (np.mean(values), min(values), max(values)))
+    return mean if low == high else f"{mean} ({low}-{high})"
+
+
+def results_table(groups):
+    """The README's results table (markdown) from load_results' groups: tasks completed in a row 1..5 and Avg. Len.,
+    the mean and min-max over seeds, the paper's rows below for scale."""
+    lines = ["| method | data | seeds | 1 | 2 | 3 | 4 | 5 | Avg. Len. |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for (row, policy, scene), rs in groups.items():
+        rates = np.array([r["success_rates"] for r in rs])  # (seeds, 5), or (seeds, 1): first subtasks only
+        cells = [spread(rates[:, i], 3) if i < rates.shape[1] else "-" for i in range(5)]
+        avg = spread([r["avg_len"] for r in rs], 2) if rs[0]["avg_len"] is not None else "-"
+        data = f"{rs[0]['train_data']} -> {scene}" if row != "expert" else f"-> {scene}"
+        seeds = ", ".join(str(r["seed"]) for r in rs) if rs[0].get("seed") is not None else "-"
+        lines.append(f"| {POLICY_NAMES[policy]} | {data} | {seeds} | {' | '.join(cells)} | {avg} |")
+    lines += [f"| {name} | {setting} | - | {' | '.join(f'{x:.3f}' for x in rates)} | {avg:.2f} |"
+              for name, setting, rates, avg in PAPER_ROWS]
+    return "\n".join(lines)
+
+
+def results_details(groups):
+    """What the README reads the table with: the DTP/baseline ratio of Avg. Len. per row, the success per category
+    (mean over seeds), the commits the numbers come from."""
+    lines = []
+    for (row, policy, scene), rs in groups.items():
+        if policy == "dtp" and (row, "baseline", scene) in groups:
+            base = np.mean([r["avg_len"] for r in groups[row, "baseline", scene]])
+            dtp = np.mean([r["avg_len"] for r in rs])
+            lines.append(f"{row}: DTP Avg. Len. {dtp:.2f} / baseline {base:.2f} = "
+                         + (f"{dtp / base:.2f}x" if base > 0 else "baseline completes nothing"))
+    categories = sorted({c for rs in groups.values() for r in rs for c in r["per_category"]})
+
+    def by_category(title, cells):  # cells(policy, results) -> one string per category, or None: no line
+        out = [f"\n{title}:\n", "| method | data | " + " | ".join(categories) + " |", "| --- | --- |" + " --- |" * len(categories)]
+        return out + [f"| {POLICY_NAMES[policy]} | {row}, {scene} | " + " | ".join(c) + " |"
+                      for (row, policy, scene), rs in groups.items() if (c := cells(policy, rs)) is not None]
+
+    def rates(policy, rs):  # the mean over seeds of the success rate of attempted subtasks
+        return [f"{np.mean([r['per_category'][c]['rate'] for r in rs if c in r['per_category']]):.2f}"
+                if any(c in r["per_category"] for r in rs) else "-" for c in categories]
+
+    def firsts(policy, rs):  # successes / attempts of the chains' first subtasks, summed over seeds
+        f = [r.get("first_per_category") for r in rs]
+        if not all(f):
+            return None
+        return [f"{sum(x[c]['successes'] for x in f if c in x)}/{sum(x[c]['attempts'] for x in f if c in x)}"
+                for c in categories]
+
+    lines += by_category("success per category (attempted subtasks, mean over seeds)", rates)
+    lines += by_category("first subtasks per category (what SR@1 counts; successes / attempts over all seeds)", firsts)
+    commits = sorted({r.get("commit", "?") for rs in groups.values() for r in rs})
+    return "\n".join(lines + [f"\ncommits: {', '.join(commits)}"])
+
+
+def plot_table2(groups, path):
+    """SR@1..5 per row, the DTP against the baseline (mean, the seeds' min-max shaded), the expert dashed, the DTP
+    given the expert's path as a star at 1. Returns path."""
+    rows = [row for row in ROW_ORDER[:-1] if any(key[0] == row for key in groups)]
+    fig, axes = plt.subplots(1, max(1, len(rows)), figsize=(3.6 * max(1, len(rows)), 3.3), squeeze=False)
+    for ax, row in zip(axes[0], rows):
+        for (r_row, policy, scene), rs in groups.items():
+            rates = np.array([r["success_rates"] for r in rs])
+            if policy == "expert" and any(k[0] == row and k[2] == scene for k in groups if k[1] != "expert"):
+                ax.plot(range(1, 6), rates.mean(0), "--", color="grey", label="expert")
+            elif r_row == row and policy == "dtp_expert_path":
+                ax.plot([1], [rates.mean()], "*", color="C1", ms=11, label="DTP, expert's path")
+            elif r_row == row:
+                color, x = ("C1" if policy == "dtp" else "C0"), range(1, 6)
+                label = f"{POLICY_NAMES[policy].split(' (')[0]} ({len(rs)} seed{'s' * (len(rs) > 1)})"
+                ax.plot(x, rates.mean(0), "o-", color=color, label=label)
+                ax.fill_between(x, rates.min(0), rates.max(0), color=color, alpha=0.2)
+        key = next(k for k in groups if k[0] == row)
+        ax.set(title=f"{row}: {groups[key][0]['train_data']} -> {key[2]}", xticks=range(1, 6),
+               xlabel="tasks completed in a row", ylim=(0, 1.02))
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    axes[0][0].set_ylabel("success rate")
+    evaluate.save_figure(fig, path)
+    return path
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--row", required=True, choices=list(ROWS))
+    command = parser.add_mutually_exclusive_group(required=True)
+    command.add_argument("--row", choices=list(ROWS), help="run this row's jobs")
+    command.add_argument("--table", nargs="+", metavar="JSON", help="instead of a row: print the results table of "
+                         "its result files (docs/results/*.json)")
+    parser.add_argument("--figure", help="with --table: also draw SR@1..5 per row here (docs/table2.png)")
     parser.add_argument("--preset", default="tiny", choices=list(dtm.DTM_PRESETS), help="both stages' preset")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="policy seeds (default 0 1 2)")
     parser.add_argument("--chains", type=int, default=100, help="evaluation chains (default 100)")
@@ -189,6 +311,17 @@ def main(argv=None):
     parser.add_argument("--work", default=os.path.join(ROOT, "rows"), help="where the rows' files go (default rows/)")
     parser.add_argument("--results", default=os.path.join(ROOT, "docs", "results"), help="where the JSON goes")
     args = parser.parse_args(argv)
+    if args.table:
+        try:
+            groups = load_results(args.table)
+        except sim.FileError as err:
+            raise SystemExit(f"error: {err}") from None
+        print(results_table(groups) + "\n\n" + results_details(groups))
+        if args.figure:
+            print(f"wrote {plot_table2(groups, args.figure)}")
+        return groups
+    if args.figure:
+        parser.error("--figure goes with --table")
     if args.jobs < 1 or args.chains < 1 or min(args.seeds) < 0:
         parser.error("--jobs and --chains must be >= 1 and --seeds >= 0")
     work = os.path.abspath(os.path.join(args.work, args.preset, args.row))
@@ -211,7 +344,7 @@ def main(argv=None):
         if job.result and not os.path.exists(result_path(job, args.row, args.preset, args.results)):
             on_done(job, None)
     print(f"row {args.row} done in {(time.time() - t0) / 60:.1f} min; "
-          f"python evaluate.py --table {os.path.relpath(args.results)}/*.json")
+          f"python tools/table2.py --table {os.path.relpath(args.results)}/*.json")
 
 
 if __name__ == "__main__":
