@@ -110,6 +110,9 @@ class PolicyConfig:
 
 
 PRESETS = {"tiny": {}, "table2": dict(dim=96, n_layers=3, n_img_latents=6, steps=5000)}  # as dtm.DTM_PRESETS
+# The baseline's own recipe, where it differs from the DTP's: 4x the steps. Finding the target from pixels and words
+# converges slower than following a plan; at the DTP's steps its validation error was still falling.
+BASELINE_STEPS = 4
 
 
 def state_features(state):

@@ -1174,6 +1174,19 @@ def tiny_runs(tmp_path_factory):
     return folder
 
 
+def test_the_baseline_recipe_differs_from_the_dtps_only_in_its_steps():
+    """train.policy_config: the baseline's config is the DTP's but for policy.BASELINE_STEPS times the steps, in each
+    preset; an explicit --steps sets both alike."""
+    import dataclasses
+    import train
+    from policy import BASELINE_STEPS, PRESETS
+    for preset in PRESETS:
+        dtp, baseline = (dataclasses.asdict(train.policy_config(preset, [], use)) for use in (True, False))
+        assert {k for k in dtp if dtp[k] != baseline[k]} == {"steps"}
+        assert baseline["steps"] == BASELINE_STEPS * dtp["steps"] > dtp["steps"]
+    assert train.policy_config("tiny", ["--steps=7"], False) == train.policy_config("tiny", ["--steps=7"], True)
+
+
 def test_readme_pipeline_end_to_end(tiny_runs, monkeypatch):
     """The README's commands in miniature, through the same functions the CLI uses: evaluate the DTP, the
     baseline and the expert of `tiny_runs` on one chain."""

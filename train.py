@@ -27,7 +27,7 @@ import torch  # noqa: E402
 
 import dtm  # noqa: E402
 import sim  # noqa: E402
-from policy import PRESETS, DTPPolicy, PolicyConfig, make_checkpoint, policy_loss  # noqa: E402
+from policy import BASELINE_STEPS, PRESETS, DTPPolicy, PolicyConfig, make_checkpoint, policy_loss  # noqa: E402
 
 
 # ---- shared helpers ----
@@ -526,14 +526,23 @@ def policy_step(policy, optimizer, scheduler, batch, step):
     return terms
 
 
+def policy_config(preset, overrides, use_traj):
+    """Stage 2's config before the data sets its fixed fields: the preset; for the baseline its own recipe
+    (policy.BASELINE_STEPS times the steps); then the --key=value overrides."""
+    if preset not in PRESETS:
+        raise SystemExit(f"error: unknown policy preset {preset!r}; choose from {', '.join(PRESETS)}")
+    config = PolicyConfig(**PRESETS[preset])
+    if not use_traj:
+        config = dataclasses.replace(config, steps=BASELINE_STEPS * config.steps)
+    return apply_overrides(config, overrides,
+                           fixed=("use_traj", "image_size", "gripper_size", "image_dim", "vocab_size", "max_len", "n_points"))
+
+
 def train_policy(preset, overrides, device, use_traj, resume=False):
     """Stage 2: train the DTP (use_traj) or the GR-1 baseline (Eq. 7) on runs/dtm.pt's demonstrations; returns the path."""
     # 1. data: the DTM's demonstrations, frozen image encoder and vocabulary (every phrasing of every task), a split by chain
     t_start = time.time()
-    if preset not in PRESETS:
-        raise SystemExit(f"error: unknown policy preset {preset!r}; choose from {', '.join(PRESETS)}")
-    config = apply_overrides(PolicyConfig(**PRESETS[preset]), overrides,  # the fixed fields are set below
-                             fixed=("use_traj", "image_size", "gripper_size", "image_dim", "vocab_size", "max_len", "n_points"))
+    config = policy_config(preset, overrides, use_traj)  # the fixed fields are set below
     dtm_model, vocab, dtm_config, data_path = dtm.load_dtm(os.path.join("runs", "dtm.pt"))
     demos = sim.load_demonstrations(data_path)
     config = dataclasses.replace(config, use_traj=use_traj, image_size=int(demos["image_size"]),

@@ -51,9 +51,9 @@ ROWS = {"A-A": Row(("A",), 1.0, "A", "D -> D"),
         "10pct": Row(("A",), 0.1, "A", "10 % ABCD -> D")}
 # Seconds a job takes on 2 cores, for the time estimate only. tiny: measured with 120 chains (dtm: collection plus
 # its steps, with both cores to itself; the rest: one thread each, beside another row's job); table2: its per-step
-# costs times its steps, the evaluations guessed.
-ESTIMATE_S = {"tiny": dict(dtm=630, dtp=190, baseline=155, eval_dtp=250, eval_baseline=150, oracle=60, expert=128),
-              "table2": dict(dtm=1800, dtp=1330, baseline=1030, eval_dtp=300, eval_baseline=200, oracle=100, expert=100)}
+# costs times its steps, the evaluations guessed; the baseline trains policy.BASELINE_STEPS times the steps.
+ESTIMATE_S = {"tiny": dict(dtm=630, dtp=190, baseline=620, eval_dtp=250, eval_baseline=150, oracle=60, expert=128),
+              "table2": dict(dtm=1800, dtp=1330, baseline=4120, eval_dtp=300, eval_baseline=200, oracle=100, expert=100)}
 
 
 @dataclasses.dataclass
