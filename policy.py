@@ -67,6 +67,8 @@ class PolicyConfig:
     n_img_latents: int = 4  # M, perceiver-resampler latents per frame
     n_traj_latents: int = 4  # R, diffusion-trajectory-resampler latents and [TRAJ] queries per step
     n_obs_queries: int = 4  # Q, [OBS] queries; each predicts one square patch of the future frame
+    shift_px: int = 0  # training: each window's frames shifted by up to this many pixels (DrQ), the hand camera's by half
+    train_image_encoder: bool = False  # training: the static camera's encoder trained with the policy, not frozen
     huber_beta: float = 0.05  # smooth-L1 beta of L_action (torch's default 1.0 averages the expert's sharp turns)
     video_size: int = 16  # V, side of the predicted future frame (GR-1 predicts a full frame; low-res here)
     video_ahead: int = 3  # the [OBS] queries predict the static frame this many steps ahead
@@ -103,16 +105,19 @@ class PolicyConfig:
             raise ValueError(f"PolicyConfig.video_size ({self.video_size}) must divide image_size ({self.image_size})")
         if not 0 < self.val_fraction < 1:
             raise ValueError(f"PolicyConfig.val_fraction must be in (0, 1), got {self.val_fraction}")
-        if min(self.video_ahead, self.warmup) < 0:
-            raise ValueError(f"PolicyConfig: video_ahead ({self.video_ahead}) and warmup ({self.warmup}) must be >= 0")
+        if min(self.video_ahead, self.warmup, self.shift_px) < 0:
+            raise ValueError(f"PolicyConfig: video_ahead ({self.video_ahead}), warmup ({self.warmup}) and shift_px "
+                             f"({self.shift_px}) must be >= 0")
         if self.huber_beta <= 0 or self.lr <= 0:
             raise ValueError(f"PolicyConfig: huber_beta ({self.huber_beta}) and lr ({self.lr}) must be > 0")
 
 
 PRESETS = {"tiny": {}, "table2": dict(dim=96, n_layers=3, n_img_latents=6, steps=5000)}  # as dtm.DTM_PRESETS
-# The baseline's own recipe, where it differs from the DTP's: 4x the steps. Finding the target from pixels and words
-# converges slower than following a plan; at the DTP's steps its validation error was still falling.
+# The baseline's own recipe, where it differs from the DTP's (chosen on validation chains): 4x the steps, both cameras
+# randomly shifted and the static camera's encoder trained with it. It must find the target from pixels and words,
+# which converges slower than following a plan: at the DTP's steps its validation error was still falling.
 BASELINE_STEPS = 4
+BASELINE_RECIPE = dict(shift_px=4, train_image_encoder=True)
 
 
 def state_features(state):
@@ -186,7 +191,7 @@ class DTPPolicy(nn.Module):
         self.config = c = config
         D = c.dim
         # No MAE/CLIP weights can be downloaded: the frozen vision encoder is the DTM's, text trains from scratch.
-        self.image_encoder = ImageEncoder(image_size=c.image_size, dim=c.image_dim).requires_grad_(False)
+        self.image_encoder = ImageEncoder(image_size=c.image_size, dim=c.image_dim).requires_grad_(c.train_image_encoder)
         self.image_proj = nn.Linear(c.image_dim, D)
         # The gripper camera has no stage-1 encoder: its own trains with the policy. Both cameras' tokens go through
         # one perceiver resampler, as GR-1's do, each camera with its own encoder and slots.

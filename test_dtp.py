@@ -1174,17 +1174,34 @@ def tiny_runs(tmp_path_factory):
     return folder
 
 
-def test_the_baseline_recipe_differs_from_the_dtps_only_in_its_steps():
-    """train.policy_config: the baseline's config is the DTP's but for policy.BASELINE_STEPS times the steps, in each
-    preset; an explicit --steps sets both alike."""
+def test_the_baseline_recipe_differs_from_the_dtps_only_where_the_config_says():
+    """train.policy_config: the baseline's config is the DTP's but for policy.BASELINE_STEPS times the steps and the
+    fields of policy.BASELINE_RECIPE, in each preset; explicit overrides set both alike."""
     import dataclasses
     import train
-    from policy import BASELINE_STEPS, PRESETS
+    from policy import BASELINE_RECIPE, BASELINE_STEPS, PRESETS
     for preset in PRESETS:
         dtp, baseline = (dataclasses.asdict(train.policy_config(preset, [], use)) for use in (True, False))
-        assert {k for k in dtp if dtp[k] != baseline[k]} == {"steps"}
+        assert {k for k in dtp if dtp[k] != baseline[k]} == {"steps", *BASELINE_RECIPE}
         assert baseline["steps"] == BASELINE_STEPS * dtp["steps"] > dtp["steps"]
-    assert train.policy_config("tiny", ["--steps=7"], False) == train.policy_config("tiny", ["--steps=7"], True)
+        assert all(baseline[k] == v for k, v in BASELINE_RECIPE.items())
+    same = ["--steps=7", "--shift_px=0", "--train_image_encoder=false"]
+    assert train.policy_config("tiny", same, False) == train.policy_config("tiny", same, True)
+
+
+def test_random_shift_moves_each_window_by_one_offset():
+    """train.random_shift on a hand-made frame with one bright pixel: every frame of a window moves by the same
+    offset, of at most pad pixels, and the pixel keeps its value."""
+    import train
+    x = torch.zeros(6, 3, 3, 16, 16)
+    x[:, :, :, 8, 8] = 1.0                                                    # (B, H, 3, S, S)
+    out = train.random_shift(x, 4, torch.Generator().manual_seed(0))
+    assert not torch.equal(out, x)                                            # some window moved
+    for b in range(6):
+        spots = {tuple(torch.nonzero(out[b, h, 0] == 1.0)[0].tolist()) for h in range(3)}
+        assert len(spots) == 1                                                # one offset per window
+        (v, u), = spots
+        assert abs(v - 8) <= 4 and abs(u - 8) <= 4 and out[b].sum() == 9.0
 
 
 def test_readme_pipeline_end_to_end(tiny_runs, monkeypatch):

@@ -27,7 +27,7 @@ import torch  # noqa: E402
 
 import dtm  # noqa: E402
 import sim  # noqa: E402
-from policy import BASELINE_STEPS, PRESETS, DTPPolicy, PolicyConfig, make_checkpoint, policy_loss  # noqa: E402
+from policy import BASELINE_RECIPE, BASELINE_STEPS, PRESETS, DTPPolicy, PolicyConfig, make_checkpoint, policy_loss  # noqa: E402
 
 
 # ---- shared helpers ----
@@ -475,7 +475,7 @@ def prepare_policy_data(demos, policy, vocab, device):
     tokens = torch.stack([vocab.encode(text) for text in demos["seg_instruction"]])  # (S, L)
     segment = torch.from_numpy(np.repeat(np.arange(len(tokens)), demos["seg_end"] - demos["seg_start"]))  # (T,) frame -> segment
     per_frame = {key: torch.from_numpy(demos[f"seg_{key}"])[segment] for key in ("start", "end", "chain")}  # (T,) each
-    return {"patches": patches, "hand": torch.from_numpy(demos["rgb_gripper"]).permute(0, 3, 1, 2),
+    return {"patches": patches, "rgb": rgb, "hand": torch.from_numpy(demos["rgb_gripper"]).permute(0, 3, 1, 2),
             "state": torch.from_numpy(demos["state"]), "action": torch.from_numpy(demos["action"]),
             "ntraj": torch.from_numpy(ntraj), "video": video, "tokens": tokens[segment], **per_frame}
 
@@ -493,9 +493,34 @@ def sample_windows(data, frames, config, generator):
     valid, idx = idx >= start, torch.maximum(idx, start)  # (B, H) each: steps before the segment repeat its first frame
     ntraj = data["ntraj"][idx]  # (B, H, N, 3) p_{t:T} of each step
     future = torch.minimum(idx + config.video_ahead, end - 1)  # (B, H) the frame L_video predicts
-    return {"patches": data["patches"][idx].float(), "hand": data["hand"][idx].float() / 255, "state": data["state"][idx],
-            "tokens": data["tokens"][t], "valid": valid, "action": data["action"][idx], "ntraj": ntraj,
-            "video": data["video"][future].float() / 255}
+    batch = {"patches": data["patches"][idx].float(), "hand": data["hand"][idx].float() / 255, "state": data["state"][idx],
+             "tokens": data["tokens"][t], "valid": valid, "action": data["action"][idx], "ntraj": ntraj,
+             "video": data["video"][future].float() / 255}
+    if config.shift_px or config.train_image_encoder:  # the frames themselves, for `fresh_patches`
+        batch["rgb"] = data["rgb"][idx].float() / 255  # (B, H, 3, I, I)
+    return batch
+
+
+def random_shift(x, pad, generator):
+    """x (B, H, 3, S, S): each window's frames shifted by one random offset of up to pad pixels, edges repeated (DrQ)."""
+    B, H, C, S, _ = x.shape
+    padded = torch.nn.functional.pad(x.flatten(1, 2), (pad,) * 4, mode="replicate").view(B, H, C, S + 2 * pad, S + 2 * pad)
+    du, dv = torch.randint(0, 2 * pad + 1, (2, B), generator=generator).tolist()
+    return torch.stack([padded[b, :, :, dv[b]:dv[b] + S, du[b]:du[b] + S] for b in range(B)])
+
+
+def fresh_patches(policy, batch, generator=None):
+    """The baseline's recipe (PolicyConfig.shift_px, train_image_encoder) on a batch of `sample_windows`: both cameras
+    shifted (with a generator: training), and the static frames encoded by the encoder as trained so far instead of
+    the patches the frozen encoder made once. Returns the batch."""
+    c = policy.config
+    if c.shift_px and generator is not None:
+        batch["rgb"] = random_shift(batch["rgb"], c.shift_px, generator)
+        batch["hand"] = random_shift(batch["hand"], max(1, c.shift_px // 2), generator)
+    B, H = batch["rgb"].shape[:2]
+    with torch.set_grad_enabled(c.train_image_encoder and torch.is_grad_enabled()):
+        batch["patches"] = policy.image_encoder(batch["rgb"].flatten(0, 1)).view(B, H, -1, c.image_dim)
+    return batch
 
 
 @torch.no_grad()
@@ -506,6 +531,8 @@ def validate_policy(policy, data, frames, config, device, n_batches=8):
     generator, arm_err, gripper_ok = torch.Generator().manual_seed(1234), [], []
     for _ in range(n_batches):
         b = {k: v.to(device) for k, v in sample_windows(data, frames, config, generator).items()}
+        if "rgb" in b:
+            b = fresh_patches(policy, b)  # not shifted
         out = policy(b["patches"], b["hand"], b["state"], b["tokens"], b["ntraj"], b["valid"])
         arm_err.append((out["arm"][:, -1] - b["action"][:, -1, :6]).abs().mean(-1))  # (B,)
         gripper_ok.append(((out["gripper_logit"][:, -1] > 0) == (b["action"][:, -1, 6] > 0)).float())  # (B,)
@@ -528,12 +555,12 @@ def policy_step(policy, optimizer, scheduler, batch, step):
 
 def policy_config(preset, overrides, use_traj):
     """Stage 2's config before the data sets its fixed fields: the preset; for the baseline its own recipe
-    (policy.BASELINE_STEPS times the steps); then the --key=value overrides."""
+    (policy.BASELINE_STEPS times the steps, policy.BASELINE_RECIPE); then the --key=value overrides."""
     if preset not in PRESETS:
         raise SystemExit(f"error: unknown policy preset {preset!r}; choose from {', '.join(PRESETS)}")
     config = PolicyConfig(**PRESETS[preset])
     if not use_traj:
-        config = dataclasses.replace(config, steps=BASELINE_STEPS * config.steps)
+        config = dataclasses.replace(config, steps=BASELINE_STEPS * config.steps, **BASELINE_RECIPE)
     return apply_overrides(config, overrides,
                            fixed=("use_traj", "image_size", "gripper_size", "image_dim", "vocab_size", "max_len", "n_points"))
 
@@ -566,7 +593,7 @@ def train_policy(preset, overrides, device, use_traj, resume=False):
     policy.state_encoder.set_stats(data["state"][train_frames].to(device))
     policy.train()
     trainable = [p for p in policy.parameters() if p.requires_grad]
-    n_frozen = sum(p.numel() for p in policy.image_encoder.parameters())
+    n_frozen = sum(p.numel() for p in policy.parameters() if not p.requires_grad)
     print(f"{'DTP' if use_traj else 'GR-1 baseline (no trajectory)'}: {sum(p.numel() for p in trainable) / 1e6:.2f} M "
           f"trained parameters (+ {n_frozen / 1e6:.2f} M frozen in the image encoder), device {device}")
     generator = torch.Generator().manual_seed(config.seed)  # batches: their own stream, identical for both
@@ -583,6 +610,8 @@ def train_policy(preset, overrides, device, use_traj, resume=False):
     t0, sums = time.time(), {}
     for step in range(done + 1, config.steps + 1):
         batch = {k: v.to(device) for k, v in sample_windows(data, train_frames, config, generator).items()}
+        if "rgb" in batch:
+            batch = fresh_patches(policy, batch, generator)
         terms = policy_step(policy, optimizer, scheduler, batch, step)
         sums = {k: sums.get(k, 0.0) + v.item() for k, v in terms.items()}
         if step % config.log_every == 0 or step == config.steps:
