@@ -521,7 +521,7 @@ class TabletopEnv:
 # 5. the scripted expert ---------------------------------------------------------------------------------
 TRAVEL_Z = 0.14          # the grasp point travels at this height between fixtures (m)
 EXPERT_SPEED = 0.7       # action units per step: 1.4 cm per step, 28 cm/s, in straight lines
-REACHED_M = 0.004        # a waypoint counts as reached within this distance
+WAYPOINT_M = 0.004       # the expert counts a waypoint as reached within this distance
 GRASP_HOLD = 2           # steps held after a grasp or release: fingers settle in one; a longer pause is unobservable
 OPEN, CLOSE = 1.0, -1.0
 # Where the grasp point, between the closed fingers, goes (m).
@@ -562,7 +562,7 @@ class Expert:
     def act(self, obs):
         xyz, euler = self.env.grasp_pose()
         target, grip, hold = self.plan[self.i]
-        if np.linalg.norm(target - xyz) < REACHED_M and self.waited >= hold:
+        if np.linalg.norm(target - xyz) < WAYPOINT_M and self.waited >= hold:
             if self.i == len(self.plan) - 1 and not self.looked:
                 # Plan from the scene as it is now: a block pushed a moment ago has stopped sliding.
                 self.plan += self._task_plan()
@@ -570,7 +570,7 @@ class Expert:
             if self.i < len(self.plan) - 1:
                 self.i, self.waited = self.i + 1, 0
                 target, grip, hold = self.plan[self.i]
-        elif np.linalg.norm(target - xyz) < REACHED_M:
+        elif np.linalg.norm(target - xyz) < WAYPOINT_M:
             self.waited += 1
         move = (target - xyz) / POS_STEP_M
         move *= min(1.0, EXPERT_SPEED / max(np.linalg.norm(move), 1e-9))
