@@ -371,6 +371,24 @@ def save_sample_figure(model, demos, data, config):
                          heat=heat.cpu(), ends=ends.cpu())
 
 
+def dtm_model_kwargs(config, vocab):
+    """dtm.DiffusionTrajectoryModel's arguments for a DTMConfig and the Vocabulary (stored in the checkpoint)."""
+    return dict(image_size=config.image_size, vocab_size=len(vocab), max_len=vocab.max_len, n_points=config.n_points,
+                dim=config.dim, layers=config.layers, heads=config.heads, K=config.K, prediction=config.prediction)
+
+
+def build_dtm(config, vocab, device):
+    """The DTM, its weights' moving average, AdamW and the warm-up + cosine schedule -> (model, ema, optimiser, schedule)."""
+    model = dtm.DiffusionTrajectoryModel(**dtm_model_kwargs(config, vocab)).to(device)
+    print(f"DTM: {sum(p.numel() for p in model.parameters()) / 1e6:.3f} M parameters")
+    ema_model = copy.deepcopy(model).eval().requires_grad_(False)
+    # fused: one kernel for all parameters instead of a dozen small ops per tensor
+    optimiser = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay, fused=True)
+    schedule = torch.optim.lr_scheduler.LambdaLR(optimiser, lambda step: min(1.0, (step + 1) / (config.warmup + 1)) *
+                                                 0.5 * (1.0 + math.cos(math.pi * step / config.steps)))
+    return model, ema_model, optimiser, schedule
+
+
 def dtm_step(model, ema_model, optimiser, schedule, batch, step, config):
     """One optimiser step of Eq. (6) on a training batch (`dtm_batch` with a generator), then the weights' moving
     average; returns the loss."""
@@ -409,15 +427,7 @@ def train_dtm(preset, overrides, device, resume=False):
     val_pick, eval_pick, task_mean, left_out = held_out_frames(demos, data, config)
 
     # 2. model, its weights' moving average and a warm-up + cosine learning-rate schedule
-    model_kwargs = dict(image_size=config.image_size, vocab_size=len(vocab), max_len=vocab.max_len, n_points=config.n_points,
-                        dim=config.dim, layers=config.layers, heads=config.heads, K=config.K, prediction=config.prediction)
-    model = dtm.DiffusionTrajectoryModel(**model_kwargs).to(device)
-    print(f"DTM: {sum(p.numel() for p in model.parameters()) / 1e6:.3f} M parameters")
-    ema_model = copy.deepcopy(model).eval().requires_grad_(False)
-    # fused: one kernel for all parameters instead of a dozen small ops per tensor (several times faster on a CPU)
-    optimiser = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay, fused=True)
-    schedule = torch.optim.lr_scheduler.LambdaLR(optimiser, lambda step: min(1.0, (step + 1) / (config.warmup + 1)) *
-                                                 0.5 * (1.0 + math.cos(math.pi * step / config.steps)))
+    model, ema_model, optimiser, schedule = build_dtm(config, vocab, device)
 
     # 3. train: Eq. (6) on random training frames; the whole training state is saved every save_every steps
     generator = torch.Generator().manual_seed(config.seed)
@@ -450,7 +460,8 @@ def train_dtm(preset, overrides, device, resume=False):
                             ddim_steps=config.ddim_steps, seed=config.seed)
 
     # 5. save the checkpoint (everything load_dtm needs) and the picture: three noise seeds per held-out frame
-    save_checkpoint({"format": dtm.CHECKPOINT_FORMAT, "config": dataclasses.asdict(config), "model_kwargs": model_kwargs,
+    save_checkpoint({"format": dtm.CHECKPOINT_FORMAT, "config": dataclasses.asdict(config),
+                     "model_kwargs": dtm_model_kwargs(config, vocab),
                      "model": ema_model.state_dict(), "vocab": vocab.to_dict(), "data": path, "metrics": metrics},
                     os.path.join("runs", "dtm.pt"))
     save_sample_figure(ema_model, demos, data, config)

@@ -6,7 +6,6 @@ Median and minimum of many calls: on a shared machine the minimum is the cost wi
     python tools/benchmark.py --only train --profile   # ms per training step of both stages, and where it goes
 """
 import argparse
-import copy
 import os
 import sys
 import time
@@ -44,13 +43,9 @@ def training_steps(dtm_path, profile, repeats=30):
     generator, cpu = torch.Generator().manual_seed(0), torch.device("cpu")
     config = dtm.DTMConfig()  # stage 1
     data = train.prepare_dtm_data(demos, config, cpu)
-    model = dtm.DiffusionTrajectoryModel(image_size=config.image_size, vocab_size=len(vocab), max_len=vocab.max_len,
-                                         n_points=config.n_points, dim=config.dim, layers=config.layers,
-                                         heads=config.heads, K=config.K, prediction=config.prediction)
-    ema, optimiser = copy.deepcopy(model).requires_grad_(False), torch.optim.AdamW(model.parameters(), fused=True)
-    constant = torch.optim.lr_scheduler.LambdaLR(optimiser, lambda step: 1.0)
+    model, ema, optimiser, schedule = train.build_dtm(config, vocab, cpu)
     pick = lambda n: data["train"][torch.randint(len(data["train"]), (n,), generator=generator)]  # noqa: E731
-    step_dtm = lambda: train.dtm_step(model, ema, optimiser, constant, train.dtm_batch(data, pick(config.batch_size),  # noqa: E731
+    step_dtm = lambda: train.dtm_step(model, ema, optimiser, schedule, train.dtm_batch(data, pick(config.batch_size),  # noqa: E731
                                                                                     generator), 1, config)
     pconfig = PolicyConfig(image_size=config.image_size, gripper_size=config.gripper_size, image_dim=config.dim,  # stage 2
                            vocab_size=len(vocab), max_len=vocab.max_len, n_points=config.n_points)

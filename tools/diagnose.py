@@ -30,17 +30,23 @@ import sim  # noqa: E402
 import train  # noqa: E402
 
 
-def expert_plan(env, chain, seed, task, instruction, n_points, actions=()):
-    """The expert's path for a subtask of the chain from the state `actions` lead to from the chain's reset (none: its
-    first subtask; PyBullet repeats the same actions from the same reset bit for bit, ../shared/PYBULLET_NOTES.md),
-    followed through as the demonstrations are (sim.FOLLOW_THROUGH), made into a plan as a label is at the subtask's
-    first frame (dtm.make_labels). Returns (plan (N, 3) normalised points, the expert's steps to success)."""
+def expert_path(env, chain, seed, task, instruction, actions=()):
+    """The expert's grasp-point path (T, 3) world xyz for a subtask of the chain from the state `actions` lead to from
+    the chain's reset, followed through as the demonstrations are (sim.FOLLOW_THROUGH), and its steps to success."""
     obs, record = env.reset(seed=seed, options={"initial_state": chain.initial_state})[0], {"ee_xyz": []}
     for action in actions:
         obs = env.step(action)[0]
     _, steps, _ = sim.run_subtask(env, sim.Expert(env), task, instruction, obs, record=record,
                                   follow_through=sim.FOLLOW_THROUGH)
-    path = np.array(record["ee_xyz"])
+    return np.array(record["ee_xyz"]), steps
+
+
+def expert_plan(env, chain, seed, task, instruction, n_points, actions=()):
+    """The expert's path for a subtask of the chain from the state `actions` lead to from the chain's reset (none: its
+    first subtask; PyBullet repeats the same actions from the same reset bit for bit, ../shared/PYBULLET_NOTES.md),
+    followed through as the demonstrations are (sim.FOLLOW_THROUGH), made into a plan as a label is at the subtask's
+    first frame (dtm.make_labels). Returns (plan (N, 3) normalised points, the expert's steps to success)."""
+    path, steps = expert_path(env, chain, seed, task, instruction, actions)
     return dtm.make_labels(path, [0], [len(path)], env.camera.intrinsics, env.camera.extrinsics, env.image_size,
                          n_points)[0], steps
 
@@ -155,9 +161,7 @@ def probe_grounding(scene, steps, seed, data):
     rgb_eval, labels, instructions, kinds = grounding_chains(scene, config)
     data = train.prepare_dtm_data(d, config, torch.device("cpu"))  # what train_dtm trains on, every frame drawn
     vocab = data["vocab"]
-    model = dtm.DiffusionTrajectoryModel(image_size=config.image_size, vocab_size=len(vocab), max_len=vocab.max_len,
-                                         n_points=config.n_points, dim=config.dim, layers=config.layers,
-                                         heads=config.heads, K=config.K, prediction=config.prediction)
+    model = dtm.DiffusionTrajectoryModel(**train.dtm_model_kwargs(config, vocab))
 
     def end_hat(rgb, tokens, colour_rgb=None):  # end (B, 3) and heat map: DiffusionTrajectoryModel.predict_end
         return model.predict_end(rgb, tokens, *model.text_encoder.words(tokens), colour_rgb)

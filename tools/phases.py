@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import diagnose  # noqa: E402  (tools/, this file's own folder)
 import evaluate  # noqa: E402
 import sim  # noqa: E402
 
@@ -42,10 +43,7 @@ def first_subtask(env, agent, seed):
     """(category, done, closest approach in m to the expert's lowest point) of chain `seed`'s first subtask."""
     chain = sim.sample_chain(seed)
     task, instruction = chain.tasks[0], sim.instruction_for(chain.tasks[0], np.random.default_rng(seed))
-    obs, _ = env.reset(seed=seed, options={"initial_state": chain.initial_state})
-    record = {"ee_xyz": []}
-    sim.run_subtask(env, sim.Expert(env), task, instruction, obs, record=record, follow_through=sim.FOLLOW_THROUGH)
-    path = np.array(record["ee_xyz"])                                            # (T, 3) the expert's path
+    path, _ = diagnose.expert_path(env, chain, seed, task, instruction)         # (T, 3) the expert's path
     act_point = path[path[:, 2].argmin()]                                        # (3,) where it acts
     obs, _ = env.reset(seed=seed, options={"initial_state": chain.initial_state})
     done, _, _ = sim.run_subtask(env, agent, task, instruction, obs)
