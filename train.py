@@ -200,7 +200,7 @@ def block_index(rgb, colours):
     uint8, i + 1 where the pixel is of the block of colour i, else 0. TinyRenderer shades a flat-coloured face by one
     factor s per pixel: a pixel is of the block of colour c when x / c is the same s in all channels (to uint8 rounding).
     No uint8 colour passes the test for two of BLOCK_COLOURS (a test tries all 2^24). A frame's index never changes, so
-    train_dtm computes it once per frame (`frame_blocks`), not per batch."""
+    train_dtm computes it once per frame, not per batch."""
     index = torch.zeros_like(rgb[:, 0], dtype=torch.uint8)                      # (B, I, I)
     for i in range(len(colours)):
         c = colours[i].view(1, 3, 1, 1)                                          # (1, 3, 1, 1)
@@ -209,19 +209,6 @@ def block_index(rgb, colours):
         is_block = ((ratio - s).abs() <= 0.03 * s + 1.0 / (255 * c.min())).all(1) & (s[:, 0] > 0.2)  # (B, I, I)
         index[is_block] = i + 1
     return index
-
-
-def frame_blocks(frames, colours):
-    """`block_index` of uint8 frames (T, I, I, 3) numpy -> (T, I, I) uint8 tensor. A pixel's block depends on its colour
-    alone, so each of the 2^24 uint8 colours is tested once and every pixel looks its colour up."""
-    code = torch.arange(2 ** 24, dtype=torch.int32)                               # colour r * 2^16 + g * 2^8 + b
-    rgb = torch.stack([code >> 16, (code >> 8) & 255, code & 255]).view(1, 3, 4096, 4096)  # every colour, once
-    table = torch.cat([block_index(rows.float() / 255.0, colours).flatten() for rows in rgb.split(256, 2)]).numpy()  # (2^24,)
-    index = np.empty(frames.shape[:3], np.uint8)                                  # (T, I, I)
-    for i in range(0, len(frames), 4096):  # in chunks: int32 codes of every frame at once would need 16 bytes a pixel
-        f = frames[i:i + 4096].astype(np.int32)                                   # (<= 4096, I, I, 3)
-        index[i:i + 4096] = table[(f[..., 0] << 16) | (f[..., 1] << 8) | f[..., 2]]
-    return torch.from_numpy(index)
 
 
 def recolour_blocks(rgb, index, tokens, perm, colours, colour_tokens):
@@ -292,11 +279,9 @@ def augment(rgb, index, tokens, table, fixture, colours, colour_tokens, generato
 
 
 def prepare_dtm_data(demos, config, device):
-    """Stage 1's data, computed once: the labels, the split by chain and the per-frame inputs of `dtm_batch`, on
-    `device`. demos: sim.load_demonstrations' dict. Returns a dict: ntraj (T, N, 3) numpy labels p_{t:T}; frame_seg
-    (T,) numpy segment of each frame; train, val (numpy frame indices) and val_chains; vocab; and the tensors rgb
-    (T, 3, I, I) uint8, blocks (T, I, I) uint8 (`frame_blocks`), tokens (S, L), table (S, 3) and fixture (S, I, I)
-    per segment, colours (C, 3) and colour_tokens (C,) for `augment`."""
+    """Stage 1's data, once, on `device`: ntraj (T, N, 3) numpy labels, frame_seg (T,), the split (train, val, val_chains),
+    vocab, and the tensors `dtm_batch` reads: rgb (T, 3, I, I) uint8, blocks (T, I, I) (`block_index`), per segment
+    tokens (S, L), table (S, 3), fixture (S, I, I); colours (C, 3) and colour_tokens (C,) for `augment`."""
     seg_start, seg_end = demos["seg_start"], demos["seg_end"]
     frame_seg = np.repeat(np.arange(len(seg_start)), seg_end - seg_start)  # (T,) segment of each frame
     chains = np.unique(demos["seg_chain"])
@@ -309,7 +294,8 @@ def prepare_dtm_data(demos, config, device):
     ntraj = dtm.make_labels(demos["ee_xyz"], seg_start, seg_end, demos["intrinsics"], demos["extrinsics"],
                             config.image_size, config.n_points)  # (T, N, 3)
     tensors = {"rgb": torch.from_numpy(demos["rgb_static"]).permute(0, 3, 1, 2),  # (T, 3, I, I) uint8
-               "blocks": frame_blocks(demos["rgb_static"], colours),  # (T, I, I) uint8
+               "blocks": torch.cat([block_index(torch.from_numpy(f).permute(0, 3, 1, 2).float() / 255.0, colours)
+                                    for f in np.array_split(demos["rgb_static"], max(1, len(demos["rgb_static"]) // 64))]),
                "ntraj_t": torch.from_numpy(ntraj), "frame_seg_t": torch.from_numpy(frame_seg),  # (T, N, 3), (T,)
                "tokens": torch.stack([vocab.encode(str(s)) for s in demos["seg_instruction"]]),  # (S, L)
                "table": torch.tensor([sim.SCENE_LAYOUTS[str(s)]["table"][:3] for s in demos["seg_scene"]]),  # (S, 3)
@@ -321,8 +307,7 @@ def prepare_dtm_data(demos, config, device):
 
 
 def dtm_batch(data, idx, generator=None):
-    """Frames idx of `prepare_dtm_data`'s data -> rgb (B, 3, I, I) in [0, 1], tokens (B, L), ntraj (B, N, 3); with a
-    generator, the training batch: `augment`ed, and also named (B, I, I) and own (B, 3, I, I)."""
+    """Frames idx -> rgb (B, 3, I, I) in [0, 1], tokens (B, L), ntraj (B, N, 3); with a generator `augment`ed, + named, own."""
     idx = torch.as_tensor(idx, device=data["rgb"].device)
     seg = data["frame_seg_t"][idx]  # (B,)
     rgb, tokens, ntraj = data["rgb"][idx].float() / 255.0, data["tokens"][seg], data["ntraj_t"][idx]
@@ -334,8 +319,7 @@ def dtm_batch(data, idx, generator=None):
 
 
 def held_out_frames(demos, data, config):
-    """The held-out frames validation (val_pick) and the final table (eval_pick) use, and the mean training trajectory
-    of each eval_pick frame's task (F, N, 3) numpy, one of the table's baselines (so only tasks seen in training)."""
+    """Held-out frames for validation and the table, and each table frame's task's mean training path (F, N, 3)."""
     rng = np.random.default_rng(config.seed)
     val_pick = np.sort(rng.choice(data["val"], min(config.val_frames, len(data["val"])), replace=False))
     frame_task, train_idx = demos["seg_task"][data["frame_seg"]], data["train"]  # (T,)
@@ -390,8 +374,7 @@ def build_dtm(config, vocab, device):
 
 
 def dtm_step(model, ema_model, optimiser, schedule, batch, step, config):
-    """One optimiser step of Eq. (6) on a training batch (`dtm_batch` with a generator), then the weights' moving
-    average; returns the loss."""
+    """One optimiser step of Eq. (6) on a training batch of `dtm_batch`, then the weights' moving average -> the loss."""
     rgb, tokens, ntraj, named, own = batch
     loss = model.loss(rgb, tokens, ntraj, named=named, colour_rgb=own)
     check_finite(step, {"loss": loss})
@@ -515,15 +498,14 @@ def sample_windows(data, frames, config, generator):
 def random_shift(x, pad, generator):
     """x (B, H, 3, S, S): each window's frames shifted by one random offset of up to pad pixels, edges repeated (DrQ)."""
     B, H, C, S, _ = x.shape
-    padded = torch.nn.functional.pad(x.flatten(1, 2), (pad,) * 4, mode="replicate").view(B, H, C, S + 2 * pad, S + 2 * pad)
+    padded = torch.nn.functional.pad(x.flatten(1, 2), (pad,) * 4, mode="replicate").unflatten(1, (H, C))
     du, dv = torch.randint(0, 2 * pad + 1, (2, B), generator=generator).tolist()
     return torch.stack([padded[b, :, :, dv[b]:dv[b] + S, du[b]:du[b] + S] for b in range(B)])
 
 
 def fresh_patches(policy, batch, generator=None):
-    """The baseline's recipe (PolicyConfig.shift_px, train_image_encoder) on a batch of `sample_windows`: both cameras
-    shifted (with a generator: training), and the static frames encoded by the encoder as trained so far instead of
-    the patches the frozen encoder made once. Returns the batch."""
+    """The baseline's recipe on a batch of `sample_windows`: both cameras shifted (with a generator: training) and the
+    static frames encoded by the encoder as trained so far, not the frozen encoder's patches. Returns the batch."""
     c = policy.config
     if c.shift_px and generator is not None:
         batch["rgb"] = random_shift(batch["rgb"], c.shift_px, generator)
