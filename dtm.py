@@ -597,12 +597,8 @@ class DTMConfig:
         self.scenes = tuple(self.scenes)
 
 
-# Named presets override a few fields of the tiny defaults. "table2": the Table II rows on 2 CPU cores.
-DTM_PRESETS = {
-    "tiny": {},
-    "table2": dict(dim=96, layers=3, steps=8000, lr=1e-3, warmup=200, val_every=1000, log_every=200,
-                   eval_frames=512),
-}
+# Named presets override fields of the defaults (nanoGPT's config files); "tiny", the defaults, is the only one measured.
+DTM_PRESETS = {"tiny": {}}
 CHECKPOINT_FORMAT = "dtp-dtm-7"  # bump when the model or the checkpoint layout changes
 
 

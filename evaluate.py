@@ -26,7 +26,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from PIL import Image  # noqa: E402
+from PIL import Image, ImageDraw  # noqa: E402
 
 import dtm  # noqa: E402
 import sim  # noqa: E402
@@ -161,24 +161,65 @@ def dtm_planner(model, vocab, steps):
 # 3. the protocol (the loop itself is sim.run_chain, which the demonstrations use too) -------------
 def evaluate_chains(env, agent, *, n_chains, gif_path=None, offset=sim.EVAL_SEED_OFFSET):
     """Run `agent` in `env` on the evaluation chains (seeds offset + 0 .. n_chains-1; EVAL_SEED_OFFSET's are disjoint
-    from the demonstrations'), one line per chain, the first chain as a GIF at gif_path. An agent with a
-    start_chain(chain, seed) method is told each chain before it starts (tools/diagnose.py's ExpertPathAgent replays it).
-    Returns summarise's results dict."""
+    from the demonstrations'), one line per chain; with gif_path, the chain that went furthest (the first, on ties)
+    as a GIF (`Film`). Returns summarise's results dict."""
     if n_chains < 1:
         raise ValueError(f"--chains must be >= 1, got {n_chains}")
-    chains, frames, t0 = [], {"rgb_static": []}, time.time()
+    chains, film, best, t0 = [], Film(agent) if gif_path else None, (-1, []), time.time()
     for i in range(n_chains):
         chain = sim.sample_chain(offset + i)
-        if hasattr(agent, "start_chain"):
-            agent.start_chain(chain, offset + i)
-        subtasks = sim.run_chain(env, chain, agent, seed=offset + i, record=frames if gif_path and i == 0 else None)
+        subtasks = sim.run_chain(env, chain, film.start() if film else agent, seed=offset + i)
         success = [s["success"] for s in subtasks]
         chains.append({"n_done": sum(success), "tasks": list(chain.tasks), "success": success})
+        if film and sum(success) > best[0]:
+            best = sum(success), film.frames
         eta = (time.time() - t0) / (i + 1) * (n_chains - i - 1)
         print(f"chain {i + 1}/{n_chains}: {sum(success)}/5 done  (running Avg. Len. "
               f"{np.mean([c['n_done'] for c in chains]):.2f}, ETA {eta:.0f} s)", flush=True)
-    save_gif(frames["rgb_static"], gif_path)  # no frames were recorded without a gif_path: writes nothing
+    if film:
+        save_gif([film_frame(*frame) for frame in best[1][::GIF_EVERY]], gif_path)
     return summarise(chains, seconds=time.time() - t0, scene=env.scene, step_budget=sim.STEP_BUDGET)
+
+
+class Film:
+    """--gif: wraps an agent and keeps, for every step of the chain under way, what film_frame draws: both cameras,
+    the p_{t:T} the policy is fed (none for the baseline and the expert) and the subtask's instruction."""
+
+    def __init__(self, agent):
+        self.agent = agent
+
+    def start(self):
+        self.frames, self.n = [], 0
+        return self
+
+    def reset(self, task, instruction):
+        self.agent.reset(task, instruction)
+        self.n, self.instruction = self.n + 1, instruction
+
+    def act(self, obs):
+        action = self.agent.act(obs)
+        ntraj = getattr(self.agent, "ntraj", None)
+        self.frames.append((obs["rgb_static"], obs["rgb_gripper"], ntraj, f"{self.n}/5: {self.instruction}"))
+        return action
+
+
+GIF_EVERY, GIF_SIDE = 2, 256  # every 2nd control step (10 fps); each camera drawn 256 px wide
+
+
+def film_frame(static, gripper, ntraj, caption):
+    """One GIF frame: the static view with p_{t:T} drawn in yellow (its end a red dot) beside the gripper view, the
+    caption under them -> a PIL image."""
+    scale = GIF_SIDE / static.shape[0]
+    frame = Image.new("RGB", (2 * GIF_SIDE, GIF_SIDE + 18))
+    frame.paste(Image.fromarray(static).resize((GIF_SIDE, GIF_SIDE), Image.NEAREST), (0, 0))
+    frame.paste(Image.fromarray(gripper).resize((GIF_SIDE, GIF_SIDE), Image.NEAREST), (GIF_SIDE, 0))
+    draw = ImageDraw.Draw(frame)
+    if ntraj is not None:
+        uv = [tuple(point) for point in dtm.denormalise_pixels(np.asarray(ntraj), static.shape[0]) * scale]
+        draw.line(uv, fill=(255, 230, 0), width=2)
+        draw.ellipse([uv[-1][0] - 4, uv[-1][1] - 4, uv[-1][0] + 4, uv[-1][1] + 4], fill=(230, 30, 30))
+    draw.text((4, GIF_SIDE + 3), caption, fill=(255, 255, 255))
+    return frame
 
 
 def success_table(attempts):
@@ -268,11 +309,11 @@ def plot_generated(generated, path):
     return path
 
 
-def save_gif(frames, path, scale=4):
-    """frames: (H, W, 3) uint8 images -> a 20 fps GIF at `path`, upscaled `scale` times (nearest neighbour)."""
-    images = [Image.fromarray(f).resize((f.shape[1] * scale, f.shape[0] * scale), Image.NEAREST) for f in frames]
+def save_gif(images, path):
+    """PIL images -> a GIF at `path` that plays at the control rate over GIF_EVERY, looping."""
     if images:
-        sim.atomic_write(path, lambda tmp: images[0].save(tmp, save_all=True, append_images=images[1:], duration=50, loop=0))
+        sim.atomic_write(path, lambda tmp: images[0].save(tmp, save_all=True, append_images=images[1:], loop=0,
+                                                          duration=1000 * GIF_EVERY // sim.CONTROL_HZ))
 
 
 # 5. command line ---------------------------------------------------------------------------------
@@ -307,7 +348,7 @@ def main(argv=None):
                         "settings are chosen, instead of the evaluation chains")
     parser.add_argument("--runs", default=RUNS, help="folder with the checkpoints; results are written there too")
     parser.add_argument("--json", default=None, help="where to write the numbers (default runs/eval_<policy>.json)")
-    parser.add_argument("--gif", default=None, help="save a rollout GIF of the first chain here")
+    parser.add_argument("--gif", default=None, help="save a rollout GIF here: the chain that went furthest")
     parser.add_argument("--device", default="auto", help="auto (cuda, mps, cpu), or force one")
     args = parser.parse_args(argv)
     if args.chains < 1 or args.replan < 0:

@@ -112,7 +112,7 @@ class PolicyConfig:
             raise ValueError(f"PolicyConfig: huber_beta ({self.huber_beta}) and lr ({self.lr}) must be > 0")
 
 
-PRESETS = {"tiny": {}, "table2": dict(dim=96, n_layers=3, n_img_latents=6, steps=5000)}  # as dtm.DTM_PRESETS
+PRESETS = {"tiny": {}}  # as dtm.DTM_PRESETS
 # The baseline's own recipe, where it differs from the DTP's (chosen on validation chains): 4x the steps, both cameras
 # randomly shifted and the static camera's encoder trained with it. It must find the target from pixels and words,
 # which converges slower than following a plan: at the DTP's steps its validation error was still falling.

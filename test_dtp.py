@@ -1284,7 +1284,6 @@ def test_bad_files_get_a_one_line_error_in_every_command(tiny_runs, tmp_path, mo
     demos = data.read_bytes()
     data.write_bytes(demos[: len(demos) // 3])
     assert "truncated" in _one_line_exit(train.main, ["--stage", "dtm"])
-    assert "truncated" in _one_line_exit(_tool("diagnose").main, ["--grounding", "--probe"])
     d = dict(np.load(tiny_runs / "data" / "demos_tiny.npz"))
     np.savez(data, **{**d, "format_version": np.array(sim.FORMAT_VERSION - 1)})
     assert "stale" in _one_line_exit(train.main, ["--stage", "dtm"])
@@ -1395,18 +1394,29 @@ def test_diagnosis_picks_chains_by_their_first_task():
     assert diagnose.first_tasks("", 3) == [0, 1, 2]
     with pytest.raises(SystemExit):  # a prefix no task has would search for ever
         diagnose.main(["--only", "lifts"])
-    picked = diagnose.per_category(3, sim.VALIDATION_SEED_OFFSET)  # 3 first subtasks of every category
-    categories = [sim.TASKS[sim.sample_chain(sim.VALIDATION_SEED_OFFSET + i).tasks[0]].category for i in picked]
-    assert picked == sorted(picked) and sorted(categories) == sorted(sim.CATEGORIES * 3)
 
 
-def test_diagnosis_draws_the_plans_and_where_the_gripper_went(tiny_runs, monkeypatch):
-    """tools/diagnose.py --figure on the miniature pipeline's checkpoints: one panel per subtask, a readable PNG."""
-    from PIL import Image
+def test_the_rollout_gif_shows_both_cameras_the_plan_fed_and_the_instruction(tiny_runs, monkeypatch):
+    """evaluate.py --gif on the miniature pipeline: one frame per GIF_EVERY steps of the chain that went furthest,
+    the static view (left) with p_{t:T} drawn in yellow for the DTP only, the gripper view (right), a caption strip."""
+    import evaluate
+    from PIL import Image, ImageSequence
     monkeypatch.chdir(tiny_runs)
-    _tool("diagnose").main(["--trajectory", "oracle", "--chains", "2", "--device", "cpu", "--figure", "runs/diag.png"])
-    with Image.open(tiny_runs / "runs" / "diag.png") as image:
-        assert image.size[0] > 500 and image.size[1] > 200
+    for policy in ("dtp", "expert"):
+        evaluate.main(["--chains", "2", "--policy", policy, "--gif", f"runs/{policy}.gif"])
+        with Image.open(tiny_runs / "runs" / f"{policy}.gif") as gif:
+            frames = [np.array(f.convert("RGB")) for f in ImageSequence.Iterator(gif)]
+            seconds = sum(f.info["duration"] for f in ImageSequence.Iterator(gif)) / 1000  # PIL merges repeated frames
+        if policy == "expert":  # both chains 5/5: the first, every GIF_EVERY-th of its steps, at the control rate
+            env = sim.TabletopEnv("A")
+            subtasks = sim.run_chain(env, sim.sample_chain(sim.EVAL_SEED_OFFSET), sim.Expert(env), seed=sim.EVAL_SEED_OFFSET)
+            shown = -(-sum(s["steps"] for s in subtasks) // evaluate.GIF_EVERY)
+            assert seconds == pytest.approx(shown * evaluate.GIF_EVERY / sim.CONTROL_HZ)
+        assert frames[0].shape == (evaluate.GIF_SIDE + 18, 2 * evaluate.GIF_SIDE, 3)
+        static, caption = np.stack(frames)[:, :evaluate.GIF_SIDE, :evaluate.GIF_SIDE], np.stack(frames)[:, evaluate.GIF_SIDE:]
+        yellow = (static[..., 0] > 230) & (static[..., 1] > 200) & (static[..., 2] < 40)
+        assert yellow.any() == (policy == "dtp")                           # the plan is drawn only where one is fed
+        assert (caption > 200).any() and not (caption[:, :2] > 0).any()    # white text on black, off the edge
 
 
 def test_the_expert_path_from_a_replayed_state_is_the_path_from_that_state():
@@ -1455,7 +1465,8 @@ def _result(row, policy, seed, rates, avg_len, scene="A"):
     """A hand-made result file of tools/table2.py: the fields the table reads."""
     return {"row": row, "preset": "tiny", "policy": policy, "seed": seed, "train_data": "40 chains, A",
             "eval_scene": scene, "n_chains": 100, "success_rates": rates, "avg_len": avg_len, "commit": "abc1234",
-            "per_category": {"lift": {"attempts": 4, "successes": seed + 1, "rate": (seed + 1) / 4}}}
+            "per_category": {"lift": {"attempts": 4, "successes": seed + 1, "rate": (seed + 1) / 4}},
+            "first_per_category": {"lift": {"attempts": 2, "successes": seed, "rate": seed / 2}}}
 
 
 def test_the_results_table_is_built_from_result_files(tmp_path):
@@ -1476,13 +1487,10 @@ def test_the_results_table_is_built_from_result_files(tmp_path):
     first = lambda prefix: next(i for i, line in enumerate(table) if line.startswith(prefix))  # noqa: E731
     assert first("| GR-1 baseline (no") < first("| DTP (no")  # the baseline first, as in the paper's table
     assert "A-A: DTP Avg. Len. 1.70 / baseline 0.40 = 4.25x" in table
-    assert "| DTP (no pre-training) | A-A, A | 0.38 |" in table  # lift: 1/4 and 2/4 -> 0.375
+    assert "| DTP (no pre-training) | A-A, A | 1/4 |" in table  # first lifts: 0/2 and 1/2, summed over the seeds
     assert any(line.startswith("| DTP (the paper's) | ABC -> D | - | 0.869 ") for line in table)  # quoted for scale
     assert table2.main(["--table", *map(str, files), "--figure", str(tmp_path / "t.png")])
     assert (tmp_path / "t.png").stat().st_size > 0
-    (tmp_path / "other.json").write_text(json.dumps({**_result("A-A", "dtp", 2, [0.5] * 5, 2.5), "preset": "table2"}))
-    with pytest.raises(SystemExit, match="presets table2, tiny; give one preset's files"):
-        table2.main(["--table", *map(str, files), str(tmp_path / "other.json")])
     (tmp_path / "bad.json").write_text('{"row": "A-A"}')
     with pytest.raises(SystemExit, match="bad.json is not a result file"):
         table2.main(["--table", str(tmp_path / "bad.json")])
@@ -1509,15 +1517,15 @@ def test_table2_jobs_wait_for_their_needs_skip_what_exists_and_stop_at_a_failure
         return [sys.executable, "-c", f"import os; assert {check}; open('{name}', 'w').write('x')"]
     out = lambda name: str(tmp_path / name)  # noqa: E731
     (tmp_path / "c").write_text("made by an earlier run")
-    jobs = [table2.Job("a", "dtm", write("a"), str(tmp_path), out("a")),
-            table2.Job("b", "expert", write("b", "os.path.exists('a')"), str(tmp_path), out("b"), needs=("a",)),
-            table2.Job("c", "expert", write("c"), str(tmp_path), out("c"))]
+    jobs = [table2.Job("a", write("a"), str(tmp_path), out("a")),
+            table2.Job("b", write("b", "os.path.exists('a')"), str(tmp_path), out("b"), needs=("a",)),
+            table2.Job("c", write("c"), str(tmp_path), out("c"))]
     done = []
-    table2.run(jobs, 2, {"dtm": 1, "expert": 1}, lambda job, seconds: done.append(job.name), str(tmp_path / "logs"))
+    table2.run(jobs, 2, lambda job, seconds: done.append(job.name), str(tmp_path / "logs"))
     assert done == ["a", "b"] and (tmp_path / "c").read_text() == "made by an earlier run"  # c was skipped
-    failing = [table2.Job("d", "dtm", write("d", "False"), str(tmp_path), out("d"))]
+    failing = [table2.Job("d", write("d", "False"), str(tmp_path), out("d"))]
     with pytest.raises(SystemExit, match="job d failed .*d.log"):
-        table2.run(failing, 1, {"dtm": 1}, lambda job, seconds: None, str(tmp_path / "logs"))
+        table2.run(failing, 1, lambda job, seconds: None, str(tmp_path / "logs"))
     assert not (tmp_path / "d").exists()
 
 

@@ -1,7 +1,7 @@
 """Training for both stages of the Diffusion Trajectory-guided Policy (paper Section III): the two training loops,
 the DTM's colour augmentation, the policy's training windows and the command line, which maps onto the stages'
-config dataclasses (dtm.DTMConfig, policy.PolicyConfig): tiny CPU settings are the defaults, `--preset NAME` picks
-a bigger named preset and `--key=value` overrides any field (unknown keys are rejected).
+config dataclasses (dtm.DTMConfig, policy.PolicyConfig): tiny CPU settings are the defaults (`--preset tiny`), and
+`--key=value` overrides any field (unknown keys are rejected).
 
     python train.py --stage dtm                  # stage 1 (Sec. III-C): the Diffusion Trajectory Model -> runs/dtm.pt
     python train.py --stage policy               # stage 2 (Sec. III-D): the DTP policy                -> runs/policy.pt

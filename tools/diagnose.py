@@ -1,24 +1,24 @@
-"""Where does the closed loop fail: the DTM's plans, or the policy?
+"""Where does the closed loop fail: the DTM's plans, or the policy; on the way, or where the task is done?
 
-Plays the first subtask of chains (what SR@1 measures) with evaluate.PolicyAgent, its plan made by the DTM or by an
-oracle: the expert's own path from the same reset, made into a plan as a label is and followed alike, so the oracle
-row is what perfect plans reach. Each step also compares the xyz action with the expert's in the same state.
-With --whole it plays evaluate.py's whole chains instead, every subtask given the expert's path from the state the
-chain has reached: against evaluate.py's numbers, what the DTM's plans cost in the states later subtasks start in.
+Plays the first subtask of chains (what SR@1 measures) with evaluate.py's agent, the DTP's plan made by the DTM or by
+an oracle: the expert's own path from the same reset, made into a plan as a label is and followed alike, so the oracle
+row is what perfect plans reach. Each step also compares the xyz action with the expert's in the same state. Per
+category it prints the phases: done, reached but not done (the grasp point came within REACH_M of the expert's lowest
+point, where it presses, grasps, hooks or pushes), never reached. With --whole it plays evaluate.py's whole chains
+instead, every subtask given the expert's path from the state the chain has reached: against evaluate.py's numbers,
+what the DTM's plans cost in the states later subtasks start in.
 
     python tools/diagnose.py --trajectory oracle               # perfect plans: the policy's own limit
-    python tools/diagnose.py --trajectory dtm --replan 1       # the DTM's plans, a new one every step
+    python tools/diagnose.py --policy baseline --validation --chains 100   # where the GR-1 baseline fails
     python tools/diagnose.py --trajectory oracle --only lift   # the first 20 chains that start with a lift
     python tools/diagnose.py --trajectory oracle --whole --chains 100   # whole chains, the expert's path in each subtask
-    python tools/diagnose.py --per-category 20 --validation    # 20 first subtasks of each category, validation seeds
     python tools/diagnose.py --grounding                       # the DTM alone: does it find the block it is told?
-    python tools/diagnose.py --grounding --probe --seed 1      # WordGrounding trained alone, 2 minutes
-    python tools/diagnose.py --only push --validation --figure runs/push.png   # the plans, the paths, the gripper
 """
 import argparse
 import itertools
 import os
 import sys
+import time
 
 import numpy as np
 import torch
@@ -28,6 +28,8 @@ import dtm  # noqa: E402
 import evaluate  # noqa: E402
 import sim  # noqa: E402
 import train  # noqa: E402
+
+REACH_M = 0.02  # within 2 cm of where the expert acts: about one pixel of the static camera
 
 
 def expert_path(env, chain, seed, task, instruction, actions=()):
@@ -60,7 +62,7 @@ class ExpertPathAgent:
         self.replay, self.n_points = sim.TabletopEnv(env.scene, env.image_size, env.gripper_size), runner.config.n_points
         self.agent = evaluate.PolicyAgent(runner, env.camera, lambda *_: self.plan)
 
-    def start_chain(self, chain, seed):  # evaluate.evaluate_chains calls it before sim.run_chain(env, chain, agent, seed=seed)
+    def start_chain(self, chain, seed):  # whole_chains calls it before sim.run_chain(env, chain, agent, seed=seed)
         self.chain, self.seed, self.actions = chain, seed, []
 
     def reset(self, task, instruction):
@@ -73,9 +75,21 @@ class ExpertPathAgent:
         return action
 
 
+def whole_chains(env, agent, n_chains, offset):
+    """evaluate.evaluate_chains' chains for an ExpertPathAgent, which is told each chain before it plays it."""
+    chains, t0 = [], time.time()
+    for i in range(n_chains):
+        chain = sim.sample_chain(offset + i)
+        agent.start_chain(chain, offset + i)
+        success = [s["success"] for s in sim.run_chain(env, chain, agent, seed=offset + i)]
+        chains.append({"n_done": sum(success), "tasks": list(chain.tasks), "success": success})
+        print(f"chain {i + 1}/{n_chains}: {sum(success)}/5 done", flush=True)
+    return evaluate.summarise(chains, seconds=time.time() - t0, scene=env.scene, step_budget=sim.STEP_BUDGET)
+
+
 class ComparedAgent:
-    """An agent that also asks the expert what it would do in the same state: |agent - expert| per step; and
-    records the gripper's point at every step (where it went, to draw beside the plan it was given)."""
+    """An agent that also asks the expert what it would do in the same state (|agent - expert| per step), and records
+    the grasp point's world xyz before each action."""
 
     def __init__(self, agent, env):
         self.agent, self.expert = agent, sim.Expert(env)
@@ -83,10 +97,10 @@ class ComparedAgent:
     def reset(self, task, instruction):
         self.agent.reset(task, instruction)
         self.expert.reset(task, instruction)
-        self.errors, self.points = [], []
+        self.errors, self.xyz = [], []
 
     def act(self, obs):
-        self.points.append(self.agent.gripper_point(obs))
+        self.xyz.append(self.expert.env.grasp_pose()[0])
         action = self.agent.act(obs)
         self.errors.append(np.abs(action[:3] - self.expert.act(obs)[:3]).mean())
         return action
@@ -147,132 +161,81 @@ def grounding(runs, scene, seeds=4):
           f"end (told the right colour: {e_right[blocks].mean():.2f} px)")
 
 
-def probe_grounding(scene, steps, seed, data):
-    """Does WordGrounding learn to find each block and fixture? Trains only what the DTM's predicted end depends on
-    (WordGrounding, the text encoder, end_offset) on the demonstrations `data`, on the end and grounding terms of
-    dtm.DiffusionTrajectoryModel.loss (AdamW at DTMConfig's lr, no schedule, no EMA), on the frames train_dtm draws
-    (the blocks recoloured, the table repainted), in a fraction of a DTM's training time. Then prints how far end_hat
-    lands from the label's end at `grounding_chains`' starts: the grounding branch alone, no denoiser, no
-    sampling."""
-    torch.manual_seed(seed)
-    config = dtm.DTMConfig()
-    d = train.load_or_collect_demos(data, n_chains=config.n_chains,
-                                    scenes=config.scenes, image_size=config.image_size, gripper_size=config.gripper_size)
-    rgb_eval, labels, instructions, kinds = grounding_chains(scene, config)
-    data = train.prepare_dtm_data(d, config, torch.device("cpu"))  # what train_dtm trains on, every frame drawn
-    vocab = data["vocab"]
-    model = dtm.DiffusionTrajectoryModel(**train.dtm_model_kwargs(config, vocab))
-
-    def end_hat(rgb, tokens, colour_rgb=None):  # end (B, 3) and heat map: DiffusionTrajectoryModel.predict_end
-        return model.predict_end(rgb, tokens, *model.text_encoder.words(tokens), colour_rgb)
-
-    params = {id(p): p for m in (model.grounding, model.text_encoder, model.end_offset) for p in m.parameters()}
-    optimiser = torch.optim.AdamW(params.values(), lr=config.lr, weight_decay=config.weight_decay)
-    generator = torch.Generator().manual_seed(seed)
-    for _ in range(steps):
-        idx = torch.randint(len(data["frame_seg"]), (config.batch_size,), generator=generator)
-        rgb, tokens, ntraj, named, own = train.dtm_batch(data, idx, generator)  # augmented as train_dtm's batches
-        end, heat = end_hat(rgb, tokens, own)
-        loss = model.end_loss(end, heat, ntraj[:, -1], named)
-        optimiser.zero_grad(set_to_none=True)
-        loss.backward()
-        optimiser.step()
-    print(f"{steps} steps, last loss {loss.item():.4f} (seed {seed})")
-    with torch.no_grad():
-        end = end_hat(rgb_eval, torch.stack([vocab.encode(t) for t in instructions]))[0]
-        error = (end - labels[:, -1])[:, :2].norm(dim=-1)
-    print_end_errors(error.numpy() * config.image_size / 2, instructions, kinds, "end_hat")
-
-
 def first_tasks(prefix, n, offset=sim.EVAL_SEED_OFFSET):
     """The indices i of the first n chains (seed offset + i) whose first task starts with prefix."""
     chains = (i for i in itertools.count() if sim.sample_chain(offset + i).tasks[0].startswith(prefix))
     return list(itertools.islice(chains, n))
 
 
-def per_category(n, offset=sim.EVAL_SEED_OFFSET):
-    """The indices of the first n chains of each category of first task (sim.CATEGORIES), in order."""
-    first = lambda c: (i for i in itertools.count() if sim.TASKS[sim.sample_chain(offset + i).tasks[0]].category == c)  # noqa: E731
-    return sorted(itertools.chain.from_iterable(itertools.islice(first(c), n) for c in sim.CATEGORIES))
-
-
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--trajectory", choices=["dtm", "oracle"], default="dtm")
+    parser.add_argument("--policy", choices=["dtp", "baseline"], default="dtp")
+    parser.add_argument("--trajectory", choices=["dtm", "oracle"], default="dtm", help="the DTP's plans")
     parser.add_argument("--runs", default="runs", help="folder with policy.pt and dtm.pt")
     parser.add_argument("--chains", type=int, default=20)
     parser.add_argument("--only", default="", help="only chains whose first task starts with this, e.g. lift")
-    parser.add_argument("--per-category", type=int, default=0, help="instead: the first K chains of each category")
     parser.add_argument("--validation", action="store_true", help="validation chains (seeds 800,000 + i)")
-    parser.add_argument("--replan", type=int, default=0, help="DTM: a new plan every K steps (default 0: once per subtask)")
     parser.add_argument("--scene", choices=sim.SCENES, default="A")
     parser.add_argument("--json", help="write the success rates (overall, per category, per task) here")
-    parser.add_argument("--figure", help="draw the first 16 subtasks here: the expert's path, the plan, the gripper's path")
     parser.add_argument("--whole", action="store_true", help="with --trajectory oracle: whole chains, every subtask "
                         "given the expert's path from where the chain is (compare evaluate.py --chains N)")
     parser.add_argument("--grounding", action="store_true", help="the DTM alone: does it read the colour word?")
-    parser.add_argument("--probe", action="store_true", help="with --grounding: train WordGrounding alone (2 minutes)")
-    parser.add_argument("--seed", type=int, default=0, help="with --probe: its initialisation and batches")
-    parser.add_argument("--steps", type=int, default=1500, help="with --probe: optimiser steps")
-    parser.add_argument("--data", default=os.path.join("data", "demos_tiny.npz"),
-                        help="with --probe: the demonstrations it trains on (default data/demos_tiny.npz)")
     parser.add_argument("--device", default="auto", help="auto (cuda, mps, cpu), or force one")
     args = parser.parse_args(argv)
-    if args.whole and (args.trajectory != "oracle" or args.only or args.per_category or args.replan or args.figure):
+    if args.whole and (args.trajectory != "oracle" or args.only):
         parser.error("--whole plays evaluate.py's chains with --trajectory oracle (for the DTM's: evaluate.py --chains N); "
-                     "--only, --per-category, --replan and --figure are for first subtasks")
+                     "--only is for first subtasks")
+    if args.policy == "baseline" and (args.trajectory != "dtm" or args.whole):
+        parser.error("the baseline reads no plan: --trajectory and --whole are for the DTP")
     if not any(name.startswith(args.only) for name in sim.TASK_NAMES):
         parser.error(f"no task starts with --only {args.only!r}; tasks: {', '.join(sim.TASK_NAMES)}")
     torch.set_num_threads(1)
     device = dtm.pick_device(args.device)
     try:
-        if args.grounding and args.probe:
-            return probe_grounding(args.scene, args.steps, args.seed, args.data)
         if args.grounding:
             return grounding(args.runs, args.scene)
-        env, dtm_agent = evaluate.make_agent("dtp", scene=args.scene, runs_dir=args.runs, device=device, replan=args.replan)
+        env, own_agent = evaluate.make_agent(args.policy, scene=args.scene, runs_dir=args.runs, device=device, replan=0)
     except sim.FileError as err:
         raise SystemExit(f"error: {err}") from None
-    offset, runner, attempts = sim.VALIDATION_SEED_OFFSET if args.validation else sim.EVAL_SEED_OFFSET, dtm_agent.runner, []
+    offset, runner, attempts = sim.VALIDATION_SEED_OFFSET if args.validation else sim.EVAL_SEED_OFFSET, own_agent.runner, []
+    phases = {}  # category: [(done, closest approach in m to the expert's lowest point)]
     if args.whole:  # evaluate.py's chains and tables, the expert's path as every plan
-        results = evaluate.evaluate_chains(env, ExpertPathAgent(runner, env), n_chains=args.chains, offset=offset)
+        results = whole_chains(env, ExpertPathAgent(runner, env), args.chains, offset)
         evaluate.print_results(results, "expert path")
         if args.json:
             evaluate.write_json({**results, "trajectory": "oracle", "seed_offset": offset}, args.json)
         return results
-    shown = []  # (first frame, title, the expert's path, [the plan, the gripper's path]) for --figure
-    for i in (per_category(args.per_category, offset) if args.per_category
-              else first_tasks(args.only, args.chains, offset)):
+    for i in first_tasks(args.only, args.chains, offset):
         chain = sim.sample_chain(offset + i)
         task = chain.tasks[0]
         instruction = sim.instruction_for(task, np.random.default_rng(offset + i))  # as sim.run_chain draws it
-        oracle, expert_steps = expert_plan(env, chain, offset + i, task, instruction, runner.config.n_points)
-        # the same agent evaluate.py runs, its plan made by the DTM or by the expert's own path
-        agent = ComparedAgent(dtm_agent if args.trajectory == "dtm" else
+        path, expert_steps = expert_path(env, chain, offset + i, task, instruction)  # (T, 3)
+        oracle = dtm.make_labels(path, [0], [len(path)], env.camera.intrinsics, env.camera.extrinsics, env.image_size,
+                                 runner.config.n_points)[0]
+        # the same agent evaluate.py runs, the DTP's plan made by the DTM or by the expert's own path
+        agent = ComparedAgent(own_agent if args.trajectory == "dtm" else
                               evaluate.PolicyAgent(runner, env.camera, lambda *_, plan=oracle: plan), env)
         obs, _ = env.reset(seed=offset + i, options={"initial_state": chain.initial_state})
-        first_frame = obs["rgb_static"]
         ok, steps, _ = sim.run_subtask(env, agent, task, instruction, obs)
         attempts.append((task, ok))
-        if args.figure and len(shown) < 16:
-            shown.append((first_frame, f"{i} {task} {'done' if ok else 'fail'}", oracle,
-                          [agent.agent.plan, np.array(agent.points)]))
+        closest = np.linalg.norm(np.array(agent.xyz) - path[path[:, 2].argmin()], axis=1).min()
+        phases.setdefault(sim.TASKS[task].category, []).append((ok, closest))
         e = np.array(agent.errors)
         late = f"{e[20:].mean():.2f}" if len(e) > 20 else "  - "
         print(f"{i:4d} {task:24s} {'done' if ok else 'fail'} in {steps:3d} steps (expert {expert_steps:3d}); "
               f"|a - expert| steps 0-4 {e[:5].mean():.2f}, 5-19 {e[5:20].mean():.2f}, 20+ {late}", flush=True)
     (per_task, per_cat), rate = evaluate.success_table(attempts), float(np.mean([ok for _, ok in attempts]))
-    evaluate.print_success(per_cat, "first subtasks per category")
-    print(f"trajectory={args.trajectory} replan={args.replan}: first subtask done in {rate:.2f} of {len(attempts)} "
-          f"chains (SR@1), {'validation' if args.validation else 'evaluation'} seeds")
-    if args.figure and shown:
-        frames, titles, paths, drawn = zip(*shown)
-        train.save_trajectory_grid(args.figure, np.stack(frames), titles, np.stack(paths), drawn,
-                                   f"white: the expert's path; yellow: the plan fed ({args.trajectory}); cyan: the "
-                                   f"gripper's path as run")
-        print(f"wrote {args.figure}")
+    print(f"\nfirst subtasks per category: {'n':>4s} {'done':>5s} {'reached, not done':>18s} {'never reached':>14s} "
+          f"{'closest cm (median)':>20s}")
+    for category, rows in sorted(phases.items()) + [("all", sum(phases.values(), []))]:
+        done, closest = np.array([d for d, _ in rows]), np.array([c for _, c in rows])
+        reached = ~done & (closest < REACH_M)
+        print(f"  {category:26s} {len(rows):4d} {done.sum():5d} {reached.sum():18d} {(~done & ~reached).sum():14d} "
+              f"{100 * np.median(closest):20.1f}")
+    print(f"{args.policy}{', trajectory=' + args.trajectory if args.policy == 'dtp' else ''}: first subtask done in "
+          f"{rate:.2f} of {len(attempts)} chains (SR@1), {'validation' if args.validation else 'evaluation'} seeds")
     if args.json:  # evaluate.py's keys: SR@1 only, and every subtask here is a first one
-        evaluate.write_json({"trajectory": args.trajectory, "replan": args.replan, "seed_offset": offset,
+        evaluate.write_json({"trajectory": args.trajectory, "seed_offset": offset,
                              "success_rates": [rate], "n_chains": len(attempts), "per_category": per_cat,
                              "first_per_category": per_cat, "per_task": per_task}, args.json)
 

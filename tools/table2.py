@@ -1,20 +1,12 @@
-"""The paper's Table II in miniature (Section IV-C, its ablation: the rows without pre-training): one command per row runs its
-collection, both stages for the DTP and the GR-1 baseline over the policy seeds, the evaluations and the
-expert, and writes the row's numbers to docs/results/ as small JSON files, one per policy and seed.
+"""The paper's Table II in miniature (Section IV-C, its rows without pre-training). One command per row runs its
+collection and DTM, the DTP and the GR-1 baseline for policy seeds 0, 1, 2, their 100-chain evaluations, the DTP
+given the expert's path (tools/diagnose.py's oracle) and the expert, and writes one small JSON file per policy and
+seed to docs/results/. Jobs run side by side, one thread each (--jobs); work goes to rows/tiny/<row>/ (logs in
+logs/), and a job whose output exists is skipped, so the same command carries on after an interruption (training
+from its last checkpoint, train.py --resume). --table prints the table from the result files and --figure draws it.
 
-    python tools/table2.py --row A-A                    # 3 policy seeds of DTP and baseline, tiny preset
-    python tools/table2.py --row ABC-D --seeds 0        # the unseen scene D, one seed
-    python tools/table2.py --row 10pct --seeds 0        # a tenth of A-A's demonstration chains
+    python tools/table2.py --row A-A                    # 120 chains of scene A -> 100 chains of A
     python tools/table2.py --table docs/results/tiny_*.json docs/results/expert_*.json --figure docs/table2.png
-
-The rows share one recipe. Collection and the DTM (one per row) come first, with all cores; then the
-DTP and the baseline of every seed, and their 100-chain evaluations, run as one-thread jobs side by side
-(`--jobs`, 2 for a 2-core machine). Each row also plays the DTP with the expert's own path on the same first
-subtasks (tools/diagnose.py's oracle: what the DTM's plans cost) and the expert on its evaluation scene (the
-upper bound). Work happens in rows/<preset>/<row>/ (logs in its logs/): a job whose output is there already
-is skipped, so running the command again after an interruption carries on, a killed training job from its
-last checkpoint (train.py --resume). Delete the folder to start a row again. --table prints the table from the
-result files (the mean and min-max over seeds, the paper's rows for scale) and --figure draws it.
 """
 import argparse
 import dataclasses
@@ -49,17 +41,12 @@ class Row:
 ROWS = {"A-A": Row(("A",), 1.0, "A", "D -> D"),
         "ABC-D": Row(("A", "B", "C"), 1.0, "D", "ABC -> D"),
         "10pct": Row(("A",), 0.1, "A", "10 % ABCD -> D")}
-# Seconds a job takes on 2 cores, for the time estimate only. tiny: measured with 120 chains (dtm: collection plus
-# its steps, with both cores to itself; the rest: one thread each, beside another row's job); table2: its per-step
-# costs times its steps, the evaluations guessed; the baseline trains policy.BASELINE_STEPS times the steps.
-ESTIMATE_S = {"tiny": dict(dtm=630, dtp=190, baseline=620, eval_dtp=250, eval_baseline=150, oracle=60, expert=128),
-              "table2": dict(dtm=1800, dtp=1330, baseline=4120, eval_dtp=300, eval_baseline=200, oracle=100, expert=100)}
+SEEDS, PRESET = (0, 1, 2), "tiny"  # policy seeds per row; both stages' preset
 
 
 @dataclasses.dataclass
 class Job:
     name: str  # also its log file's name
-    kind: str  # a key of ESTIMATE_S
     cmd: list  # argv, run in cwd
     cwd: str
     output: str  # the file the job makes: it is skipped when this exists
@@ -82,23 +69,23 @@ def plan_jobs(row, preset, seeds, chains, work, threads):
     script = lambda name: os.path.join(ROOT, name)  # noqa: E731
     on_chains = ["--chains", str(chains), "--scene", spec.eval_scene]  # the row's evaluation chains
     runs = lambda cwd, name: os.path.join(cwd, "runs", name)  # noqa: E731
-    jobs = [Job("dtm", "dtm", [py, script("train.py"), "--stage", "dtm", "--preset", preset,
+    jobs = [Job("dtm", [py, script("train.py"), "--stage", "dtm", "--preset", preset,
                                f"--n_chains={n_chains(row, preset)}", f"--scenes={','.join(spec.scenes)}"], work,
                 runs(work, "dtm.pt"), threads=threads, resume=runs(work, "dtm_resume.pt")),
-            Job("expert", "expert", [py, script("evaluate.py"), "--policy", "expert", *on_chains, "--json",
+            Job("expert", [py, script("evaluate.py"), "--policy", "expert", *on_chains, "--json",
                                      "runs/eval_expert.json"], work, runs(work, "eval_expert.json"), ("dtm",),
                 result="expert")]
     for s in seeds:
         cwd = os.path.join(work, f"seed{s}")
         for policy, flags, checkpoint in (("dtp", [], "policy"), ("baseline", ["--no-traj"], "policy_baseline")):
-            jobs.append(Job(f"{policy}_s{s}", policy, [py, script("train.py"), "--stage", "policy", "--preset", preset,
+            jobs.append(Job(f"{policy}_s{s}", [py, script("train.py"), "--stage", "policy", "--preset", preset,
                                                        *flags, f"--seed={s}"], cwd, runs(cwd, f"{checkpoint}.pt"),
                             ("dtm",), seed=s, resume=runs(cwd, f"{checkpoint}_resume.pt")))
-            jobs.append(Job(f"eval_{policy}_s{s}", f"eval_{policy}", [py, script("evaluate.py"), "--policy", policy,
+            jobs.append(Job(f"eval_{policy}_s{s}", [py, script("evaluate.py"), "--policy", policy,
                                                                       *on_chains, "--json", f"runs/eval_{policy}.json"],
                             cwd, runs(cwd, f"eval_{policy}.json"), (f"{policy}_s{s}",), seed=s, result=policy))
         # the DTM's cost: the same first subtasks given the expert's own path (in A-A's table; in the others, a diagnosis)
-        jobs.append(Job(f"oracle_s{s}", "oracle", [py, script("tools/diagnose.py"), "--trajectory", "oracle", *on_chains,
+        jobs.append(Job(f"oracle_s{s}", [py, script("tools/diagnose.py"), "--trajectory", "oracle", *on_chains,
                                                    "--json", "runs/eval_oracle.json"], cwd, runs(cwd, "eval_oracle.json"),
                         (f"dtp_s{s}",), seed=s, result="dtp_expert_path"))
     return jobs
@@ -143,44 +130,43 @@ def write_result(job, row, preset, seconds, results_dir, meta):
     return evaluate.write_json(out, result_path(job, row, preset, results_dir))
 
 
-def run(jobs, workers, estimate, on_done, log_dir):
-    """Run jobs with their needs met, at most `workers` at once, each with its threads, logging to log_dir/<name>.log;
-    jobs whose output exists are skipped. on_done(job, seconds) after each. Stops at the first failure, naming its log."""
-    left = [j for j in jobs if not os.path.exists(j.output)]
-    for j in jobs:
-        if os.path.exists(j.output):
-            print(f"  skip {j.name}: {os.path.relpath(j.output, ROOT)} exists", flush=True)
-    running, done, t0 = {}, {j.name for j in jobs if os.path.exists(j.output)}, time.time()
+def start(job, log_dir):
+    """Start one job in its folder with its threads, its output to log_dir/<name>.log -> the process."""
+    if job.seed is not None:
+        link_seed_folder(job.cwd)
+    os.makedirs(os.path.join(job.cwd, "runs"), exist_ok=True)
+    cmd = job.cmd + (["--resume"] if job.resume and os.path.exists(job.resume) else [])
+    env = dict(os.environ, OMP_NUM_THREADS=str(job.threads), MKL_NUM_THREADS=str(job.threads))
+    with open(os.path.join(log_dir, f"{job.name}.log"), "w") as log:  # the child keeps its own handle
+        print(f"  start {job.name}{' (resumed)' if '--resume' in cmd else ''}", flush=True)
+        return subprocess.Popen(cmd, cwd=job.cwd, env=env, stdout=log, stderr=subprocess.STDOUT)
+
+
+def run(jobs, workers, on_done, log_dir):
+    """Run jobs with their needs met, at most `workers` at once, logging to log_dir; jobs whose output exists are
+    skipped. on_done(job, seconds) after each. Stops at the first failure, naming its log."""
     os.makedirs(log_dir, exist_ok=True)
+    done = {j.name for j in jobs if os.path.exists(j.output)}
+    left, running = [j for j in jobs if j.name not in done], {}
+    for name in sorted(done):
+        print(f"  skip {name}: its output exists", flush=True)
     while left or running:
-        for j in [j for j in left if set(j.needs) <= done]:
-            if len(running) >= workers:
-                break
-            if j.seed is not None:
-                link_seed_folder(j.cwd)
-            os.makedirs(os.path.join(j.cwd, "runs"), exist_ok=True)
-            cmd = j.cmd + (["--resume"] if j.resume and os.path.exists(j.resume) else [])
-            env = dict(os.environ, OMP_NUM_THREADS=str(j.threads), MKL_NUM_THREADS=str(j.threads))
-            log = open(os.path.join(log_dir, f"{j.name}.log"), "w")
-            running[j.name] = (j, subprocess.Popen(cmd, cwd=j.cwd, env=env, stdout=log, stderr=subprocess.STDOUT), time.time(), log)
+        for j in [j for j in left if set(j.needs) <= done][:workers - len(running)]:
             left.remove(j)
-            eta = (sum(estimate[k.kind] for k in left) + sum(estimate[r[0].kind] for r in running.values())) / workers
-            print(f"[{(time.time() - t0) / 60:5.1f} min] start {j.name}{' (resumed)' if '--resume' in cmd else ''}; "
-                  f"about {eta / 60:.0f} min of the row left", flush=True)
-        time.sleep(2)
-        for name, (j, proc, start, log) in list(running.items()):
+            running[j.name] = (j, start(j, log_dir), time.time())
+        time.sleep(1)
+        for name, (j, proc, t0) in list(running.items()):
             if proc.poll() is None:
                 continue
-            log.close()
             del running[name]
             if proc.returncode != 0:
-                for other in running.values():
-                    other[1].terminate()
-                raise SystemExit(f"error: job {name} failed (exit {proc.returncode}); see {log.name}, then run the "
-                                 f"same command again to carry on")
+                for _, other, _ in running.values():
+                    other.terminate()
+                raise SystemExit(f"error: job {name} failed (exit {proc.returncode}); see "
+                                 f"{os.path.join(log_dir, name + '.log')}, then run the same command again to carry on")
             done.add(name)
-            print(f"[{(time.time() - t0) / 60:5.1f} min] done  {name} in {time.time() - start:.0f} s", flush=True)
-            on_done(j, time.time() - start)
+            print(f"  done  {name} in {time.time() - t0:.0f} s", flush=True)
+            on_done(j, time.time() - t0)
 
 
 # the table: the result files -> the README's Table II and docs/table2.png ----------------------------------
@@ -207,10 +193,6 @@ def load_results(paths):
         except (OSError, ValueError, TypeError, AttributeError) as err:
             raise sim.FileError(f"{path} is not a result file of tools/table2.py ({err}); remove it or run its row again")
         groups.setdefault((r["row"], r["policy"], r["eval_scene"]), []).append(r)
-    presets = sorted({r["preset"] for rs in groups.values() for r in rs if r["row"] != "expert"})
-    if len(presets) > 1:
-        raise sim.FileError(f"the files hold rows of the presets {', '.join(presets)}; give one preset's files "
-                            f"(docs/results/{presets[0]}_*.json docs/results/expert_*.json)")
     return dict(sorted(groups.items(), key=lambda kv: (ROW_ORDER.index(kv[0][0]), list(POLICY_NAMES).index(kv[0][1]))))
 
 
@@ -237,8 +219,8 @@ def results_table(groups):
 
 
 def results_details(groups):
-    """What the README reads the table with: the DTP/baseline ratio of Avg. Len. per row, the success per category
-    (mean over seeds), the commits the numbers come from."""
+    """What the README reads the table with: the DTP/baseline ratio of Avg. Len. per row, the first subtasks per
+    category, the commits the numbers come from."""
     lines = []
     for (row, policy, scene), rs in groups.items():
         if policy == "dtp" and (row, "baseline", scene) in groups:
@@ -253,10 +235,6 @@ def results_details(groups):
         return out + [f"| {POLICY_NAMES[policy]} | {row}, {scene} | " + " | ".join(c) + " |"
                       for (row, policy, scene), rs in groups.items() if (c := cells(policy, rs)) is not None]
 
-    def rates(policy, rs):  # the mean over seeds of the success rate of attempted subtasks
-        return [f"{np.mean([r['per_category'][c]['rate'] for r in rs if c in r['per_category']]):.2f}"
-                if any(c in r["per_category"] for r in rs) else "-" for c in categories]
-
     def firsts(policy, rs):  # successes / attempts of the chains' first subtasks, summed over seeds
         f = [r.get("first_per_category") for r in rs]
         if not all(f):
@@ -264,7 +242,6 @@ def results_details(groups):
         return [f"{sum(x[c]['successes'] for x in f if c in x)}/{sum(x[c]['attempts'] for x in f if c in x)}"
                 for c in categories]
 
-    lines += by_category("success per category (attempted subtasks, mean over seeds)", rates)
     lines += by_category("first subtasks per category (what SR@1 counts; successes / attempts over all seeds)", firsts)
     commits = sorted({r.get("commit", "?") for rs in groups.values() for r in rs})
     return "\n".join(lines + [f"\ncommits: {', '.join(commits)}"])
@@ -304,12 +281,8 @@ def main(argv=None):
     command.add_argument("--table", nargs="+", metavar="JSON", help="instead of a row: print the results table of "
                          "its result files (docs/results/*.json)")
     parser.add_argument("--figure", help="with --table: also draw SR@1..5 per row here (docs/table2.png)")
-    parser.add_argument("--preset", default="tiny", choices=list(dtm.DTM_PRESETS), help="both stages' preset")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="policy seeds (default 0 1 2)")
     parser.add_argument("--chains", type=int, default=100, help="evaluation chains (default 100)")
     parser.add_argument("--jobs", type=int, default=2, help="jobs side by side, one thread each (default 2)")
-    parser.add_argument("--work", default=os.path.join(ROOT, "rows"), help="where the rows' files go (default rows/)")
-    parser.add_argument("--results", default=os.path.join(ROOT, "docs", "results"), help="where the JSON goes")
     args = parser.parse_args(argv)
     if args.table:
         try:
@@ -322,13 +295,13 @@ def main(argv=None):
         return groups
     if args.figure:
         parser.error("--figure goes with --table")
-    if args.jobs < 1 or args.chains < 1 or min(args.seeds) < 0:
-        parser.error("--jobs and --chains must be >= 1 and --seeds >= 0")
-    work = os.path.abspath(os.path.join(args.work, args.preset, args.row))
+    if args.jobs < 1 or args.chains < 1:
+        parser.error("--jobs and --chains must be >= 1")
+    work, results = os.path.join(ROOT, "rows", PRESET, args.row), os.path.join(ROOT, "docs", "results")
     os.makedirs(work, exist_ok=True)
-    jobs = plan_jobs(args.row, args.preset, args.seeds, args.chains, work, threads=args.jobs)
+    jobs = plan_jobs(args.row, PRESET, SEEDS, args.chains, work, threads=args.jobs)
     meta = {"commit": git_commit(), "date": datetime.date.today().isoformat(), "machine": machine()}
-    print(f"row {args.row} ({ROWS[args.row].paper} in the paper), preset {args.preset}, seeds {args.seeds}, "
+    print(f"row {args.row} ({ROWS[args.row].paper} in the paper), preset {PRESET}, seeds {SEEDS}, "
           f"{len(jobs)} jobs in {work}; commit {meta['commit']}", flush=True)
     seconds, t0 = {}, time.time()
 
@@ -337,14 +310,14 @@ def main(argv=None):
         if job.result:
             parts = {k: seconds.get(k) for k in ("dtm", *job.needs, job.name)}  # None: done by an earlier run
             elapsed = {"row_elapsed_s": round(time.time() - t0)}  # this command's wall time so far, its jobs included
-            print(f"  wrote {write_result(job, args.row, args.preset, parts, args.results, meta | elapsed)}", flush=True)
+            print(f"  wrote {write_result(job, args.row, PRESET, parts, results, meta | elapsed)}", flush=True)
 
-    run(jobs, args.jobs, ESTIMATE_S[args.preset], on_done, os.path.join(work, "logs"))
+    run(jobs, args.jobs, on_done, os.path.join(work, "logs"))
     for job in jobs:  # evaluations an earlier run finished but did not write up (interrupted, or results deleted)
-        if job.result and not os.path.exists(result_path(job, args.row, args.preset, args.results)):
+        if job.result and not os.path.exists(result_path(job, args.row, PRESET, results)):
             on_done(job, None)
     print(f"row {args.row} done in {(time.time() - t0) / 60:.1f} min; "
-          f"python tools/table2.py --table {os.path.relpath(args.results)}/*.json")
+          f"python tools/table2.py --table {os.path.relpath(results)}/*.json")
 
 
 if __name__ == "__main__":
