@@ -1,15 +1,14 @@
 """Stage 1 of the Diffusion Trajectory-guided Policy: the Diffusion Trajectory Model (paper Section III-C).
-It owns the projection labels, the one attention and transformer block (policy.py uses them too), the encoders, the DDPM,
-the DTM, its config `DTMConfig` and presets, the checkpoint reader and loader (`read_checkpoint`, `load_dtm`) and
-`pick_device`.
+It owns the projection labels, the one attention and transformer block (policy.py's too), the encoders, the DDPM, the
+DTM, `DTMConfig` and presets, the checkpoint reader and loader (`read_checkpoint`, `load_dtm`) and `pick_device`.
 
     python train.py --stage dtm          # collect demos if needed, train, evaluate -> runs/dtm.pt, runs/dtm_samples.png
 
 In:  the static-camera image o_t, the instruction l.   Out: p_{t:T}, N future end-effector points (normalised).
-  1. labels (III-C-1): end-effector world xyz --(intrinsics, extrinsics)--> pixels (u, v) --> p_{t:T} per frame,
-     N points; each point also carries the end effector's height h (not in the paper: see make_labels)
-  2. encoders: image -> P patch tokens, instruction -> one token per word; WordGrounding -> the keypoint g of
-     the thing the instruction names, moved to the predicted end of the path (not in the paper)
+  1. labels (III-C-1): end-effector world xyz --(intrinsics, extrinsics)--> pixels (u, v) --> p_{t:T} per frame, N
+     points, each with the end effector's height h (not in the paper)
+  2. encoders: image -> P patch tokens, instruction -> a token per word; WordGrounding -> the keypoint g of the thing
+     named, moved to the path's predicted end (not in the paper)
   3. DDPM (III-C-2, Eq. (4)-(6)): noise schedule, forward noising, reverse step, K-step and DDIM samplers
   4. the denoiser eps_theta(o_t, l, p^k, k) (or x_theta, predicting p^0): a causal transformer decoder over the N noisy points
 
@@ -36,9 +35,8 @@ from sim import SCENES, FileError
 
 # 1. labels: the projection-label pipeline (Section III-C-1) -------------------------------------------------
 def project_points(points_world, intrinsics, extrinsics):
-    """OpenCV pinhole projection of world points to continuous pixels (u, v) = (column, row), numpy in and out.
-    points_world (..., 3) world xyz; intrinsics (3, 3); extrinsics (4, 4) world -> camera (OpenCV axes: x right,
-    y down, z forward). Returns (..., 2); with sim.py's camera a point falls in pixel rgb[int(v), int(u)]."""
+    """OpenCV pinhole projection: points_world (..., 3), intrinsics (3, 3), extrinsics (4, 4) world -> camera (x right,
+    y down, z forward) -> continuous pixels (u, v) = (column, row) (..., 2), the point in rgb[int(v), int(u)]."""
     points_world = np.asarray(points_world, dtype=np.float64)
     R, t = np.asarray(extrinsics, np.float64)[:3, :3], np.asarray(extrinsics, np.float64)[:3, 3]
     points_cam = points_world @ R.T + t                                         # (..., 3) camera frame
@@ -52,15 +50,13 @@ def normalise_pixels(uv, image_size):
 
 
 def denormalise_pixels(n, image_size):
-    """The inverse of normalise_pixels: plan points (..., 2 or 3) in [-1, 1] -> pixels (u, v) (..., 2); a point's
-    height, if any, is dropped. Works on numpy arrays and torch tensors."""
+    """The inverse of normalise_pixels: points (..., 2 or 3) -> pixels (u, v) (..., 2), height dropped; numpy or torch."""
     return (n[..., :2] + 1.0) * (image_size / 2.0)
 
 
-# Not in the paper: every point of p_{t:T} is (u_n, v_n, h_n), the pixel and the grasp point's height above the table,
-# h_n = 2 z / HEIGHT_RANGE - 1 (RT-Trajectory draws height into its 2-D trajectories). At 64 px a drawer handle's
-# 4 cm descent moves the pixel by about 1 px; without h the DTM's plans smoothed it away, and the policy, following
-# them, stopped above the handle.
+# Not in the paper: a point of p_{t:T} is (u_n, v_n, h_n), the pixel and the grasp point's height h_n = 2 z / HEIGHT_RANGE
+# - 1 (RT-Trajectory draws height into its 2-D paths). At 64 px a drawer handle's 4 cm descent moves the pixel ~1 px:
+# without h the DTM's plans smoothed it away, and the policy, following them, stopped above the handle.
 POINT_DIM = 3  # numbers per trajectory point: u_n, v_n, h_n
 HEIGHT_RANGE = 0.25  # m: heights 0 .. HEIGHT_RANGE above the table map to h_n = -1 .. 1
 
@@ -78,10 +74,9 @@ def height_m(h):
 
 
 def make_labels(ee_xyz, seg_start, seg_end, intrinsics, extrinsics, image_size, n_points):
-    """The labels p_{t:T} for every frame t: the end-effector points from t to its segment's end, resampled.
-    ee_xyz (T, 3) end-effector world xyz per frame; seg_start, seg_end (S,) frame ranges [start, end). Returns
-    ntraj (T, N, 3) float32 (plan_points), in [-1, 1] while in view; frames outside every segment stay NaN (sim.py
-    has none). The end - t remaining frames are resampled to N points on the frame index: first = current, last = end."""
+    """The labels p_{t:T} for every frame t: ee_xyz (T, 3) world xyz, seg_start, seg_end (S,) frame ranges [start, end) ->
+    ntraj (T, N, 3) float32 (plan_points), the frames t..end-1 resampled to N points on the frame index (first = t);
+    NaN outside every segment (sim.py has none)."""
     points = plan_points(ee_xyz, intrinsics, extrinsics, image_size)             # (T, 3)
     ntraj = np.full((len(ee_xyz), n_points, POINT_DIM), np.nan, np.float32)      # (T, N, 3)
     for start, end in zip(seg_start, seg_end):
@@ -202,9 +197,8 @@ class TextEncoder(nn.Module):
 
 
 class ImageEncoder(nn.Module):
-    """RGB (B, 3, H, W) in [0, 1] -> patch tokens (B, P, D) on an H/8 x W/8 grid (8 x 8 = 64 tokens at 64 px).
-    A 4 x 4 patchify convolution (a ViT's patch embedding), one overlapping 3 x 3 stride-2 convolution (a 12 px
-    view per token) and a learned position per cell. Not deeper: it is most of a DTM training step on a CPU."""
+    """RGB (B, 3, H, W) in [0, 1] -> patch tokens (B, P, D) on an H/8 x W/8 grid: a 4 x 4 patchify convolution (a ViT's),
+    an overlapping 3 x 3 stride-2 one (12 px per token), a position per cell. Not deeper: it is most of a DTM step on a CPU."""
 
     def __init__(self, *, image_size, dim):
         super().__init__()
@@ -227,9 +221,9 @@ HEAT_CHUNK = 8  # frames WordGrounding's per-pixel features are computed for at 
 
 
 class WordGrounding(nn.Module):
-    """Where the instruction points in the image: one keypoint g (B, 2), in the units of the labels.
-    Not in the paper: trained from scratch, a denoiser over word and patch tokens memorised each scene's layout and
-    never matched "red" to the red block; the paper's CLIP and MAE bring that matching from pre-training. Instead:
+    """Where the instruction points in the image: a keypoint g (B, 2) in label units. Not in the paper: from scratch, a
+    denoiser over word and patch tokens memorised the layouts, never matching "red" to the red block (CLIP/MAE bring that
+    from pre-training). Instead:
       1. every real word scores how much it names the thing to find: pi = softmax_i(score(e_i)) (B, L);
       2. the filter f = sum_i pi_i W e_i (B, C) is dotted with every pixel's features phi(o) at full resolution:
          phi = relu(a 1 x 1 conv of the pixel's RGB, so that W e_i can be a colour detector, + a small conv net at
@@ -256,9 +250,8 @@ class WordGrounding(nn.Module):
         self.register_buffer("grid", torch.stack([u.flatten(), v.flatten()], -1), persistent=False)  # (H*W, 2)
 
     def forward(self, rgb, tokens, colour_rgb=None):
-        """rgb (B, 3, H, W) in [0, 1], tokens (B, L) long, 0 = padding -> g (B, 2), heat map (B, H, W). colour_rgb
-        (training): the frame the colour branch reads, before train.augment repaints the table; the context branch
-        reads rgb. At test time both read the camera's frame."""
+        """rgb (B, 3, H, W) in [0, 1], tokens (B, L), 0 = padding -> g (B, 2), heat map (B, H, W). colour_rgb (training):
+        what the colour branch reads, the frame before train.augment repaints the table; the context branch reads rgb."""
         e = self.word(tokens)                                                    # (B, L, D)
         score = self.score(e).squeeze(-1).masked_fill(tokens == 0, float("-inf"))  # (B, L)
         f = (score.softmax(-1).unsqueeze(-1) * self.filter(e)).sum(1)           # (B, C)
@@ -278,12 +271,9 @@ class WordGrounding(nn.Module):
 
 
 def grounding_loss(heat, named):
-    """Where the named thing is (not in the paper; a pick heat map's cross-entropy, as Transporter Networks train
-    theirs): -log of the heat map's mass on the named pixels, averaged over the frames that name some. heat (B, H, W)
-    WordGrounding's softmax over pixels; named (B, H, W) bool: the named block's pixels (`train.recolour_blocks`), or
-    a disc on the fixture a fixture task moves (`train.fixture_masks`). Trained on the end alone, the filter for one
-    colour often settled between two blocks, and trained on three scenes the fixtures' keypoints learned the
-    layouts, not the fixtures."""
+    """Not in the paper, as Transporter Networks train a pick heat map: -log of heat's mass (B, H, W) on the named pixels
+    (B, H, W) bool (`train.recolour_blocks`' block, `train.fixture_masks`' disc), averaged over frames that name some.
+    Trained on the end alone, a colour's filter often settled between two blocks, and fixtures' keypoints learned layouts."""
     shows = named.flatten(1).any(1)                                              # (B,) something is named
     mass = (heat * named).flatten(1).sum(1)                                      # (B,)
     return -(mass[shows] + 1e-6).log().sum() / shows.sum().clamp(min=1)
@@ -445,12 +435,9 @@ class DiffusionTrajectoryModel(nn.Module):
         self.scheduler = NoiseScheduler(K)
 
     def condition(self, rgb, tokens, end=None, colour_rgb=None):
-        """rgb (B, 3, H, W) in [0, 1], tokens (B, L), end (B, 3) or None -> cond (B, L + 1 + P, D) = [words, end token,
-        img], its mask (B, L + 1 + P), False at padding words, the predicted end (B, 3): WordGrounding's g moved
-        by what the task does there (push it left, lift it), and the height it ends at (`predict_end`), and
-        WordGrounding's heat map (B, H, W). The end token carries `end` if given (training), else the prediction. One
-        token per word, not one pooled: pooled, "lift the red/blue block" came out nearly alike. colour_rgb
-        (training): the frame WordGrounding's colour branch reads (`WordGrounding.forward`)."""
+        """rgb (B, 3, H, W) in [0, 1], tokens (B, L), end (B, 3) or None -> cond (B, L + 1 + P, D) = [words, end, img], its
+        mask (B, L + 1 + P) (False at padding), `predict_end`'s end (B, 3) and heat map (B, H, W). The end token carries
+        `end` if given (training), else the prediction. A token per word: pooled, "lift the red/blue block" came out alike."""
         words, keep = self.text_encoder.words(tokens)                              # (B, L, D), (B, L)
         img = self.image_encoder(rgb)                                               # (B, P, D)
         predicted, heat = self.predict_end(rgb, tokens, words, keep, colour_rgb)
@@ -465,12 +452,10 @@ class DiffusionTrajectoryModel(nn.Module):
         return F.pad(g, (0, 1)) + self.end_offset(self.text_encoder.mean(words, keep)), heat  # (B, 3)
 
     def loss(self, rgb, tokens, ntraj, named=None, colour_rgb=None):
-        """rgb (B, 3, H, W), tokens (B, L), ntraj (B, N, 3) labels in [-1, 1], named (B, H, W) bool or None: the
-        pixels of what the instruction names (`grounding_loss`), colour_rgb as in `condition` -> a scalar. Eq. (6)
-        ("epsilon"): L_DTM = MSE(eps_k, eps_theta(o_t, l, p^k, k)), p^k the label noised to a random step k. "sample"
-        regresses MSE(p^0, x_theta(...)), Eq. (6) weighted by step k's SNR, which lowered the held-out error: eps-MSE
-        weights least the noisiest steps, where image and instruction decide the path. Not in the paper: + MSE(end_hat, p_T)
-        + GROUND_WEIGHT * `grounding_loss`."""
+        """rgb (B, 3, H, W), tokens (B, L), ntraj (B, N, 3) labels, named and colour_rgb as `end_loss`, `condition` -> a
+        scalar. Eq. (6) ("epsilon"): L_DTM = MSE(eps_k, eps_theta(o_t, l, p^k, k)), p^k the label noised to a random step k.
+        "sample" regresses MSE(p^0, x_theta(...)), Eq. (6) weighted by the SNR: lower held-out error, as eps-MSE weights
+        least the noisiest steps, where image and instruction decide the path. + `end_loss` (not in the paper)."""
         k = torch.randint(0, self.scheduler.K, (len(ntraj),), device=ntraj.device)  # (B,)
         eps = torch.randn_like(ntraj)                                               # (B, N, 3)
         nx_k = self.scheduler.add_noise(ntraj, eps, k)                              # (B, N, 3)
@@ -482,8 +467,7 @@ class DiffusionTrajectoryModel(nn.Module):
 
     @staticmethod
     def end_loss(predicted, heat, end, named=None):
-        """The terms of `loss` not in the paper: MSE(end_hat, p_T), predicted and end (B, 3), + GROUND_WEIGHT *
-        `grounding_loss(heat, named)` where the named block's pixels are given."""
+        """MSE(end_hat, p_T), predicted and end (B, 3), + GROUND_WEIGHT * `grounding_loss(heat, named)` if named is given."""
         loss = F.mse_loss(predicted, end)
         return loss if named is None else loss + GROUND_WEIGHT * grounding_loss(heat, named)
 
@@ -496,10 +480,9 @@ class DiffusionTrajectoryModel(nn.Module):
         return self.scheduler.clip_eps(out, k, nx_k)
 
     def sample(self, rgb, tokens, method="ddim", steps=None, generator=None, start=None):
-        """Generate p_{t:T}: rgb (B, 3, H, W) in [0, 1], tokens (B, L) -> (B, N, 3) normalised trajectories.
-        method "ddpm": the K-step chain of Eq. (5); "ddim": `steps` deterministic DDIM steps (DTMConfig.ddim_steps).
-        start (B, 3) or None: the current end-effector point p_t, inpainted (Diffuser, Janner et al. 2022): after each
-        reverse step the first point := p_t noised to the new level, so the causal denoiser starts from the true p_t."""
+        """Generate p_{t:T}: rgb (B, 3, H, W) in [0, 1], tokens (B, L) -> (B, N, 3). method "ddpm": the K steps of Eq. (5);
+        "ddim": `steps` DDIM steps. start (B, 3) or None: p_t, inpainted as Diffuser does: after each reverse step the first
+        point := p_t noised to the new level, so the causal denoiser starts from the true p_t."""
         if start is not None and tuple(start.shape) != (len(rgb), POINT_DIM):
             raise ValueError(f"start must be (B, {POINT_DIM}) = ({len(rgb)}, {POINT_DIM}) normalised points, "
                              f"got {tuple(start.shape)}")

@@ -1,19 +1,16 @@
-"""CALVIN-style long-horizon evaluation of the DTP, its GR-1 baseline and the scripted expert (paper
-Section IV-A; CALVIN's protocol, Mees et al. 2022): the metric, the agent that turns the DTM's plan into
-the policy's p_{t:T} at test time, and the results table, JSON and pictures.
+"""CALVIN-style long-horizon evaluation of the DTP, its GR-1 baseline and the scripted expert (Section IV-A; Mees et
+al. 2022): the metric, the agent that turns the DTM's plan into the policy's p_{t:T}, the table, JSON and pictures.
 
     python evaluate.py --chains 20                      # the DTP: runs/dtm.pt + runs/policy.pt
     python evaluate.py --chains 20 --policy baseline    # GR-1 without trajectories: runs/policy_baseline.pt
     python evaluate.py --chains 20 --policy expert      # the scripted expert, the upper bound
 
-The protocol is CALVIN's `evaluate_policy` (sim.run_chain): a chain of 5 subtasks starts from one reset
-into its sampled initial state, with no reset between subtasks; each subtask has a budget of control
-steps, its task oracle is checked after every step, and the chain stops at the first failure. SR@i is
-the fraction of chains with at least i subtasks done, Avg. Len. the mean number done (`count_success`).
+The protocol is CALVIN's `evaluate_policy` (sim.run_chain): one reset per chain of 5 subtasks, none between them, a
+step budget per subtask, the oracle checked every step, the chain stopped at the first failure. SR@i is the fraction
+of chains with at least i subtasks done, Avg. Len. the mean number done (`count_success`).
 
-Writes runs/eval_<policy>.json (the numbers), runs/eval_success.png (SR@1..5 of every policy so far),
-runs/eval_<policy>_trajectories.png (the DTM's plans on their frames) and, with --gif, a rollout GIF. The paper's
-Table II (Sec. IV-C) is built from such results by tools/table2.py.
+Writes runs/eval_<policy>.json, runs/eval_success.png (SR@1..5 of every policy so far), runs/eval_<policy>_trajectories.png
+(the DTM's plans on their frames) and, with --gif, a rollout GIF; tools/table2.py builds Table II from such results.
 """
 import argparse
 import json
@@ -37,8 +34,7 @@ RUNS = "runs"
 
 # 1. the metric --------------------------------------------------------------------------------
 def count_success(results):
-    """CALVIN's metric. results: number of subtasks done in a row per chain (0..5).
-    Returns [SR@1, ..., SR@5]: SR@i = fraction of chains with at least i subtasks done."""
+    """CALVIN's metric: subtasks done in a row per chain (0..5) -> [SR@1, ..., SR@5], SR@i the fraction with >= i done."""
     results = np.asarray(results)
     if results.size == 0:
         raise ValueError("count_success needs at least one chain result")
@@ -50,14 +46,11 @@ PICTURED_PLANS = 16  # first subtasks' plans kept for eval_<policy>_trajectories
 
 
 class PolicyAgent:
-    """The learned policy in the protocol's agent interface (`reset(task, instruction)`, `act(obs)`); it sees
-    only the instruction, never the task name. With a planner (the DTP) it plans: p_{0:T} from the subtask's first
-    observation (Sec. III-C: "initial visual observations") and, when replan > 0, again every `replan` steps; the
-    PlanFollower made with each plan gives the policy p_{t:T} at every step, the rest of the plan from where the
-    gripper is now. planner(rgb, instruction, start, seed) -> plan (N, 3): the DTM's sample (`dtm_planner`) in
-    evaluation, the expert's own path in tools/diagnose.py's oracle, both followed alike. start is the gripper's
-    point p_t (the robot state made a point as the labels are); the seed counts subtasks, so runs are repeatable.
-    Without a planner (the baseline) it only runs the policy."""
+    """The learned policy as the protocol's agent (`reset(task, instruction)`, `act(obs)`): it sees the instruction, never
+    the task. With a planner (the DTP) it plans p_{0:T} from the subtask's first observation (Sec. III-C: "initial visual
+    observations"), and again every `replan` steps if > 0; each plan's PlanFollower feeds the policy p_{t:T} at every
+    step. planner(rgb, instruction, start = the gripper's p_t, seed = subtasks so far) -> plan (N, 3): `dtm_planner`, or
+    the expert's path in tools/diagnose.py, followed alike. Without a planner (the baseline) it only runs the policy."""
 
     def __init__(self, runner, camera, planner=None, *, replan=0):
         self.runner, self.camera, self.planner, self.replan = runner, camera, planner, replan
@@ -93,17 +86,13 @@ class PolicyAgent:
 
 
 class PlanFollower:
-    """p_{t:T} at every step from one plan made at an earlier step: the rest of the plan from where the gripper is now.
-
-    plan (N, 3): normalised points (pixel, height), evenly spaced in time as make_labels' are. The gripper's place on
-    the plan (`progress`, a fractional index) is the point nearest p_t among indices [progress, progress + WINDOW]:
-    it only moves forward, so a path that comes back over itself (pressing the button: down, then up through the
-    same points) is not cut short. Its place stops at the plan's lowest point, where the task acts, until the act is
-    done: a lift's fingers have closed on the block (the opening between EMPTY_M and OPEN_M), or, for a button, a
-    handle, a push, the gripper has been down at that height (`deepest` within REACHED_M) or can go no lower
-    (stalled: held there STALL_STEPS steps without going STALL_M lower, as under a plan a few millimetres below a
-    slider's handle). Descent and ascent pass through the same points; a gripper still open above the block, or not
-    yet down on the button, is never fed the way back up."""
+    """p_{t:T} at every step from one earlier plan (N, 3), evenly spaced in time as make_labels': the rest of it from
+    where the gripper is. That place (`progress`, a fractional index) is the point nearest p_t among [progress, progress
+    + WINDOW]: only forward, so a path back over itself (a button: down, then up) is not cut short. It stops at the
+    plan's lowest point, where the task acts, until the act is done: a lift's fingers closed on the block (opening
+    between EMPTY_M and OPEN_M), or the gripper down at that height (`deepest` within REACHED_M) or stalled (STALL_STEPS
+    steps without going STALL_M lower, as under a plan just below a slider's handle). So a gripper still open above the
+    block, or not yet down on the button, is never fed the way back up."""
 
     WINDOW = 2.0  # plan points the gripper may advance along a plan in one step (the expert: about 0.27, 0.17-0.6)
     CANDIDATES_PER_POINT = 8  # places tried per plan point in the window: 1/8 point, finer than the expert's least step
@@ -120,9 +109,8 @@ class PlanFollower:
         self.mark, self.still = np.inf, 0  # the h it last went STALL_M lower at; steps at the lowest point since
 
     def step(self, p_t, opening):
-        """p_t (3,): the gripper's point now (PolicyAgent.gripper_point); opening: obs["state"][6], m between the
-        fingers. Moves the gripper's place on and returns p_{t:T} (N, 3) float32: the plan from that place to its end
-        resampled to N points, the first one p_t, as the label of a recorded path starts at the current point."""
+        """p_t (3,) (PolicyAgent.gripper_point), opening obs["state"][6] (m) -> p_{t:T} (N, 3) float32: the plan from the
+        gripper's place on, resampled to N points, the first p_t, as a label starts at the current point."""
         plan = np.asarray(self.plan, dtype=np.float64)  # (N, 3)
         n, lowest = len(plan), int(np.argmin(plan[:, 2]))
         self.deepest = min(self.deepest, p_t[2])
@@ -160,9 +148,8 @@ def dtm_planner(model, vocab, steps):
 
 # 3. the protocol (the loop itself is sim.run_chain, which the demonstrations use too) -------------
 def evaluate_chains(env, agent, *, n_chains, gif_path=None, offset=sim.EVAL_SEED_OFFSET):
-    """Run `agent` in `env` on the evaluation chains (seeds offset + 0 .. n_chains-1; EVAL_SEED_OFFSET's are disjoint
-    from the demonstrations'), one line per chain; with gif_path, the chain that went furthest (the first, on ties)
-    as a GIF (`Film`). Returns summarise's results dict."""
+    """`agent` on the chains of seeds offset + 0..n_chains-1 (EVAL_SEED_OFFSET's: not the demonstrations'), a line per
+    chain; with gif_path the chain that went furthest (the first, on ties) as a GIF (`Film`). -> summarise's dict."""
     if n_chains < 1:
         raise ValueError(f"--chains must be >= 1, got {n_chains}")
     chains, film, best, t0 = [], Film(agent) if gif_path else None, (-1, []), time.time()
@@ -207,8 +194,7 @@ GIF_EVERY, GIF_SIDE = 2, 256  # every 2nd control step (10 fps); each camera dra
 
 
 def film_frame(static, gripper, ntraj, caption):
-    """One GIF frame: the static view with p_{t:T} drawn in yellow (its end a red dot) beside the gripper view, the
-    caption under them -> a PIL image."""
+    """One GIF frame (PIL): the static view with p_{t:T} in yellow (its end red) beside the gripper view, the caption under."""
     scale = GIF_SIDE / static.shape[0]
     frame = Image.new("RGB", (2 * GIF_SIDE, GIF_SIDE + 18))
     frame.paste(Image.fromarray(static).resize((GIF_SIDE, GIF_SIDE), Image.NEAREST), (0, 0))

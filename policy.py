@@ -3,11 +3,9 @@ policy network, its loss (Eq. 7), PolicyConfig and presets, the checkpoint loade
 
     pi(l, o_{t-h:t}, s_{t-h:t}, p_{t:T}) -> a_t                                        (Eq. 1)
 
-In: an instruction l, the last h frames o of both cameras (static and gripper, as GR-1) and robot states s of the
-subtask, and the end-effector trajectory p_{t:T} (N points (u, v, h) in [-1, 1], pixel and height) from the
-gripper's point on: the rest of the recorded path while training (dtm.make_labels), of the DTM's once-per-subtask
-plan at test time. Out: the action a_t and the predictions of L_traj and L_video. use_traj=False drops the
-trajectory tokens: the GR-1 baseline (no video pre-training).
+In: an instruction l, the subtask's last h frames o of both cameras (as GR-1) and robot states s, and p_{t:T} (N points
+(u, v, h) in [-1, 1]) from the gripper on: the rest of the recorded path in training (dtm.make_labels), of the DTM's
+plan at test time. Out: a_t and the predictions of L_traj and L_video. use_traj=False: the GR-1 baseline.
 
     python train.py --stage policy            # train the DTP -> runs/policy.pt  (--no-traj: the baseline)
 
@@ -30,9 +28,8 @@ Attention mask over the flattened sequence (row = query position, column = key p
 Our reading of "[TRAJ] before [ACT]" (Sec. III-D) given GR-1's rule that no token attends to a query: [TRAJ] sits
 before [ACT]; [ACT] reads the trajectory via the [traj] latents, and L_traj on [TRAJ] trains the resampler making them.
 
-Shape letters: B batch, H history steps (the paper's h), S tokens per step, P image patch tokens, M image latents,
-N trajectory points, R trajectory latents, Q [OBS] queries, L instruction tokens, D width, I image side, G gripper
-image side, V video side.
+Shape letters: B batch, H history steps (the paper's h), S tokens per step, P patch tokens, M image latents, N points,
+R trajectory latents, Q [OBS] queries, L instruction tokens, D width, I image side, G gripper image side, V video side.
 """
 import dataclasses
 import math
@@ -233,10 +230,9 @@ class DTPPolicy(nn.Module):
         return self.image_encoder(rgb.flatten(0, -4)).view(*rgb.shape[:-3], -1, self.config.image_dim)
 
     def embed_steps(self, patches, hand, state, lang, ntraj=None):
-        """The S tokens of each timestep, before time/slot embeddings (PolicyRunner caches them).
-        patches (B, H, P, image_dim) = encode_images(static rgb); hand (B, H, 3, G, G) float in [0, 1], the gripper
-        camera; state (B, H, 7) raw; lang (B, D) = text_encoder(tokens); ntraj (B, H, N, 3) normalised p_{t:T} of
-        each timestep (ignored by the baseline). Returns (B, H, S, D)."""
+        """The S tokens of each timestep before time/slot embeddings (PolicyRunner caches them) (B, H, S, D): patches (B,
+        H, P, image_dim) = encode_images(static rgb); hand (B, H, 3, G, G) in [0, 1]; state (B, H, 7) raw; lang (B, D) =
+        text_encoder(tokens); ntraj (B, H, N, 3) p_{t:T} of each timestep (the baseline ignores it)."""
         (B, H), D = patches.shape[:2], self.config.dim
         img = self.image_resampler(self.image_proj(patches.flatten(0, 1))).view(B, H, -1, D)  # (B, H, M, D)
         hand = self.image_resampler(self.hand_encoder(hand.flatten(0, 1))).view(B, H, -1, D)  # (B, H, M, D)
@@ -290,10 +286,9 @@ class DTPPolicy(nn.Module):
 
 
 def policy_loss(out, action, video, ntraj, valid, config):
-    """Eq. (7): L_DTP = w_traj L_traj + w_action L_action + w_video L_video, averaged over valid timesteps.
-    out: the dict of DTPPolicy.forward; action (B, H, 7) with the gripper in {-1, +1}; video (B, H, 3, V, V)
-    the static frame video_ahead steps later; ntraj (B, H, N, 3) the labels p_{t:T}; valid (B, H) bool.
-    Returns a dict of scalars: "loss", "action", "arm", "gripper", "video", and "traj" for the DTP."""
+    """Eq. (7): L_DTP = w_traj L_traj + w_action L_action + w_video L_video, averaged over valid timesteps. out: forward's
+    dict; action (B, H, 7), gripper in {-1, +1}; video (B, H, 3, V, V) the static frame video_ahead steps on; ntraj (B, H,
+    N, 3) the labels; valid (B, H) bool -> scalars "loss", "action", "arm", "gripper", "video", and "traj" for the DTP."""
     if action.shape[-1] != 7 or action.shape[:2] != out["arm"].shape[:2]:
         raise ValueError(f"action must be (B, H, 7) to match the predictions {tuple(out['arm'].shape[:2])}, got {tuple(action.shape)}")
     w = valid.float()  # (B, H)
@@ -349,9 +344,8 @@ class PolicyRunner:
 
     @torch.inference_mode()
     def act(self, rgb, hand, state, traj=None):
-        """rgb (I, I, 3) and hand (G, G, 3) uint8, the static and gripper cameras; state (7,); traj (N, 3) normalised
-        p_{t:T} from the DTM, or None to keep the last one of this subtask (the baseline ignores it). Returns the
-        action (7,) float32, gripper in {-1, +1}."""
+        """rgb (I, I, 3) and hand (G, G, 3) uint8; state (7,); traj (N, 3) p_{t:T}, or None to keep this subtask's last
+        (the baseline ignores it) -> the action (7,) float32, gripper in {-1, +1}."""
         c = self.config
         rgb, hand, state = np.asarray(rgb), np.asarray(hand), np.asarray(state, dtype=np.float32)
         for name, image, side in (("rgb", rgb, c.image_size), ("hand", hand, c.gripper_size)):

@@ -1,14 +1,13 @@
-"""sim.py: the tabletop of the paper's benchmark in miniature (Section IV-A, CALVIN). It owns the PyBullet Franka scene
-with its static and gripper cameras, the tasks and their oracle, instruction chains, the scripted expert, the one
-subtask loop (`run_subtask`, `run_chain`) that collection, evaluation and diagnosis share, demonstrations, and the one
-atomic file writer (`atomic_write`) every file that writes uses. It imports no other file of the project.
+"""sim.py: the paper's benchmark tabletop in miniature (Section IV-A, CALVIN). It owns the PyBullet Franka scene with its
+static and gripper cameras, the tasks and their oracle, instruction chains, the scripted expert, the one subtask loop
+(`run_subtask`, `run_chain`) collection, evaluation and diagnosis share, demonstrations, and the one atomic file writer
+(`atomic_write`). It imports no other file of the project.
 
     python train.py --stage dtm --scenes=A,B,C --data=data/demos_abc.npz   # collects the expert's demonstrations
     python evaluate.py --policy expert --chains 20   # the expert's CALVIN table
 
-World frame: the robot base is at the origin on the table top (z = 0), x points away from the robot, y to the robot's
-left. The static camera faces the robot from across the table, so "left" and "right" in the task names are as seen in
-the camera image: left is -y (CALVIN also names them from its view).
+World frame: the robot base at the origin on the table top (z = 0), x away from the robot, y to its left. The static
+camera faces the robot, so "left" and "right" in task names are as its image shows them (as CALVIN's): left is -y.
 
 Tasks, grouped into CALVIN's categories (one task per category in a chain):
     drawer     open_drawer, close_drawer                 slider    move_slider_left, move_slider_right
@@ -71,8 +70,8 @@ BLOCK_COLOURS = {"red": (0.85, 0.15, 0.15, 1), "blue": (0.15, 0.3, 0.85, 1), "pi
 
 
 class FileError(ValueError):
-    """A data or checkpoint file that is missing, truncated, corrupt, stale or of the wrong kind. Its message
-    is one line that names the file and what to do; the command-line tools print it without a traceback."""
+    """A missing, truncated, corrupt, stale or foreign data or checkpoint file; its one-line message names the file and
+    what to do, and the command-line tools print it without a traceback."""
 
 
 def atomic_write(path, write):
@@ -138,15 +137,11 @@ TASK_NAMES = sorted(TASKS)
 CATEGORIES = sorted({t.category for t in TASKS.values()})
 
 
-def as_task(task):
-    return TASKS[task] if isinstance(task, str) else task
-
-
 def apply_effect(sym, task):
     """The symbolic state after `task`. The expert puts a lifted block back down at the start of the next
     subtask, so every task first returns lifted blocks to the table (CALVIN instead asks for a place task)."""
     new = {k: ("table" if v == "lifted" else v) for k, v in sym.items()}
-    new.update(as_task(task).effect)
+    new.update(TASKS[task].effect)
     return new
 
 
@@ -154,9 +149,8 @@ Chain = collections.namedtuple("Chain", ["initial_state", "tasks"])  # a symboli
 
 
 def sample_chain(seed):
-    """A random symbolic initial state, then 5 tasks from distinct categories whose preconditions hold in
-    sequence (CALVIN's get_sequences). The category is drawn first so that each is equally frequent
-    (CALVIN draws among all valid sequences, which favours the many block tasks)."""
+    """A random symbolic initial state, then 5 tasks of distinct categories whose preconditions hold in sequence
+    (CALVIN's get_sequences). The category is drawn first, so each is equally frequent (CALVIN's draw favours blocks)."""
     rng = np.random.default_rng(seed)
     sym = {"drawer": str(rng.choice(["open", "closed"])), "slider": str(rng.choice(["left", "right"])),
            "led": int(rng.integers(2)), "lightbulb": int(rng.integers(2)),
@@ -173,13 +167,12 @@ def sample_chain(seed):
 
 def instruction_for(task, rng):
     """A random phrasing of `task`; rng is a numpy Generator."""
-    phrasings = as_task(task).instructions
+    phrasings = TASKS[task].instructions
     return phrasings[int(rng.integers(len(phrasings)))]
 
 
-def task_success(task, start, now):
-    """The oracle: did `task` happen between the scene states `start` and `now` (from env.scene_state())?"""
-    name = as_task(task).name
+def task_success(name, start, now):
+    """The oracle: did task `name` happen between the scene states `start` and `now` (from env.scene_state())?"""
     if name.endswith("_drawer"):
         d = now["drawer"] - start["drawer"]
         return d > DRAWER_SUCCESS if name == "open_drawer" else d < -DRAWER_SUCCESS
@@ -221,14 +214,13 @@ def _boxes(client, parts):
     return col, vis
 
 
-WOOD, GREY, DARK = (0.55, 0.38, 0.22, 1), (0.6, 0.6, 0.62, 1), (0.2, 0.2, 0.22, 1)
+WOOD, GREY, DARK, WHITE = (0.55, 0.38, 0.22, 1), (0.6, 0.6, 0.62, 1), (0.2, 0.2, 0.22, 1), (0.92, 0.92, 0.92, 1)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class Fixture:
-    """A static base and one prismatic link at joint position q (m) in 0..travel (CALVIN's drawer, sliding door, button
-    and switch are such joints). Parts are (half extents, centre, rgba) boxes in m, the base's from its xy in
-    SCENE_LAYOUTS, the link's from its joint."""
+    """A static base and one prismatic link at joint position q (m) in 0..travel, as CALVIN's drawer, door, button and
+    switch. Parts are (half extents, centre, rgba) boxes (m) from the base's xy in SCENE_LAYOUTS or from the joint."""
     base: list            # the static parts
     link: list = ()       # the moving parts but the handle, built before it
     handle: tuple         # the moving part the expert pushes
@@ -284,28 +276,23 @@ def build_fixtures(client, layout):
     return ids
 
 
-# The point of each fixture category where the DTM's grounding is taught to look (train.fixture_masks): the fixture
-# the task moves, at a part that never moves: (its SCENE_LAYOUTS key, the height of that part's top in FIXTURES,
-# in m). The drawer's and the door's cabinets, the button's top, the switch's knob at mid-travel
-# (above its base's centre); a test checks each against PyBullet's segmentation mask.
+# Where the DTM's grounding is taught to look for each fixture category (train.fixture_masks): a part of the fixture
+# that never moves, (its SCENE_LAYOUTS key, its top's height in m): the drawer's and door's cabinets, the button's top,
+# the switch's knob at mid-travel (above its base's centre); a test checks each against PyBullet's segmentation mask.
 FIXTURE_ANCHORS = {"drawer": ("drawer", 0.10), "slider": ("slider", 0.11), "led": ("button", 0.05), "lightbulb": ("switch", 0.045)}
 
 
 def fixture_anchor(scene, task_name):
     """The world xyz (3,) of FIXTURE_ANCHORS' point for the task's fixture in the scene, or None for a block task."""
     anchor = FIXTURE_ANCHORS.get(TASKS[task_name].category)
-    if anchor is None:
-        return None
-    (x, y), z = SCENE_LAYOUTS[scene][anchor[0]], anchor[1]
-    return np.array([x, y, z])
+    return None if anchor is None else np.array([*SCENE_LAYOUTS[scene][anchor[0]], anchor[1]])
 
 
 @dataclasses.dataclass
 class Camera:
-    """A pinhole camera. The static one (the defaults) stands still: its intrinsics K (3x3) and extrinsics (4x4
-    world -> camera, OpenCV axes: x right, y down, z forward) give pixel (u, v) = (column, row) with the point drawn
-    in rgb[int(v), int(u)]. The gripper camera (GRIPPER_CAMERA) has eye, target and up in the grasp point's frame
-    and moves with the hand: render(..., pose=(xyz, quaternion) of the grasp point); its extrinsics mean nothing."""
+    """A pinhole camera. The static one (the defaults): intrinsics K (3x3) and extrinsics (4x4 world -> camera, OpenCV
+    axes: x right, y down, z forward) give pixel (u, v) = (column, row), the point drawn in rgb[int(v), int(u)]. The
+    gripper camera (GRIPPER_CAMERA) has eye, target and up in the frame of render's `pose`; its extrinsics mean nothing."""
     image_size: int
     eye: tuple = (1.00, 0.0, 1.20)
     target: tuple = (0.50, 0.0, 0.0)
@@ -325,8 +312,8 @@ class Camera:
         self.intrinsics = np.array([[f, 0, c + 0.5], [0, f, c - 0.5], [0, 0, 1.0]])
 
     def render(self, client, background, segmentation=False, pose=None):
-        """(H, W, 3) uint8 rgb, `background` (rgb 0..1) where nothing is drawn; with `segmentation` also the
-        (H, W) body-id mask. pose: None (the camera as built), or the frame its eye, target and up are given in."""
+        """(H, W, 3) uint8 rgb, `background` (rgb 0..1) where nothing is drawn; with `segmentation` also the (H, W)
+        body-id mask. pose: None (the camera as built), or (xyz, quaternion) of the frame eye, target and up are in."""
         view = self.view
         if pose is not None:
             eye, target = (p.multiplyTransforms(*pose, v, [0, 0, 0, 1])[0] for v in (self.eye, self.target))
@@ -357,16 +344,11 @@ def _quat_mul(a, b):
 
 
 class TabletopEnv:
-    """Gymnasium-style env (without depending on Gymnasium).
-
-    obs["rgb_static"]  (H, W, 3) uint8, the static camera (image_size px)
-    obs["rgb_gripper"] (G, G, 3) uint8, the camera on the hand (gripper_size px); CALVIN's names
-    obs["state"] (7,) float32: grasp-point xyz (m), its Euler xyz (rad) relative to pointing straight down
-                 (so the resting gripper reads 0, away from the +-pi wrap), gripper opening (m, 0..0.08)
-    action (7,): [0:3] relative xyz (x 0.02 m), [3:6] relative Euler (x 0.05 rad), both clipped to [-1, 1];
-                 [6] gripper, > 0 opens, <= 0 closes (CALVIN's sign: +1 open, -1 close).
-    reward is always 0 and terminated/truncated False: success is the task oracle's business.
-    """
+    """Gymnasium-style env (without depending on Gymnasium). obs, with CALVIN's names: "rgb_static" (H, W, 3) uint8, the
+    static camera (image_size px); "rgb_gripper" (G, G, 3) uint8, the hand's (gripper_size px); "state" (7,) float32:
+    grasp-point xyz (m), its Euler xyz (rad) from pointing straight down (at rest 0, away from the +-pi wrap), gripper
+    opening (m, 0..0.08). action (7,): [0:3] relative xyz (x 0.02 m), [3:6] relative Euler (x 0.05 rad), both clipped
+    to [-1, 1]; [6] gripper, > 0 opens, <= 0 closes (CALVIN's sign). reward 0, never terminated: the oracle judges."""
 
     def __init__(self, scene="A", image_size=64, gripper_size=32):
         if scene not in SCENES:
@@ -388,18 +370,17 @@ class TabletopEnv:
         p.resetSimulation(physicsClientId=c)
         p.setGravity(0, 0, -9.81, physicsClientId=c)
         p.setTimeStep(1.0 / PHYSICS_HZ, physicsClientId=c)
-        # The table is invisible and render() paints its colour into the empty pixels: TinyRenderer pays per pixel.
+        # The table is invisible (else its collision box is drawn) and render() paints its colour into the empty pixels:
+        # TinyRenderer pays per pixel. Low friction (x 1.0 of a block = 0.4): a pushed cube slides rather than tips over.
         col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.8, 1.0, 0.02], physicsClientId=c)
         self.table = p.createMultiBody(0, col, -1, [0.4, 0, -0.02], physicsClientId=c)
-        p.changeVisualShape(self.table, -1, rgbaColor=[0, 0, 0, 0], physicsClientId=c)  # else its collision box is drawn
-        # Low table friction (x 1.0 of a block = 0.4) so that a pushed cube slides rather than tips over.
+        p.changeVisualShape(self.table, -1, rgbaColor=[0, 0, 0, 0], physicsClientId=c)
         p.changeDynamics(self.table, -1, lateralFriction=0.4, physicsClientId=c)
         self.robot = p.loadURDF(self.urdf, useFixedBase=True, physicsClientId=c)
         for j, q in zip(ARM_JOINTS + FINGER_JOINTS, HOME_Q + [FINGER_OPEN_M] * 2):
             p.resetJointState(self.robot, j, q, physicsClientId=c)
         for link in range(-1, 12):  # a white arm, a dark hand and fingers
-            rgba = DARK if link in (8, 9, 10) else (0.92, 0.92, 0.92, 1)
-            p.changeVisualShape(self.robot, link, rgbaColor=rgba, physicsClientId=c)
+            p.changeVisualShape(self.robot, link, rgbaColor=DARK if link in (8, 9, 10) else WHITE, physicsClientId=c)
         # A gear constraint couples the fingers (PyBullet's panda grasp example): symmetric, firm grasps.
         gear = p.createConstraint(self.robot, 9, self.robot, 10, p.JOINT_GEAR, [1, 0, 0], [0, 0, 0], [0, 0, 0],
                                   physicsClientId=c)
@@ -545,15 +526,14 @@ PUSH_DISTANCE = 0.09     # how far the expert pushes a block (success at PUSH_SU
 
 
 class Expert:
-    """IK + position control through env.step, the same actions a policy gives. At each subtask it plans
-    waypoints from the scene state: (put down a lifted block,) rise, travel at TRAVEL_Z, descend, act.
-    It moves in straight lines at a constant speed and keeps the gripper pointing down."""
+    """IK + position control through env.step, the actions a policy gives. At each subtask it plans waypoints from the
+    scene state: (put down a lifted block,) rise, travel at TRAVEL_Z, descend, act; in straight lines, pointing down."""
 
     def __init__(self, env):
         self.env = env
 
     def reset(self, task, instruction=None):
-        self.task = as_task(task)
+        self.task = TASKS[task]
         self.grip = OPEN if self.task.name.startswith("lift") else CLOSE  # a lift descends with open fingers
         self.plan = self._clear_plan()  # [(xyz, gripper, hold steps after reaching)]
         self.looked = False             # the task's own waypoints are planned once the gripper is clear
@@ -644,9 +624,8 @@ DEMO_KEYS = ("format_version", "image_size", "gripper_size", "task_names", "rgb_
 
 def run_subtask(env, agent, task, instruction, obs, *, step_budget=STEP_BUDGET, record=None, follow_through=0):
     """Play one subtask: `agent` (reset(task, instruction), act(obs) -> action) acts until the oracle says success or the
-    budget runs out, then `follow_through` steps more (demonstrations: FOLLOW_THROUGH). record: None, or a dict of lists;
-    each step appends the frame acted on to those of the observation's keys, "action" and "ee_xyz" (the grasp point's
-    world xyz). Returns (success, steps to success or step_budget, last obs)."""
+    budget runs out, then `follow_through` steps more. record: None, or a dict of lists to which each step appends its
+    frame's obs keys, "action", "ee_xyz" (grasp point world xyz). -> (success, steps to success or budget, last obs)."""
     start, done = env.scene_state(), 0  # done: the step after which the oracle said success; 0 before
     agent.reset(task, instruction)
     for step in range(1, step_budget + follow_through + 1):
@@ -663,9 +642,8 @@ def run_subtask(env, agent, task, instruction, obs, *, step_budget=STEP_BUDGET, 
 
 
 def run_chain(env, chain, agent, *, seed, step_budget=STEP_BUDGET, record=None, follow_through=0):
-    """One chain with CALVIN's protocol: one reset into the chain's initial state, then its subtasks in order with no reset
-    in between (the robot carries on from where the last one left it, after `follow_through` steps in demonstrations), the
-    oracle checked after every step, stopping at the first failure. Phrasings are drawn from `seed`, so demonstrations and
+    """One chain with CALVIN's protocol: one reset into its initial state, then its subtasks with no reset between, the
+    oracle checked every step, stopping at the first failure. Phrasings are drawn from `seed`, so demonstrations and
     evaluation ask alike. Returns one {"task", "instruction", "success", "steps"} dict per subtask attempted."""
     obs, _ = env.reset(seed=seed, options={"initial_state": chain.initial_state})
     rng, subtasks = np.random.default_rng(seed), []
@@ -679,10 +657,9 @@ def run_chain(env, chain, agent, *, seed, step_budget=STEP_BUDGET, record=None, 
 
 
 def play_chains(first, n_chains, scenes, image_size, gripper_size, seed, progress):
-    """The expert plays chains first..first+n_chains-1 (seeds seed + i; scene scenes[i % len(scenes)]) and records them:
-    -> (frames {key: array}, segments {key: array}, starts and ends counted from this block's first frame). A chain
-    depends only on its seed, not on the chains played before it in the same env, so blocks played in separate processes
-    join into the data one process playing them all records (a test compares the two files)."""
+    """The expert plays chains first..first+n_chains-1 (seeds seed + i, scene scenes[i % len(scenes)]) -> (frames {key:
+    array}, segments {key: array}, frames counted from this block's first). A chain depends only on its seed, so blocks
+    played in separate processes join into what one process records (a test compares the two files)."""
     frames = {k: [] for k in ("rgb_static", "rgb_gripper", "state", "action", "ee_xyz")}
     segs = {k: [] for k in ("start", "end", "task", "instruction", "scene", "chain")}
     envs = {s: TabletopEnv(s, image_size, gripper_size) for s in scenes}
@@ -711,11 +688,9 @@ def play_chains(first, n_chains, scenes, image_size, gripper_size, seed, progres
 
 
 def collect_demonstrations(path, *, n_chains, scenes=("A",), image_size=64, gripper_size=32, seed=0, progress=True, workers=None):
-    """The expert plays n_chains random chains (seeds seed..seed+n_chains-1, all < EVAL_SEED_OFFSET), cycling through
-    `scenes` (CALVIN's play data: no reset between subtasks). Each segment: the steps to success, then FOLLOW_THROUGH more;
-    where the expert fails, the rest of that chain is dropped. `workers` processes (default: one per CPU core, with at
-    least 10 chains each) play contiguous blocks of chains; the file is the same for any number. Writes one .npz atomically;
-    returns path."""
+    """The expert plays n_chains chains (seeds seed.., below EVAL_SEED_OFFSET) cycling through `scenes` (CALVIN's play
+    data); a segment is the steps to success and FOLLOW_THROUGH more, a failure drops the rest of its chain. `workers`
+    processes (default: one per core, >= 10 chains each) play blocks of chains, the same file for any number. -> path."""
     if seed + n_chains > EVAL_SEED_OFFSET:
         raise ValueError("demonstration seeds must stay below EVAL_SEED_OFFSET (those are the evaluation chains)")
     workers = max(1, min(workers or min(os.cpu_count() or 1, n_chains // 10), n_chains))

@@ -1,7 +1,6 @@
-"""Training for both stages of the Diffusion Trajectory-guided Policy (paper Section III): the two training loops,
-the DTM's colour augmentation, the policy's training windows and the command line, which maps onto the stages'
-config dataclasses (dtm.DTMConfig, policy.PolicyConfig): tiny CPU settings are the defaults (`--preset tiny`), and
-`--key=value` overrides any field (unknown keys are rejected).
+"""Training for both stages of the Diffusion Trajectory-guided Policy (Section III): the two loops, the DTM's colour
+augmentation, the policy's windows and the command line, which maps onto dtm.DTMConfig and policy.PolicyConfig: tiny
+CPU defaults (`--preset tiny`), `--key=value` overriding any field (unknown keys are rejected).
 
     python train.py --stage dtm                  # stage 1 (Sec. III-C): the Diffusion Trajectory Model -> runs/dtm.pt
     python train.py --stage policy               # stage 2 (Sec. III-D): the DTP policy                -> runs/policy.pt
@@ -49,9 +48,8 @@ RESUME_FORMAT = "dtp-resume-1"  # runs/<stage>_resume.pt: a run's whole training
 
 
 def save_training_state(path, config, step, parts, generator):
-    """Everything a run needs to carry on exactly where it stopped (nanoGPT's init_from='resume'): the config, the
-    step, the state of every module, optimiser and schedule in `parts`, the batch generator's and torch's own random
-    state (the DTM's noise). Written atomically, so an interruption leaves the last complete one."""
+    """What a run needs to carry on exactly (nanoGPT's init_from='resume'): config, step, the state of each of `parts`,
+    the batch generator's and torch's random state (the DTM's noise); atomic, so an interruption leaves the last one."""
     save_checkpoint({"format": RESUME_FORMAT, "config": dataclasses.asdict(config), "step": step,
                      "states": {name: part.state_dict() for name, part in parts.items()},
                      "generator": generator.get_state(), "torch_rng": torch.get_rng_state()}, path)
@@ -122,9 +120,8 @@ def load_or_collect_demos(path, *, n_chains, scenes, image_size, gripper_size, s
 
 
 def dtm_errors(model, rgb, tokens, ntraj, *, method, steps, seed, chunk=256, inpaint=False):
-    """ADE and FDE in pixels of the DTM's samples against the labels: rgb (F, 3, I, I) in [0, 1], tokens (F, L),
-    ntraj (F, N, 3) -> ((ADE, FDE), samples (F, N, 3)). ADE = mean distance over the N points, FDE = distance of the
-    last point; both averaged. inpaint: give the sampler the true first point p_t (known from the robot state)."""
+    """ADE (mean over the N points) and FDE (last point) in pixels of the DTM's samples: rgb (F, 3, I, I), tokens (F, L),
+    ntraj (F, N, 3) -> ((ADE, FDE), samples (F, N, 3)). inpaint: give the sampler the true p_t (the robot state's)."""
     generator = torch.Generator(device=rgb.device).manual_seed(seed)
     samples = torch.cat([model.sample(rgb[i:i + chunk], tokens[i:i + chunk], method=method, steps=steps,
                                       generator=generator, start=ntraj[i:i + chunk, 0] if inpaint else None)
@@ -139,10 +136,9 @@ def pixel_errors(uv, uv_true):
 
 
 def save_trajectory_grid(path, rgb, titles, ntraj, samples, suptitle, heat=None, ends=None):
-    """Trajectories over their frames (Fig. 6 of the paper in miniature): true p_{t:T} white dashed (dot: the current
-    pixel), generated ones in colours. rgb (F, I, I, 3) uint8; ntraj (F, N, 3) and samples (F, S, N, 3) normalised,
-    S >= 0 per frame (drawn by pixel; heights are not shown). Optional: heat (F, I, I), the DTM's grounding heat map,
-    shaded; ends (F, 3), its end point, a red x."""
+    """Trajectories on their frames (the paper's Fig. 6): true p_{t:T} white dashed (dot: now), generated in colours.
+    rgb (F, I, I, 3) uint8; ntraj (F, N, 3), samples (F, S, N, 3), S >= 0, drawn by pixel; heat (F, I, I) the grounding
+    heat map, shaded; ends (F, 3) its end point, a red x."""
     size, rows = rgb.shape[1], math.ceil(len(rgb) / 4)
     fig, axes = plt.subplots(rows, 4, figsize=(2.6 * 4, 2.9 * rows), squeeze=False)
     for ax in axes.flat:
@@ -172,10 +168,8 @@ def height_error(ntraj, ntraj_true):
 
 
 def dtm_table(model, rgb, tokens, ntraj, task_mean, *, ddim_steps, seed):
-    """Print and return {name: {"ade_px", "fde_px", "height_cm"}} of DDPM-K and DDIM samples and of two baselines on
-    held-out frames:
-    rgb (F, 3, I, I) in [0, 1], tokens (F, L), ntraj (F, N, 3) labels, task_mean (F, N, 3) the mean training trajectory
-    of each frame's task. Baseline 2: a straight line from the current pixel (known from the robot state) to the task's mean end."""
+    """Print and return {name: {"ade_px", "fde_px", "height_cm"}} of DDPM-K and DDIM samples on held-out frames, and of
+    two baselines: task_mean (F, N, 3), each frame's task's mean training path, and a line from p_t to its end."""
     rows = []
     for method, steps, inpaint in (("ddpm", None, False), ("ddim", ddim_steps, False), ("ddim", ddim_steps, True)):
         t0 = time.time()
@@ -196,11 +190,9 @@ def dtm_table(model, rgb, tokens, ntraj, task_mean, *, ddim_steps, seed):
 
 
 def block_index(rgb, colours):
-    """Which block each pixel shows: rgb (B, 3, I, I) in [0, 1], colours (C, 3) the rgb of sim.BLOCK_COLOURS -> (B, I, I)
-    uint8, i + 1 where the pixel is of the block of colour i, else 0. TinyRenderer shades a flat-coloured face by one
-    factor s per pixel: a pixel is of the block of colour c when x / c is the same s in all channels (to uint8 rounding).
-    No uint8 colour passes the test for two of BLOCK_COLOURS (a test tries all 2^24). A frame's index never changes, so
-    train_dtm computes it once per frame, not per batch."""
+    """Which block each pixel shows: rgb (B, 3, I, I), colours (C, 3) sim.BLOCK_COLOURS' -> (B, I, I) uint8, i + 1 on colour
+    i's block, else 0. TinyRenderer shades a flat face by one factor s per pixel: x / c is the same s in all channels (to
+    uint8 rounding); no uint8 colour passes for two blocks (a test tries all 2^24). Computed once per frame."""
     index = torch.zeros_like(rgb[:, 0], dtype=torch.uint8)                      # (B, I, I)
     for i in range(len(colours)):
         c = colours[i].view(1, 3, 1, 1)                                          # (1, 3, 1, 1)
@@ -212,13 +204,10 @@ def block_index(rgb, colours):
 
 
 def recolour_blocks(rgb, index, tokens, perm, colours, colour_tokens):
-    """The DTM's training augmentation: repaint each frame's blocks in a permutation of their colours and rename the
-    instruction's colour word alike, so that only the word tells which block is meant (without it the DTM learned
-    each training layout's block positions instead of the colour words). rgb (B, 3, I, I) in [0, 1]; index (B, I, I)
-    the `block_index` of this rgb; tokens (B, L); perm (B, C): block colour i becomes perm[b, i]; colours (C, 3) the rgb of
-    sim.BLOCK_COLOURS; colour_tokens (C,) their words' ids -> the new (rgb, tokens) and named (B, I, I) bool: the pixels
-    of the block the instruction names (none for a fixture, or where the block is out of view). A block pixel of
-    colour c, shaded s c, becomes s c'."""
+    """Repaint each frame's blocks in a permutation of their colours and rename the colour word alike, so only the word
+    tells which block is meant (else the DTM learned the layouts' block positions). rgb (B, 3, I, I), index (B, I, I) its
+    `block_index`, tokens (B, L), perm (B, C): colour i -> perm[b, i], colours (C, 3), colour_tokens (C,) their words'
+    ids -> (rgb, tokens, named (B, I, I) bool: the named block's pixels). A pixel shaded s c becomes s c'."""
     out, new_tokens = rgb.clone(), tokens.clone()
     named = torch.zeros_like(rgb[:, 0], dtype=torch.bool)                       # (B, I, I)
     for i in range(len(colours)):
@@ -232,11 +221,9 @@ def recolour_blocks(rgb, index, tokens, perm, colours, colour_tokens):
 
 
 def repaint_table(rgb, table, paint):
-    """The DTM's second training augmentation (ours, not the paper's): the table top repainted in a random colour per
-    frame, so that the planner cannot tell the scene, and so where its fixtures stand, by the table's colour (trained
-    on A, B and C, it keyed D's layout on D's table and sent D's drawer plans to where A's drawer is). sim.py draws the
-    table as the background colour, exactly, wherever nothing else is. rgb (B, 3, I, I) in [0, 1]; table (B, 3) each
-    frame's table rgb in 0..1 as sim.SCENE_LAYOUTS gives it; paint (B, 3) the new colours in [0, 1] -> the new rgb."""
+    """The table repainted per frame (not in the paper), so the planner cannot tell the scene's layout by its colour
+    (trained on A, B, C it sent D's drawer plans to A's drawer). sim.py draws the table exactly as the background colour.
+    rgb (B, 3, I, I), table (B, 3) each frame's sim.SCENE_LAYOUTS rgb, paint (B, 3) the new colours -> the new rgb."""
     table = (table * 255).round().view(-1, 3, 1, 1)                       # (B, 3, 1, 1) the drawn uint8 value
     is_table = ((rgb * 255).round() == table).all(1, keepdim=True)        # (B, 1, I, I)
     return torch.where(is_table, paint.view(-1, 3, 1, 1).expand_as(rgb), rgb)
@@ -252,9 +239,8 @@ FIXTURE_RADIUS_PX = 2.0  # of the disc `fixture_masks` names around a fixture's 
 
 
 def fixture_masks(seg_scene, seg_task, task_names, intrinsics, extrinsics, image_size, radius=FIXTURE_RADIUS_PX):
-    """What a fixture task's instruction names, for `dtm.grounding_loss`: per segment (S, I, I) bool, the pixels within
-    `radius` of the projection of the task's fixture anchor (sim.fixture_anchor), none for a block task. seg_scene
-    (S,), seg_task (S,) indices into task_names, intrinsics and extrinsics of the demonstrations' static camera."""
+    """What a fixture task names, for `dtm.grounding_loss`: per segment (S, I, I) bool, the pixels within `radius` of its
+    projected sim.fixture_anchor, none for a block task. seg_scene, seg_task (S,) (indices into task_names)."""
     centres = np.arange(image_size) + 0.5
     v, u = np.meshgrid(centres, centres, indexing="ij")                    # (I, I) each: pixel centres
     masks = np.zeros((len(seg_scene), image_size, image_size), bool)
@@ -267,11 +253,9 @@ def fixture_masks(seg_scene, seg_task, task_names, intrinsics, extrinsics, image
 
 
 def augment(rgb, index, tokens, table, fixture, colours, colour_tokens, generator):
-    """train_dtm's augmentations of a batch: the blocks recoloured (`recolour_blocks`; index (B, I, I) the frames'
-    `block_index`), then the table repainted (`repaint_table`, paints uniform in [0.2, 0.9]^3). table (B, 3) each
-    frame's table rgb; fixture (B, I, I) bool its segment's `fixture_masks`; the draws come from `generator`. Returns
-    (rgb, tokens, named, own): named the pixels of the block or fixture the instruction names, for the grounding loss;
-    own the recoloured frame before the table's repaint, which WordGrounding's colour branch reads (its colour_rgb)."""
+    """`recolour_blocks`, then `repaint_table` (paints uniform in [0.2, 0.9]^3), draws from `generator`; fixture (B, I, I)
+    the segments' `fixture_masks` -> (rgb, tokens, named: the named block's or fixture's pixels, own: the recoloured
+    frame before the repaint, which WordGrounding's colour branch reads)."""
     perm = torch.rand((len(rgb), len(colours)), generator=generator).argsort(1).to(rgb.device)  # (B, C)
     rgb, tokens, named = recolour_blocks(rgb, index, tokens, perm, colours, colour_tokens)  # only the word tells which block
     paint = (0.2 + 0.7 * torch.rand((len(rgb), 3), generator=generator)).to(rgb.device)  # (B, 3)
@@ -411,7 +395,6 @@ def train_dtm(preset, overrides, device, resume=False):
 
     # 2. model, its weights' moving average and a warm-up + cosine learning-rate schedule
     model, ema_model, optimiser, schedule = build_dtm(config, vocab, device)
-
     # 3. train: Eq. (6) on random training frames; the whole training state is saved every save_every steps
     generator = torch.Generator().manual_seed(config.seed)
     resume_path = os.path.join("runs", "dtm_resume.pt")
@@ -561,8 +544,7 @@ def policy_config(preset, overrides, use_traj):
 def train_policy(preset, overrides, device, use_traj, resume=False):
     """Stage 2: train the DTP (use_traj) or the GR-1 baseline (Eq. 7) on runs/dtm.pt's demonstrations; returns the path."""
     # 1. data: the DTM's demonstrations, frozen image encoder and vocabulary (every phrasing of every task), a split by chain
-    t_start = time.time()
-    config = policy_config(preset, overrides, use_traj)  # the fixed fields are set below
+    t_start, config = time.time(), policy_config(preset, overrides, use_traj)  # the fixed fields are set below
     dtm_model, vocab, dtm_config, data_path = dtm.load_dtm(os.path.join("runs", "dtm.pt"))
     demos = sim.load_demonstrations(data_path)
     config = dataclasses.replace(config, use_traj=use_traj, image_size=int(demos["image_size"]),
@@ -571,8 +553,7 @@ def train_policy(preset, overrides, device, use_traj, resume=False):
     torch.manual_seed(config.seed)  # the same initial weights and batches for the DTP and the baseline
     policy = DTPPolicy(config).to(device)
     policy.image_encoder.load_state_dict(dtm_model.image_encoder.state_dict())
-    t0 = time.time()
-    data = prepare_policy_data(demos, policy, vocab, device)
+    t0, data = time.time(), prepare_policy_data(demos, policy, vocab, device)
     chains = data["chain"].unique()  # sorted
     n_val = max(1, round(config.val_fraction * len(chains)))
     if len(chains) <= n_val:
@@ -581,7 +562,6 @@ def train_policy(preset, overrides, device, use_traj, resume=False):
     train_frames, val_frames = torch.nonzero(~is_val)[:, 0], torch.nonzero(is_val)[:, 0]
     print(f"policy data: {data_path}: {len(train_frames)} training frames, {len(val_frames)} validation frames "
           f"({len(chains) - n_val} + {n_val} chains), prepared in {time.time() - t0:.1f} s")
-
     # 2. model: state normalisation from the training frames; only the unfrozen weights are optimised
     policy.state_encoder.set_stats(data["state"][train_frames].to(device))
     policy.train()
@@ -594,7 +574,6 @@ def train_policy(preset, overrides, device, use_traj, resume=False):
     # linear warm-up, then cosine decay to 10 % of the peak (nanoGPT)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: min(1.0, (step + 1) / max(1, config.warmup)) *
                                                   (0.1 + 0.45 * (1 + math.cos(math.pi * min(1.0, step / config.steps)))))
-
     # 3. train: L_DTP = w_traj L_traj + w_action L_action + w_video L_video (Eq. 7); the training state every save_every steps
     resume_path = os.path.join("runs", "policy_resume.pt" if use_traj else "policy_baseline_resume.pt")
     parts = {"policy": policy, "optimiser": optimizer, "schedule": scheduler}
@@ -614,15 +593,12 @@ def train_policy(preset, overrides, device, use_traj, resume=False):
                   flush=True)
             sums = {}
         if step % config.val_every == 0 or step == config.steps:
-            arm_err, gripper_acc = validate_policy(policy, data, val_frames, config, device)
-            print(f"  validation (held-out chains): arm |error| {arm_err:.4f} (action units), gripper accuracy {gripper_acc:.3f}",
-                  flush=True)
+            arm, grip = validate_policy(policy, data, val_frames, config, device)
+            print(f"  validation (held-out chains): arm |error| {arm:.4f} (action units), gripper accuracy {grip:.3f}", flush=True)
         if step % config.save_every == 0 and step < config.steps:
             save_training_state(resume_path, config, step, parts, generator)
-
     # 4. save: weights with the state normalisation, config and vocabulary (load_policy rebuilds from it)
-    path = os.path.join("runs", "policy.pt" if use_traj else "policy_baseline.pt")
-    save_checkpoint(make_checkpoint(policy.cpu(), vocab), path)
+    path = save_checkpoint(make_checkpoint(policy.cpu(), vocab), os.path.join("runs", f"policy{'' if use_traj else '_baseline'}.pt"))
     print(f"wrote {path} ({time.time() - t0:.0f} s of training, {time.time() - t_start:.0f} s in all)")
     return path
 

@@ -1,6 +1,5 @@
-"""Speed of what a closed-loop step runs, on this CPU: the simulator with the scripted expert, the DTM's
-batch-1 sampling, one control step of the policy; and, with --only train, one optimiser step of each stage.
-Median and minimum of many calls: on a shared machine the minimum is the cost without preemption.
+"""Speed on this CPU of a closed-loop step's parts: the simulator with the expert, the DTM's batch-1 sampling, a policy
+step; --only train: an optimiser step of each stage. Median and minimum (on a shared machine: without preemption).
 
     taskset -c 0 python tools/benchmark.py      # one core; --only expert|dtm|policy for one of them
     python tools/benchmark.py --only train --profile   # ms per training step of both stages, and where it goes
@@ -33,8 +32,7 @@ def timed(fn, repeats):
 
 
 def training_steps(dtm_path, profile, repeats=30):
-    """ms per optimiser step of both stages at the tiny defaults, on the demonstrations of `dtm_path`, with train.py's
-    own batches and steps (train.dtm_step, train.policy_step); the data prepared once, as train.py does."""
+    """ms per optimiser step of both stages at the tiny defaults on `dtm_path`'s data, with train.py's own batches and steps."""
     try:
         dtm_model, vocab, _, path = dtm.load_dtm(dtm_path)
         demos = sim.load_demonstrations(path)
@@ -72,10 +70,9 @@ def main(argv=None):
     parser.add_argument("--only", choices=["expert", "dtm", "policy", "train"], help="run one benchmark")
     parser.add_argument("--profile", action="store_true", help="with --only train: torch.profiler's top operators")
     parser.add_argument("--chains", type=int, default=20, help="evaluation chains the expert plays")
-    parser.add_argument("--dtm", default="runs/dtm.pt", help="the trained DTM to time")
     args = parser.parse_args(argv)
     if args.only == "train":  # at torch's default threads, as train.py runs
-        return training_steps(args.dtm, args.profile)
+        return training_steps("runs/dtm.pt", args.profile)
     torch.set_num_threads(1)  # as evaluate.py runs the networks
     if args.only in (None, "expert"):  # env.step (physics, IK, rendering), the expert and the oracle, as evaluated
         env, frames = sim.TabletopEnv("A"), {"state": []}
@@ -87,7 +84,7 @@ def main(argv=None):
               f"{n / wall:.0f} steps/s wall clock, {n / cpu:.0f} per CPU second")
     if args.only in (None, "dtm"):  # what evaluate.py pays per plan
         try:
-            model, vocab, config, _ = dtm.load_dtm(args.dtm)
+            model, vocab, config, _ = dtm.load_dtm("runs/dtm.pt")
         except sim.FileError as err:
             raise SystemExit(f"error: {err}") from None
         rgb, start = torch.rand(1, 3, config.image_size, config.image_size), torch.zeros(1, dtm.POINT_DIM)  # (1, 3, H, W), (1, 3)

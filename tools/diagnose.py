@@ -1,12 +1,10 @@
-"""Where does the closed loop fail: the DTM's plans, or the policy; on the way, or where the task is done?
+"""Where does the closed loop fail: the DTM's plans or the policy; on the way, or where the task is done?
 
-Plays the first subtask of chains (what SR@1 measures) with evaluate.py's agent, the DTP's plan made by the DTM or by
-an oracle: the expert's own path from the same reset, made into a plan as a label is and followed alike, so the oracle
-row is what perfect plans reach. Each step also compares the xyz action with the expert's in the same state. Per
-category it prints the phases: done, reached but not done (the grasp point came within REACH_M of the expert's lowest
-point, where it presses, grasps, hooks or pushes), never reached. With --whole it plays evaluate.py's whole chains
-instead, every subtask given the expert's path from the state the chain has reached: against evaluate.py's numbers,
-what the DTM's plans cost in the states later subtasks start in.
+Plays chains' first subtasks (what SR@1 measures) with evaluate.py's agent, the plan made by the DTM or by an oracle:
+the expert's path from the same reset, made a plan as a label is, so the oracle row is what perfect plans reach. Each
+step compares the xyz action with the expert's. Per category: done, reached but not done (within REACH_M of the
+expert's lowest point, where it acts), never reached. --whole plays whole chains, each subtask given the expert's path
+from where the chain is: against evaluate.py, what the DTM's plans cost in the states later subtasks start in.
 
     python tools/diagnose.py --trajectory oracle               # perfect plans: the policy's own limit
     python tools/diagnose.py --policy baseline --validation --chains 100   # where the GR-1 baseline fails
@@ -33,8 +31,8 @@ REACH_M = 0.02  # within 2 cm of where the expert acts: about one pixel of the s
 
 
 def expert_path(env, chain, seed, task, instruction, actions=()):
-    """The expert's grasp-point path (T, 3) world xyz for a subtask of the chain from the state `actions` lead to from
-    the chain's reset, followed through as the demonstrations are (sim.FOLLOW_THROUGH), and its steps to success."""
+    """The expert's grasp-point path (T, 3) world xyz for a subtask from the state `actions` lead to from the chain's reset,
+    followed through as demonstrations are (sim.FOLLOW_THROUGH), and its steps to success."""
     obs, record = env.reset(seed=seed, options={"initial_state": chain.initial_state})[0], {"ee_xyz": []}
     for action in actions:
         obs = env.step(action)[0]
@@ -44,19 +42,16 @@ def expert_path(env, chain, seed, task, instruction, actions=()):
 
 
 def expert_plan(env, chain, seed, task, instruction, n_points, actions=()):
-    """The expert's path for a subtask of the chain from the state `actions` lead to from the chain's reset (none: its
-    first subtask; PyBullet repeats the same actions from the same reset bit for bit, ../shared/PYBULLET_NOTES.md),
-    followed through as the demonstrations are (sim.FOLLOW_THROUGH), made into a plan as a label is at the subtask's
-    first frame (dtm.make_labels). Returns (plan (N, 3) normalised points, the expert's steps to success)."""
+    """`expert_path` made a plan as a label is at the subtask's first frame (PyBullet repeats the same actions from the
+    same reset bit for bit) -> (plan (N, 3) normalised points, the expert's steps to success)."""
     path, steps = expert_path(env, chain, seed, task, instruction, actions)
     return dtm.make_labels(path, [0], [len(path)], env.camera.intrinsics, env.camera.extrinsics, env.image_size,
                          n_points)[0], steps
 
 
 class ExpertPathAgent:
-    """--whole: evaluate.PolicyAgent in whole chains, every subtask's plan the expert's path from the state the chain
-    has reached (`expert_plan` in a second env that replays the chain's reset and the actions taken so far), so that
-    against evaluate.py's chains it tells what the DTM's plans cost in the states a chain reaches."""
+    """--whole: evaluate.PolicyAgent, each subtask's plan the expert's path from where the chain is (`expert_plan` in a
+    second env that replays the chain's reset and the actions taken so far)."""
 
     def __init__(self, runner, env):
         self.replay, self.n_points = sim.TabletopEnv(env.scene, env.image_size, env.gripper_size), runner.config.n_points
@@ -88,8 +83,7 @@ def whole_chains(env, agent, n_chains, offset):
 
 
 class ComparedAgent:
-    """An agent that also asks the expert what it would do in the same state (|agent - expert| per step), and records
-    the grasp point's world xyz before each action."""
+    """An agent that records |agent - expert| per step and the grasp point's world xyz before each action."""
 
     def __init__(self, agent, env):
         self.agent, self.expert = agent, sim.Expert(env)
@@ -107,9 +101,8 @@ class ComparedAgent:
 
 
 def grounding_chains(scene, config):
-    """The subtask starts of 40 fresh chains of the scene (seeds 900,000.., kept in data/grounding_<scene>.npz): frames
-    (S, 3, H, W) in [0, 1], labels p_{t:T} (S, N, 3), instructions (S,), kinds (S,) push / lift / fixture / hidden (a
-    block task whose block no pixel of the frame shows, most often behind the arm: no grounding can find it)."""
+    """The subtask starts of 40 fresh chains (seeds 900,000.., data/grounding_<scene>.npz): frames (S, 3, H, W), labels (S,
+    N, 3), instructions (S,), kinds (S,) push / lift / fixture / hidden (a block no pixel shows, most often behind the arm)."""
     d = train.load_or_collect_demos(os.path.join("data", f"grounding_{scene}.npz"), n_chains=40, scenes=(scene,),
                                     image_size=config.image_size, gripper_size=config.gripper_size, seed=900_000)
     labels = torch.from_numpy(dtm.make_labels(d["ee_xyz"], d["seg_start"], d["seg_end"], d["intrinsics"], d["extrinsics"],
@@ -125,9 +118,8 @@ def grounding_chains(scene, config):
 
 
 def print_end_errors(error, instructions, kinds, what):
-    """error (S,) pixels from the label's end, per kind of task, per block colour named (a colour filter that never
-    formed shows as one colour far off) and per fixture category (keypoints that learned a scene's layout, not the
-    fixture, show as one category far off)."""
+    """error (S,) px from the label's end per kind of task, per colour named (a filter that never formed: one colour far
+    off) and per fixture category (keypoints that learned a layout, not the fixture: one category far off)."""
     category = {text: task.category for task in sim.TASKS.values() for text in task.instructions}
     groups = {kind: kinds == kind for kind in ("push", "lift", "fixture", "hidden")}
     groups |= {colour: np.array([f" {colour} " in f" {t} " for t in instructions]) & (kinds != "hidden")
@@ -139,9 +131,8 @@ def print_end_errors(error, instructions, kinds, what):
 
 
 def grounding(runs, scene, seeds=4):
-    """The DTM alone, sampled as evaluate.py does at the first frame of each subtask of `grounding_chains`. Prints the
-    end-point error (FDE, pixels, mean of `seeds` samples) per kind of task and per colour, then for block tasks told
-    another block's colour: far off if the DTM reads the colour word."""
+    """The DTM alone, sampled as evaluate.py does at `grounding_chains`' subtask starts: FDE (px, mean of `seeds`) per kind
+    and colour, then for block tasks told another block's colour: far off if the DTM reads the colour word."""
     model, vocab, config, _ = dtm.load_dtm(os.path.join(runs, "dtm.pt"))
     rgb, labels, right, kinds = grounding_chains(scene, config)
 
@@ -163,8 +154,7 @@ def grounding(runs, scene, seeds=4):
 
 def first_tasks(prefix, n, offset=sim.EVAL_SEED_OFFSET):
     """The indices i of the first n chains (seed offset + i) whose first task starts with prefix."""
-    chains = (i for i in itertools.count() if sim.sample_chain(offset + i).tasks[0].startswith(prefix))
-    return list(itertools.islice(chains, n))
+    return list(itertools.islice((i for i in itertools.count() if sim.sample_chain(offset + i).tasks[0].startswith(prefix)), n))
 
 
 def main(argv=None):

@@ -1,9 +1,8 @@
-"""The paper's Table II in miniature (Section IV-C, its rows without pre-training). One command per row runs its
-collection and DTM, the DTP and the GR-1 baseline for policy seeds 0, 1, 2, their 100-chain evaluations, the DTP
-given the expert's path (tools/diagnose.py's oracle) and the expert, and writes one small JSON file per policy and
-seed to docs/results/. Jobs run side by side, one thread each (--jobs); work goes to rows/tiny/<row>/ (logs in
-logs/), and a job whose output exists is skipped, so the same command carries on after an interruption (training
-from its last checkpoint, train.py --resume). --table prints the table from the result files and --figure draws it.
+"""The paper's Table II in miniature (Section IV-C, rows without pre-training). One command per row runs its data and
+DTM, the DTP and the GR-1 baseline for policy seeds 0, 1, 2, their 100-chain evaluations, the DTP given the expert's
+path (tools/diagnose.py's oracle) and the expert, writing a JSON file per policy and seed to docs/results/. Jobs run
+side by side (--jobs) in rows/tiny/<row>/; one whose output exists is skipped, so the same command carries on after an
+interruption (training with --resume). --table prints the table from the result files, --figure draws it.
 
     python tools/table2.py --row A-A                    # 120 chains of scene A -> 100 chains of A
     python tools/table2.py --table docs/results/tiny_*.json docs/results/expert_*.json --figure docs/table2.png
@@ -58,13 +57,12 @@ class Job:
 
 
 def n_chains(row, preset):
-    """The row's demonstration chains: its fraction of the preset's (at least 2, so one can be held out)."""
+    """The row's fraction of the preset's demonstration chains (at least 2, so one can be held out)."""
     return max(2, round(ROWS[row].fraction * dtm.DTMConfig(**dtm.DTM_PRESETS[preset]).n_chains))
 
 
 def plan_jobs(row, preset, seeds, chains, work, threads):
-    """The row's jobs in order of need. work: the row's folder; each seed gets work/seed<s>/ with links to the row's
-    data/ and runs/dtm.pt, so its two policies and evaluations find them as train.py and evaluate.py expect."""
+    """The row's jobs in order of need, in its folder `work`; each seed's in work/seed<s>/ (`link_seed_folder`)."""
     spec, py = ROWS[row], sys.executable
     script = lambda name: os.path.join(ROOT, name)  # noqa: E731
     on_chains = ["--chains", str(chains), "--scene", spec.eval_scene]  # the row's evaluation chains
@@ -92,7 +90,7 @@ def plan_jobs(row, preset, seeds, chains, work, threads):
 
 
 def link_seed_folder(cwd):
-    """A seed's folder cwd: cwd/data -> ../data and cwd/runs/dtm.pt -> the row's, made once the DTM exists."""
+    """cwd/data -> ../data and cwd/runs/dtm.pt -> the row's, so train.py and evaluate.py find them."""
     os.makedirs(os.path.join(cwd, "runs"), exist_ok=True)
     for link, target in ((os.path.join(cwd, "data"), os.path.join("..", "data")),
                          (os.path.join(cwd, "runs", "dtm.pt"), os.path.join("..", "..", "runs", "dtm.pt"))):
@@ -119,8 +117,7 @@ def result_path(job, row, preset, results_dir):
 
 
 def write_result(job, row, preset, seconds, results_dir, meta):
-    """The job's evaluation JSON (evaluate.py's or tools/diagnose.py's) -> result_path's small file, the numbers the
-    table reads without the per-chain lists. Returns its path."""
+    """The job's evaluation JSON -> result_path's small file: the numbers the table reads, not the per-chain lists."""
     r, spec = json.loads(pathlib.Path(job.output).read_text()), ROWS[row]
     out = {"row": "expert"} if job.result == "expert" else {
         "row": row, "preset": preset, "seed": job.seed, "train_data": f"{n_chains(row, preset)} chains, "
@@ -143,8 +140,8 @@ def start(job, log_dir):
 
 
 def run(jobs, workers, on_done, log_dir):
-    """Run jobs with their needs met, at most `workers` at once, logging to log_dir; jobs whose output exists are
-    skipped. on_done(job, seconds) after each. Stops at the first failure, naming its log."""
+    """Run jobs, needs first, `workers` at once, skipping those whose output exists; on_done(job, seconds) after each.
+    Stops at the first failure, naming its log in log_dir."""
     os.makedirs(log_dir, exist_ok=True)
     done = {j.name for j in jobs if os.path.exists(j.output)}
     left, running = [j for j in jobs if j.name not in done], {}
@@ -203,8 +200,7 @@ def spread(values, digits):
 
 
 def results_table(groups):
-    """The README's results table (markdown) from load_results' groups: tasks completed in a row 1..5 and Avg. Len.,
-    the mean and min-max over seeds, the paper's rows below for scale."""
+    """The README's markdown table: SR@1..5 and Avg. Len., mean and min-max over seeds, the paper's rows for scale."""
     lines = ["| method | data | seeds | 1 | 2 | 3 | 4 | 5 | Avg. Len. |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for (row, policy, scene), rs in groups.items():
         rates = np.array([r["success_rates"] for r in rs])  # (seeds, 5), or (seeds, 1): first subtasks only
@@ -219,8 +215,7 @@ def results_table(groups):
 
 
 def results_details(groups):
-    """What the README reads the table with: the DTP/baseline ratio of Avg. Len. per row, the first subtasks per
-    category, the commits the numbers come from."""
+    """The DTP/baseline ratio of Avg. Len. per row, the first subtasks per category, the commits of the numbers."""
     lines = []
     for (row, policy, scene), rs in groups.items():
         if policy == "dtp" and (row, "baseline", scene) in groups:
@@ -248,8 +243,7 @@ def results_details(groups):
 
 
 def plot_table2(groups, path):
-    """SR@1..5 per row, the DTP against the baseline (mean, the seeds' min-max shaded), the expert dashed, the DTP
-    given the expert's path as a star at 1. Returns path."""
+    """SR@1..5 per row: DTP and baseline (mean, seeds' min-max shaded), the expert dashed, the expert's path a star."""
     rows = [row for row in ROW_ORDER[:-1] if any(key[0] == row for key in groups)]
     fig, axes = plt.subplots(1, max(1, len(rows)), figsize=(3.6 * max(1, len(rows)), 3.3), squeeze=False)
     for ax, row in zip(axes[0], rows):
