@@ -154,18 +154,22 @@ def evaluate_chains(env, agent, *, n_chains, gif_path=None, offset=sim.EVAL_SEED
         raise ValueError(f"--chains must be >= 1, got {n_chains}")
     chains, film, best, t0 = [], Film(agent) if gif_path else None, (-1, []), time.time()
     for i in range(n_chains):
-        chain = sim.sample_chain(offset + i)
-        subtasks = sim.run_chain(env, chain, film.start() if film else agent, seed=offset + i)
-        success = [s["success"] for s in subtasks]
-        chains.append({"n_done": sum(success), "tasks": list(chain.tasks), "success": success})
-        if film and sum(success) > best[0]:
-            best = sum(success), film.frames
+        chains.append(play_chain(env, film.start() if film else agent, offset + i))
+        if film and chains[-1]["n_done"] > best[0]:
+            best = chains[-1]["n_done"], film.frames
         eta = (time.time() - t0) / (i + 1) * (n_chains - i - 1)
-        print(f"chain {i + 1}/{n_chains}: {sum(success)}/5 done  (running Avg. Len. "
+        print(f"chain {i + 1}/{n_chains}: {chains[-1]['n_done']}/5 done  (running Avg. Len. "
               f"{np.mean([c['n_done'] for c in chains]):.2f}, ETA {eta:.0f} s)", flush=True)
     if film:
         save_gif([film_frame(*frame) for frame in best[1][::GIF_EVERY]], gif_path)
     return summarise(chains, seconds=time.time() - t0, scene=env.scene, step_budget=sim.STEP_BUDGET)
+
+
+def play_chain(env, agent, seed):
+    """The chain of `seed` played by `agent` (sim.run_chain) -> {"n_done", "tasks", "success"}."""
+    chain = sim.sample_chain(seed)
+    success = [s["success"] for s in sim.run_chain(env, chain, agent, seed=seed)]
+    return {"n_done": sum(success), "tasks": list(chain.tasks), "success": success}
 
 
 class Film:

@@ -41,12 +41,17 @@ def expert_path(env, chain, seed, task, instruction, actions=()):
     return np.array(record["ee_xyz"]), steps
 
 
-def expert_plan(env, chain, seed, task, instruction, n_points, actions=()):
-    """`expert_path` made a plan as a label is at the subtask's first frame (PyBullet repeats the same actions from the
-    same reset bit for bit) -> (plan (N, 3) normalised points, the expert's steps to success)."""
-    path, steps = expert_path(env, chain, seed, task, instruction, actions)
+def plan_of(env, path, n_points):
+    """A world path (T, 3) made a plan as a label is at its first frame (dtm.make_labels) -> (N, 3) normalised points."""
     return dtm.make_labels(path, [0], [len(path)], env.camera.intrinsics, env.camera.extrinsics, env.image_size,
-                         n_points)[0], steps
+                           n_points)[0]
+
+
+def expert_plan(env, chain, seed, task, instruction, n_points, actions=()):
+    """`expert_path` made a plan (PyBullet repeats the same actions from the same reset bit for bit) -> (plan (N, 3)
+    normalised points, the expert's steps to success)."""
+    path, steps = expert_path(env, chain, seed, task, instruction, actions)
+    return plan_of(env, path, n_points), steps
 
 
 class ExpertPathAgent:
@@ -57,8 +62,8 @@ class ExpertPathAgent:
         self.replay, self.n_points = sim.TabletopEnv(env.scene, env.image_size, env.gripper_size), runner.config.n_points
         self.agent = evaluate.PolicyAgent(runner, env.camera, lambda *_: self.plan)
 
-    def start_chain(self, chain, seed):  # whole_chains calls it before sim.run_chain(env, chain, agent, seed=seed)
-        self.chain, self.seed, self.actions = chain, seed, []
+    def start_chain(self, seed):  # whole_chains calls it before the chain of `seed` starts
+        self.chain, self.seed, self.actions = sim.sample_chain(seed), seed, []
 
     def reset(self, task, instruction):
         self.plan, _ = expert_plan(self.replay, self.chain, self.seed, task, instruction, self.n_points, self.actions)
@@ -71,14 +76,12 @@ class ExpertPathAgent:
 
 
 def whole_chains(env, agent, n_chains, offset):
-    """evaluate.evaluate_chains' chains for an ExpertPathAgent, which is told each chain before it plays it."""
+    """evaluate.evaluate_chains' chains for an ExpertPathAgent, which is told each chain's seed before it plays it."""
     chains, t0 = [], time.time()
     for i in range(n_chains):
-        chain = sim.sample_chain(offset + i)
-        agent.start_chain(chain, offset + i)
-        success = [s["success"] for s in sim.run_chain(env, chain, agent, seed=offset + i)]
-        chains.append({"n_done": sum(success), "tasks": list(chain.tasks), "success": success})
-        print(f"chain {i + 1}/{n_chains}: {sum(success)}/5 done", flush=True)
+        agent.start_chain(offset + i)
+        chains.append(evaluate.play_chain(env, agent, offset + i))
+        print(f"chain {i + 1}/{n_chains}: {chains[-1]['n_done']}/5 done", flush=True)
     return evaluate.summarise(chains, seconds=time.time() - t0, scene=env.scene, step_budget=sim.STEP_BUDGET)
 
 
@@ -200,8 +203,7 @@ def main(argv=None):
         task = chain.tasks[0]
         instruction = sim.instruction_for(task, np.random.default_rng(offset + i))  # as sim.run_chain draws it
         path, expert_steps = expert_path(env, chain, offset + i, task, instruction)  # (T, 3)
-        oracle = dtm.make_labels(path, [0], [len(path)], env.camera.intrinsics, env.camera.extrinsics, env.image_size,
-                                 runner.config.n_points)[0]
+        oracle = plan_of(env, path, runner.config.n_points)
         # the same agent evaluate.py runs, the DTP's plan made by the DTM or by the expert's own path
         agent = ComparedAgent(own_agent if args.trajectory == "dtm" else
                               evaluate.PolicyAgent(runner, env.camera, lambda *_, plan=oracle: plan), env)
