@@ -272,6 +272,33 @@ def test_labels_of_a_straight_motion_are_straight_and_ordered():
     np.testing.assert_allclose(uv[30:], np.broadcast_to(pb, (10, 8, 2)), atol=1e-4)  # still segment: one point
 
 
+def test_handover_samples_ask_the_next_subtask_where_the_previous_one_succeeded():
+    """train.handover_samples, by hand: the follow-through frames of a segment the next one of its chain continues carry
+    that next segment, labelled with the recorded path from the frame to that segment's end."""
+    import train
+    K = np.array([[60.0, 0, 32], [0, 60.0, 32], [0, 0, 1]])
+    E = np.eye(4)
+    E[:3, :3] = [[1, 0, 0], [0, -1, 0], [0, 0, -1]]  # looking down from z = 1
+    E[2, 3] = 1.0
+    ee = np.stack([np.linspace(-0.3, 0.3, 70), np.linspace(0.2, -0.2, 70) ** 2, np.full(70, 0.1)], -1)  # (70, 3) a curve
+    demos = {"seg_start": np.array([0, 10, 25, 35, 50, 62]), "seg_end": np.array([10, 25, 35, 50, 60, 70]),
+             "seg_chain": np.array([0, 0, 1, 1, 2, 2]), "ee_xyz": ee, "intrinsics": K, "extrinsics": E}
+    frame, seg, ntraj = train.handover_samples(demos, 64, n_points=8)
+    ft = sim.FOLLOW_THROUGH
+    # segment 2 starts another chain, and segment 5 does not start where segment 4 ends: neither is handed over
+    np.testing.assert_array_equal(frame, [*range(10 - ft, 10), *range(35 - ft, 35)])
+    np.testing.assert_array_equal(seg, [1] * ft + [3] * ft)
+    assert ntraj.shape == (2 * ft, 8, 3) and ntraj.dtype == np.float32
+    uv = dtm.denormalise_pixels(ntraj.astype(np.float64), 64)
+    for i, (f, s) in enumerate(zip(frame, seg)):
+        end = demos["seg_end"][s]
+        np.testing.assert_allclose(uv[i, 0], dtm.project_points(ee[f], K, E), atol=1e-4)  # from the frame's own pixel
+        np.testing.assert_allclose(uv[i, -1], dtm.project_points(ee[end - 1], K, E), atol=1e-4)  # to the next one's end
+        np.testing.assert_allclose(ntraj[i], dtm.make_labels(ee, [f], [end], K, E, 64, 8)[f], atol=1e-6)  # one segment
+    empty = train.handover_samples({**demos, "seg_chain": np.arange(6)}, 64, n_points=8)  # one segment per chain
+    assert [len(x) for x in empty] == [0, 0, 0] and empty[2].shape == (0, 8, 3)
+
+
 def test_text_encoder_never_attends_to_padding():
     torch.manual_seed(0)
     enc = dtm.TextEncoder(vocab_size=10, dim=16, max_len=5, heads=2)
@@ -1202,6 +1229,27 @@ def test_random_shift_moves_each_window_by_one_offset():
         assert len(spots) == 1                                                # one offset per window
         (v, u), = spots
         assert abs(v - 8) <= 4 and abs(u - 8) <= 4 and out[b].sum() == 9.0
+
+
+def test_a_dtm_batch_shows_a_handover_sample_its_frame_and_the_next_instruction(tiny_runs):
+    """train.prepare_dtm_data + dtm_batch: a handover sample is the previous segment's frame with the next segment's
+    instruction and label, trained on only where its chain is; the held-out samples are the frames' own."""
+    import train
+    demos = sim.load_demonstrations(str(tiny_runs / "data" / "demos_tiny.npz"))
+    config = dtm.DTMConfig(n_chains=3)
+    data = train.prepare_dtm_data(demos, config, torch.device("cpu"))
+    T = len(demos["rgb_static"])
+    frame, seg, ntraj = train.handover_samples(demos, config.image_size, config.n_points)
+    assert len(frame) == sim.FOLLOW_THROUGH * (len(demos["seg_start"]) - len(np.unique(demos["seg_chain"])))
+    idx = np.arange(T, T + len(frame))
+    rgb, tokens, label = train.dtm_batch(data, idx)
+    np.testing.assert_array_equal((rgb * 255).round().byte().permute(0, 2, 3, 1).numpy(), demos["rgb_static"][frame])
+    for row, s in zip(tokens, seg):
+        assert torch.equal(row, data["vocab"].encode(str(demos["seg_instruction"][s])))
+    np.testing.assert_array_equal(label.numpy(), ntraj)
+    held_out_chain = np.isin(demos["seg_chain"][seg], data["val_chains"])
+    assert set(data["train"]) >= set(idx[~held_out_chain]) and not set(data["train"]) & set(idx[held_out_chain])
+    assert data["val"].max() < T
 
 
 def test_readme_pipeline_end_to_end(tiny_runs, monkeypatch):

@@ -262,10 +262,26 @@ def augment(rgb, index, tokens, table, fixture, colours, colour_tokens, generato
     return repaint_table(rgb, table, paint), tokens, named | fixture, rgb  # nor the table which scene
 
 
+def handover_samples(demos, image_size, n_points):
+    """The next subtask asked at the moment the previous one succeeds, which is where a chain hands it over at test time:
+    a demonstration only starts it sim.FOLLOW_THROUGH steps later. Each follow-through frame f of a segment that the next
+    segment of its chain continues -> frame (H,), seg (H,) the next segment, ntraj (H, N, 3) the recorded path from f to
+    that segment's end (as make_labels resamples it)."""
+    start, end, chain = demos["seg_start"], demos["seg_end"], demos["seg_chain"]
+    pairs = np.array([(f, s) for s in range(1, len(start)) if chain[s] == chain[s - 1] and start[s] == end[s - 1]
+                      for f in range(end[s - 1] - sim.FOLLOW_THROUGH, end[s - 1])], np.int64).reshape(-1, 2)  # (H, 2)
+    points = dtm.plan_points(demos["ee_xyz"], demos["intrinsics"], demos["extrinsics"], image_size)  # (T, 3)
+    ntraj = np.array([dtm.interpolate_path(points[f:end[s]], np.linspace(0.0, end[s] - 1 - f, n_points))
+                      for f, s in pairs], np.float32).reshape(-1, n_points, dtm.POINT_DIM)
+    return pairs[:, 0], pairs[:, 1], ntraj
+
+
 def prepare_dtm_data(demos, config, device):
-    """Stage 1's data, once, on `device`: ntraj (T, N, 3) numpy labels, frame_seg (T,), the split (train, val, val_chains),
-    vocab, and the tensors `dtm_batch` reads: rgb (T, 3, I, I) uint8, blocks (T, I, I) (`block_index`), per segment
-    tokens (S, L), table (S, 3), fixture (S, I, I); colours (C, 3) and colour_tokens (C,) for `augment`."""
+    """Stage 1's data, once, on `device`. A sample is a frame (sample_frame) with a segment's instruction (sample_seg) and
+    its label: every frame with its own segment, then the `handover_samples`. Returns ntraj (X, N, 3) numpy labels,
+    sample_seg (X,), the split of the samples (train, val: held-out chains' own frames only; val_chains), vocab, and the
+    tensors `dtm_batch` reads: rgb (T, 3, I, I) uint8, blocks (T, I, I) (`block_index`), per sample frame, seg (X,) and
+    ntraj, per segment tokens (S, L), table (S, 3), fixture (S, I, I); colours (C, 3) and colour_tokens (C,) for `augment`."""
     seg_start, seg_end = demos["seg_start"], demos["seg_end"]
     frame_seg = np.repeat(np.arange(len(seg_start)), seg_end - seg_start)  # (T,) segment of each frame
     chains = np.unique(demos["seg_chain"])
@@ -277,27 +293,32 @@ def prepare_dtm_data(demos, config, device):
     colours = torch.tensor([rgba[:3] for rgba in sim.BLOCK_COLOURS.values()])  # (C, 3)
     ntraj = dtm.make_labels(demos["ee_xyz"], seg_start, seg_end, demos["intrinsics"], demos["extrinsics"],
                             config.image_size, config.n_points)  # (T, N, 3)
+    hand_frame, hand_seg, hand_ntraj = handover_samples(demos, config.image_size, config.n_points)
+    sample_frame = np.concatenate([np.arange(len(frame_seg)), hand_frame])  # (X,)
+    sample_seg, ntraj = np.concatenate([frame_seg, hand_seg]), np.concatenate([ntraj, hand_ntraj])  # (X,), (X, N, 3)
+    is_train = np.concatenate([~is_val, ~np.isin(demos["seg_chain"][hand_seg], val_chains)])  # (X,)
     tensors = {"rgb": torch.from_numpy(demos["rgb_static"]).permute(0, 3, 1, 2),  # (T, 3, I, I) uint8
                "blocks": torch.cat([block_index(torch.from_numpy(f).permute(0, 3, 1, 2).float() / 255.0, colours)
                                     for f in np.array_split(demos["rgb_static"], max(1, len(demos["rgb_static"]) // 64))]),
-               "ntraj_t": torch.from_numpy(ntraj), "frame_seg_t": torch.from_numpy(frame_seg),  # (T, N, 3), (T,)
+               "frame": torch.from_numpy(sample_frame), "seg": torch.from_numpy(sample_seg),  # (X,) each
+               "ntraj_t": torch.from_numpy(ntraj),  # (X, N, 3)
                "tokens": torch.stack([vocab.encode(str(s)) for s in demos["seg_instruction"]]),  # (S, L)
                "table": torch.tensor([sim.SCENE_LAYOUTS[str(s)]["table"][:3] for s in demos["seg_scene"]]),  # (S, 3)
                "fixture": fixture_masks(demos["seg_scene"], demos["seg_task"], demos["task_names"], demos["intrinsics"],
                                         demos["extrinsics"], config.image_size),  # (S, I, I)
                "colours": colours, "colour_tokens": torch.stack([vocab.encode(c)[0] for c in sim.BLOCK_COLOURS])}  # (C,)
-    return {"ntraj": ntraj, "frame_seg": frame_seg, "train": np.flatnonzero(~is_val), "val": np.flatnonzero(is_val),
+    return {"ntraj": ntraj, "sample_seg": sample_seg, "train": np.flatnonzero(is_train), "val": np.flatnonzero(is_val),
             "val_chains": val_chains, "vocab": vocab, **{k: v.to(device) for k, v in tensors.items()}}
 
 
 def dtm_batch(data, idx, generator=None):
-    """Frames idx -> rgb (B, 3, I, I) in [0, 1], tokens (B, L), ntraj (B, N, 3); with a generator `augment`ed, + named, own."""
+    """Samples idx -> rgb (B, 3, I, I) in [0, 1], tokens (B, L), ntraj (B, N, 3); with a generator `augment`ed, + named, own."""
     idx = torch.as_tensor(idx, device=data["rgb"].device)
-    seg = data["frame_seg_t"][idx]  # (B,)
-    rgb, tokens, ntraj = data["rgb"][idx].float() / 255.0, data["tokens"][seg], data["ntraj_t"][idx]
+    frame, seg = data["frame"][idx], data["seg"][idx]  # (B,) each
+    rgb, tokens, ntraj = data["rgb"][frame].float() / 255.0, data["tokens"][seg], data["ntraj_t"][idx]
     if generator is None:
         return rgb, tokens, ntraj
-    rgb, tokens, named, own = augment(rgb, data["blocks"][idx], tokens, data["table"][seg], data["fixture"][seg],
+    rgb, tokens, named, own = augment(rgb, data["blocks"][frame], tokens, data["table"][seg], data["fixture"][seg],
                                       data["colours"], data["colour_tokens"], generator)
     return rgb, tokens, ntraj, named, own
 
@@ -306,7 +327,7 @@ def held_out_frames(demos, data, config):
     """Held-out frames for validation and the table, and each table frame's task's mean training path (F, N, 3)."""
     rng = np.random.default_rng(config.seed)
     val_pick = np.sort(rng.choice(data["val"], min(config.val_frames, len(data["val"])), replace=False))
-    frame_task, train_idx = demos["seg_task"][data["frame_seg"]], data["train"]  # (T,)
+    frame_task, train_idx = demos["seg_task"][data["sample_seg"]], data["train"]  # (X,)
     mean_traj = {task: data["ntraj"][train_idx[frame_task[train_idx] == task]].mean(0) for task in np.unique(frame_task[train_idx])}
     table_idx = data["val"][np.isin(frame_task[data["val"]], list(mean_traj))]
     eval_pick = np.sort(rng.choice(table_idx, min(config.eval_frames, len(table_idx)), replace=False))
@@ -316,7 +337,7 @@ def held_out_frames(demos, data, config):
 
 def save_label_figure(demos, data, config):
     """runs/dtm_labels.png: the labels of two training segments at four moments each (p_{t:T} shrinks to the end)."""
-    seg_start, seg_end, frame_seg = demos["seg_start"], demos["seg_end"], data["frame_seg"]
+    seg_start, seg_end, frame_seg = demos["seg_start"], demos["seg_end"], data["sample_seg"]
     shown = [int(start + f * (end - 1 - start)) for start, end in zip(seg_start[:2], seg_end[:2]) for f in (0, 0.33, 0.66, 0.9)]
     save_trajectory_grid(os.path.join("runs", "dtm_labels.png"), demos["rgb_static"][shown],
                          [f"{demos['seg_instruction'][frame_seg[t]]}, t={t - seg_start[frame_seg[t]]}" for t in shown],
@@ -333,7 +354,7 @@ def save_sample_figure(model, demos, data, config):
                            for seed in range(3)], 1)  # (F, 3, N, 3)
     _, _, ends, heat = model.condition(rgb, tokens)  # end (F, 3), heat map (F, I, I)
     save_trajectory_grid(os.path.join("runs", "dtm_samples.png"), demos["rgb_static"][show],
-                         [str(demos["seg_instruction"][data["frame_seg"][t]]) for t in show], ntraj.cpu(), samples.cpu(),
+                         [str(demos["seg_instruction"][data["sample_seg"][t]]) for t in show], ntraj.cpu(), samples.cpu(),
                          "DTM: generated p_{t:T} (DDIM, one colour per noise seed) vs. true (white), held-out frames;\n"
                          "cyan: where the instruction's word points (WordGrounding's heat map), x: the predicted end",
                          heat=heat.cpu(), ends=ends.cpu())
@@ -387,8 +408,9 @@ def train_dtm(preset, overrides, device, resume=False):
                                   gripper_size=config.gripper_size)
     data = prepare_dtm_data(demos, config, device)
     vocab, train_idx = data["vocab"], data["train"]
-    print(f"data: {path}: {len(data['ntraj'])} frames, {len(demos['seg_start'])} segments, {len(np.unique(demos['seg_chain']))} "
-          f"chains; train {len(train_idx)} frames, held out {len(data['val'])} frames of {len(data['val_chains'])} chains; "
+    print(f"data: {path}: {len(data['rgb'])} frames, {len(demos['seg_start'])} segments, {len(np.unique(demos['seg_chain']))} "
+          f"chains; train {len(train_idx)} samples ({np.sum(train_idx >= len(data['rgb']))} of them handovers), "
+          f"held out {len(data['val'])} frames of {len(data['val_chains'])} chains; "
           f"vocabulary {len(vocab)} words")
     save_label_figure(demos, data, config)
     val_pick, eval_pick, task_mean, left_out = held_out_frames(demos, data, config)
