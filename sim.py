@@ -70,8 +70,7 @@ BLOCK_COLOURS = {"red": (0.85, 0.15, 0.15, 1), "blue": (0.15, 0.3, 0.85, 1), "pi
 
 
 class FileError(ValueError):
-    """A missing, truncated, corrupt, stale or foreign data or checkpoint file; its one-line message names the file and
-    what to do, and the command-line tools print it without a traceback."""
+    """A missing, corrupt, stale or foreign data or checkpoint file: the tools print its message without a traceback."""
 
 
 def atomic_write(path, write):
@@ -276,9 +275,8 @@ def build_fixtures(client, layout):
     return ids
 
 
-# Where the DTM's grounding is taught to look for each fixture category (train.fixture_masks): a part of the fixture
-# that never moves, (its SCENE_LAYOUTS key, its top's height in m): the drawer's and door's cabinets, the button's top,
-# the switch's knob at mid-travel (above its base's centre); a test checks each against PyBullet's segmentation mask.
+# Where the DTM's grounding looks for each fixture category (train.fixture_masks), a part that never moves, (its
+# SCENE_LAYOUTS key, its top's height in m): the cabinets, the button's top, the switch's knob at mid-travel.
 FIXTURE_ANCHORS = {"drawer": ("drawer", 0.10), "slider": ("slider", 0.11), "led": ("button", 0.05), "lightbulb": ("switch", 0.045)}
 
 
@@ -392,8 +390,18 @@ class TabletopEnv:
         p.setCollisionFilterPair(self.robot, self.table, -1, -1, 0, physicsClientId=c)
         for name in FIXTURES:
             p.setCollisionFilterPair(self.fixtures[name], self.table, 0, -1, 0, physicsClientId=c)
-        self._set_fixture_state(sym)
-        self.blocks = self._place_blocks(sym["block_rows"], rng)
+        for name, at_travel in (("drawer", sym["drawer"] == "open"), ("slider", sym["slider"] == "left"), ("switch", sym["lightbulb"])):
+            p.resetJointState(self.fixtures[name], 0, FIXTURES[name].travel if at_travel else 0.0, physicsClientId=c)
+        self.led, self.button_down, self.shown = int(sym["led"]), False, {}
+        self._update_lights()
+        self.blocks, half = {}, [BLOCK_HALF] * 3
+        for colour, row_x in zip(sym["block_rows"], BLOCK_ROWS_X):
+            xyz = [row_x + rng.uniform(-0.01, 0.01), rng.uniform(-BLOCK_Y_RANGE, BLOCK_Y_RANGE), BLOCK_HALF]
+            quat = p.getQuaternionFromEuler([0, 0, rng.uniform(-BLOCK_YAW_RAD, BLOCK_YAW_RAD)])
+            col = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=c)
+            vis = p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=BLOCK_COLOURS[colour], physicsClientId=c)
+            self.blocks[colour] = p.createMultiBody(0.1, col, vis, xyz, quat, physicsClientId=c)
+            p.changeDynamics(self.blocks[colour], -1, lateralFriction=1.0, physicsClientId=c)
         self.gripper_cmd = 1.0
         # Start at rest where the IK puts HOME_XYZ: from HOME_Q itself (the IK's seed) the first action jumps 12 cm.
         home = self._ik(np.array(HOME_XYZ), Q_DOWN)
@@ -403,23 +411,6 @@ class TabletopEnv:
         for _ in range(SUBSTEPS):
             p.stepSimulation(physicsClientId=c)
         return self._obs(), {"initial_state": sym}
-
-    def _set_fixture_state(self, sym):
-        for name, at_travel in (("drawer", sym["drawer"] == "open"), ("slider", sym["slider"] == "left"), ("switch", sym["lightbulb"])):
-            p.resetJointState(self.fixtures[name], 0, FIXTURES[name].travel if at_travel else 0.0, physicsClientId=self.client)
-        self.led, self.button_down, self.shown = int(sym["led"]), False, {}
-        self._update_lights()
-
-    def _place_blocks(self, rows, rng):
-        c, half, blocks = self.client, [BLOCK_HALF] * 3, {}
-        for colour, row_x in zip(rows, BLOCK_ROWS_X):
-            xyz = [row_x + rng.uniform(-0.01, 0.01), rng.uniform(-BLOCK_Y_RANGE, BLOCK_Y_RANGE), BLOCK_HALF]
-            quat = p.getQuaternionFromEuler([0, 0, rng.uniform(-BLOCK_YAW_RAD, BLOCK_YAW_RAD)])
-            col = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=c)
-            vis = p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=BLOCK_COLOURS[colour], physicsClientId=c)
-            blocks[colour] = p.createMultiBody(0.1, col, vis, xyz, quat, physicsClientId=c)
-            p.changeDynamics(blocks[colour], -1, lateralFriction=1.0, physicsClientId=c)
-        return blocks
 
     def _ik(self, xyz, quat):
         return p.calculateInverseKinematics(self.robot, GRASP_LINK, xyz.tolist(), quat, jointDamping=[0.01] * 9,
@@ -535,8 +526,13 @@ class Expert:
     def reset(self, task, instruction=None):
         self.task = TASKS[task]
         self.grip = OPEN if self.task.name.startswith("lift") else CLOSE  # a lift descends with open fingers
-        self.plan = self._clear_plan()  # [(xyz, gripper, hold steps after reaching)]
-        self.looked = False             # the task's own waypoints are planned once the gripper is clear
+        # Put down a block lifted in the previous subtask, then rise straight up to TRAVEL_Z (with the fingers open after
+        # a put-down, so they do not grab the block again). plan: [(xyz, gripper, hold steps after reaching)].
+        e, held = self.env.grasp_pose()[0], self.env.held_block() is not None
+        down = np.array([e[0], e[1], PUT_DOWN_Z])
+        self.plan = [(down, CLOSE, 0), (down, OPEN, GRASP_HOLD)] if held else []
+        self.plan.append((np.array([e[0], e[1], TRAVEL_Z]), OPEN if held else self.grip, 0))
+        self.looked = False  # the task's own waypoints are planned once the gripper is clear
         self.i, self.waited = 0, 0
 
     def act(self, obs):
@@ -544,8 +540,10 @@ class Expert:
         target, grip, hold = self.plan[self.i]
         if np.linalg.norm(target - xyz) < WAYPOINT_M and self.waited >= hold:
             if self.i == len(self.plan) - 1 and not self.looked:
-                # Plan from the scene as it is now: a block pushed a moment ago has stopped sliding.
-                self.plan += self._task_plan()
+                # From the scene as it is now (a block pushed a moment ago has stopped sliding): travel above, descend, act.
+                approach, task_steps = self._approach_and_act(self.task.name, self.env.scene_state())
+                above = np.array([approach[0], approach[1], TRAVEL_Z])
+                self.plan += [(above, self.grip, 0), (np.array(approach), self.grip, 0)] + task_steps
                 self.looked = True
             if self.i < len(self.plan) - 1:
                 self.i, self.waited = self.i + 1, 0
@@ -556,23 +554,6 @@ class Expert:
         move *= min(1.0, EXPERT_SPEED / max(np.linalg.norm(move), 1e-9))
         turn = np.clip(-euler / ROT_STEP_RAD, -1, 1)  # undo any drift back to pointing down
         return np.concatenate([move, turn, [grip]]).astype(np.float32)
-
-    def _clear_plan(self):
-        """Put down a block lifted in the previous subtask, then rise straight up to TRAVEL_Z."""
-        e, plan = self.env.grasp_pose()[0], []
-        held = self.env.held_block() is not None
-        if held:
-            down = np.array([e[0], e[1], PUT_DOWN_Z])
-            plan += [(down, CLOSE, 0), (down, OPEN, GRASP_HOLD)]
-        # Rise with the fingers open after a put-down, so they do not grab the block again.
-        plan.append((np.array([e[0], e[1], TRAVEL_Z]), OPEN if held else self.grip, 0))
-        return plan
-
-    def _task_plan(self):
-        """From above the scene: travel at TRAVEL_Z, descend, do the task."""
-        approach, act = self._approach_and_act(self.task.name, self.env.scene_state())
-        above = np.array([approach[0], approach[1], TRAVEL_Z])
-        return [(above, self.grip, 0), (np.array(approach), self.grip, 0)] + act
 
     def _approach_and_act(self, name, s):
         """Where to descend to, and the waypoints that do the task from there. A handle is pushed from the side away
@@ -657,9 +638,9 @@ def run_chain(env, chain, agent, *, seed, step_budget=STEP_BUDGET, record=None, 
 
 
 def play_chains(first, n_chains, scenes, image_size, gripper_size, seed, progress):
-    """The expert plays chains first..first+n_chains-1 (seeds seed + i, scene scenes[i % len(scenes)]) -> (frames {key:
-    array}, segments {key: array}, frames counted from this block's first). A chain depends only on its seed, so blocks
-    played in separate processes join into what one process records (a test compares the two files)."""
+    """The expert plays chains first..first+n_chains-1 (seeds seed + i, scene scenes[i % len(scenes)]) -> {key: array}:
+    the frames, then the segments (seg_ keys, frames counted from this block's first). A chain depends only on its seed,
+    so blocks played in separate processes join into what one process records (a test compares the two files)."""
     frames = {k: [] for k in ("rgb_static", "rgb_gripper", "state", "action", "ee_xyz")}
     segs = {k: [] for k in ("start", "end", "task", "instruction", "scene", "chain")}
     envs = {s: TabletopEnv(s, image_size, gripper_size) for s in scenes}
@@ -683,8 +664,8 @@ def play_chains(first, n_chains, scenes, image_size, gripper_size, seed, progres
     for env in envs.values():
         env.close()
     shapes = dict(rgb_static=(image_size, image_size, 3), rgb_gripper=(gripper_size, gripper_size, 3), state=(7,), action=(7,), ee_xyz=(3,))
-    return ({k: np.array(v, np.uint8 if k.startswith("rgb") else np.float32).reshape(-1, *shapes[k]) for k, v in frames.items()},
-            {k: np.array(v, str if k in ("instruction", "scene") else np.int64) for k, v in segs.items()})
+    arrays = {k: np.array(v, np.uint8 if k.startswith("rgb") else np.float32).reshape(-1, *shapes[k]) for k, v in frames.items()}
+    return arrays | {f"seg_{k}": np.array(v, str if k in ("instruction", "scene") else np.int64) for k, v in segs.items()}
 
 
 def collect_demonstrations(path, *, n_chains, scenes=("A",), image_size=64, gripper_size=32, seed=0, progress=True, workers=None):
@@ -702,12 +683,9 @@ def collect_demonstrations(path, *, n_chains, scenes=("A",), image_size=64, grip
     else:  # PyBullet is single-threaded: one process per core ("spawn": no PyBullet state is inherited)
         with concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
             blocks = list(pool.map(play, bounds[:-1], np.diff(bounds).tolist()))
-    frames = {k: np.concatenate([f[k] for f, _ in blocks]) for k in blocks[0][0]}
-    segs = {k: np.concatenate([g[k] for _, g in blocks]) for k in blocks[0][1]}
-    first_frame = np.cumsum([0] + [len(f["state"]) for f, _ in blocks[:-1]])  # of each block in the file
-    shift = np.repeat(first_frame, [len(g["start"]) for _, g in blocks])  # (S,) each segment's block's first frame
-    segs["start"], segs["end"] = segs["start"] + shift, segs["end"] + shift
-    arrays = {**frames, **{f"seg_{k}": v for k, v in segs.items()}}
+    arrays = {k: np.concatenate([block[k] for block in blocks]) for k in blocks[0]}
+    length = arrays["seg_end"] - arrays["seg_start"]  # (S,) segments tile each block's frames, so they tile the file's
+    arrays["seg_start"], arrays["seg_end"] = np.cumsum(length) - length, np.cumsum(length)
     camera = Camera(image_size)  # every scene's static camera is the same
     data = dict(format_version=np.array(FORMAT_VERSION), image_size=np.array(image_size), gripper_size=np.array(gripper_size),
                 task_names=np.array(TASK_NAMES), intrinsics=camera.intrinsics, extrinsics=camera.extrinsics, **arrays)

@@ -133,10 +133,10 @@ def print_end_errors(error, instructions, kinds, what):
               f"within 2 px {np.mean(error[m] < 2):.2f}")
 
 
-def grounding(runs, scene, seeds=4):
+def grounding(scene, seeds=4):
     """The DTM alone, sampled as evaluate.py does at `grounding_chains`' subtask starts: FDE (px, mean of `seeds`) per kind
     and colour, then for block tasks told another block's colour: far off if the DTM reads the colour word."""
-    model, vocab, config, _ = dtm.load_dtm(os.path.join(runs, "dtm.pt"))
+    model, vocab, config, _ = dtm.load_dtm(os.path.join(evaluate.RUNS, "dtm.pt"))
     rgb, labels, right, kinds = grounding_chains(scene, config)
 
     def fde(instructions):  # (S,) mean over `seeds` noise seeds of the end point's distance to the label's
@@ -164,7 +164,6 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--policy", choices=["dtp", "baseline"], default="dtp")
     parser.add_argument("--trajectory", choices=["dtm", "oracle"], default="dtm", help="the DTP's plans")
-    parser.add_argument("--runs", default="runs", help="folder with policy.pt and dtm.pt")
     parser.add_argument("--chains", type=int, default=20)
     parser.add_argument("--only", default="", help="only chains whose first task starts with this, e.g. lift")
     parser.add_argument("--validation", action="store_true", help="validation chains (seeds 800,000 + i)")
@@ -186,8 +185,8 @@ def main(argv=None):
     device = dtm.pick_device(args.device)
     try:
         if args.grounding:
-            return grounding(args.runs, args.scene)
-        env, own_agent = evaluate.make_agent(args.policy, scene=args.scene, runs_dir=args.runs, device=device, replan=0)
+            return grounding(args.scene)
+        env, own_agent = evaluate.make_agent(args.policy, scene=args.scene, runs_dir=evaluate.RUNS, device=device, replan=0)
     except sim.FileError as err:
         raise SystemExit(f"error: {err}") from None
     offset, runner, attempts = sim.VALIDATION_SEED_OFFSET if args.validation else sim.EVAL_SEED_OFFSET, own_agent.runner, []

@@ -105,11 +105,6 @@ def git_commit():
     return commit + ("+dirty" if run("status", "--porcelain", "--untracked-files=no", "--", ".", ":!docs/results") else "")
 
 
-def machine():
-    return (f"{platform.system()} {platform.machine()}, {os.cpu_count()} CPU cores, torch {torch.__version__}, "
-            f"{'cuda' if torch.cuda.is_available() else 'no GPU'}")
-
-
 def result_path(job, row, preset, results_dir):
     """Where an evaluation job's numbers go: docs/results/<preset>_<row>_<policy>_s<seed>.json, or expert_<scene>.json."""
     name = f"expert_{ROWS[row].eval_scene}" if job.result == "expert" else f"{preset}_{row}_{job.result}_s{job.seed}"
@@ -224,20 +219,14 @@ def results_details(groups):
             lines.append(f"{row}: DTP Avg. Len. {dtp:.2f} / baseline {base:.2f} = "
                          + (f"{dtp / base:.2f}x" if base > 0 else "baseline completes nothing"))
     categories = sorted({c for rs in groups.values() for r in rs for c in r["per_category"]})
-
-    def by_category(title, cells):  # cells(policy, results) -> one string per category, or None: no line
-        out = [f"\n{title}:\n", "| method | data | " + " | ".join(categories) + " |", "| --- | --- |" + " --- |" * len(categories)]
-        return out + [f"| {POLICY_NAMES[policy]} | {row}, {scene} | " + " | ".join(c) + " |"
-                      for (row, policy, scene), rs in groups.items() if (c := cells(policy, rs)) is not None]
-
-    def firsts(policy, rs):  # successes / attempts of the chains' first subtasks, summed over seeds
-        f = [r.get("first_per_category") for r in rs]
-        if not all(f):
-            return None
-        return [f"{sum(x[c]['successes'] for x in f if c in x)}/{sum(x[c]['attempts'] for x in f if c in x)}"
-                for c in categories]
-
-    lines += by_category("first subtasks per category (what SR@1 counts; successes / attempts over all seeds)", firsts)
+    lines += ["\nfirst subtasks per category (what SR@1 counts; successes / attempts over all seeds):\n",
+              "| method | data | " + " | ".join(categories) + " |", "| --- | --- |" + " --- |" * len(categories)]
+    for (row, policy, scene), rs in groups.items():
+        f = [r.get("first_per_category") for r in rs]  # summed over seeds; no line where a result file lacks them
+        if all(f):
+            cells = [f"{sum(x[c]['successes'] for x in f if c in x)}/{sum(x[c]['attempts'] for x in f if c in x)}"
+                     for c in categories]
+            lines.append(f"| {POLICY_NAMES[policy]} | {row}, {scene} | " + " | ".join(cells) + " |")
     commits = sorted({r.get("commit", "?") for rs in groups.values() for r in rs})
     return "\n".join(lines + [f"\ncommits: {', '.join(commits)}"])
 
@@ -294,7 +283,9 @@ def main(argv=None):
     work, results = os.path.join(ROOT, "rows", PRESET, args.row), os.path.join(ROOT, "docs", "results")
     os.makedirs(work, exist_ok=True)
     jobs = plan_jobs(args.row, PRESET, SEEDS, args.chains, work, threads=args.jobs)
-    meta = {"commit": git_commit(), "date": datetime.date.today().isoformat(), "machine": machine()}
+    machine = (f"{platform.system()} {platform.machine()}, {os.cpu_count()} CPU cores, torch {torch.__version__}, "
+               f"{'cuda' if torch.cuda.is_available() else 'no GPU'}")
+    meta = {"commit": git_commit(), "date": datetime.date.today().isoformat(), "machine": machine}
     print(f"row {args.row} ({ROWS[args.row].paper} in the paper), preset {PRESET}, seeds {SEEDS}, "
           f"{len(jobs)} jobs in {work}; commit {meta['commit']}", flush=True)
     seconds, t0 = {}, time.time()
