@@ -526,8 +526,8 @@ class Expert:
     def reset(self, task, instruction=None):
         self.task = TASKS[task]
         self.grip = OPEN if self.task.name.startswith("lift") else CLOSE  # a lift descends with open fingers
-        # Put down a block lifted in the previous subtask, then rise straight up to TRAVEL_Z (with the fingers open after
-        # a put-down, so they do not grab the block again). plan: [(xyz, gripper, hold steps after reaching)].
+        # Put down a block lifted in the previous subtask, then rise straight up to TRAVEL_Z (the fingers open after a
+        # put-down, so they do not grab the block again). plan: [(xyz, gripper, hold steps after reaching)].
         e, held = self.env.grasp_pose()[0], self.env.held_block() is not None
         down = np.array([e[0], e[1], PUT_DOWN_Z])
         self.plan = [(down, CLOSE, 0), (down, OPEN, GRASP_HOLD)] if held else []
@@ -540,7 +540,7 @@ class Expert:
         target, grip, hold = self.plan[self.i]
         if np.linalg.norm(target - xyz) < WAYPOINT_M and self.waited >= hold:
             if self.i == len(self.plan) - 1 and not self.looked:
-                # From the scene as it is now (a block pushed a moment ago has stopped sliding): travel above, descend, act.
+                # Plan from the scene as it is now, a block pushed a moment ago at rest: travel above, descend, act.
                 approach, task_steps = self._approach_and_act(self.task.name, self.env.scene_state())
                 above = np.array([approach[0], approach[1], TRAVEL_Z])
                 self.plan += [(above, self.grip, 0), (np.array(approach), self.grip, 0)] + task_steps
@@ -664,8 +664,8 @@ def play_chains(first, n_chains, scenes, image_size, gripper_size, seed, progres
     for env in envs.values():
         env.close()
     shapes = dict(rgb_static=(image_size, image_size, 3), rgb_gripper=(gripper_size, gripper_size, 3), state=(7,), action=(7,), ee_xyz=(3,))
-    arrays = {k: np.array(v, np.uint8 if k.startswith("rgb") else np.float32).reshape(-1, *shapes[k]) for k, v in frames.items()}
-    return arrays | {f"seg_{k}": np.array(v, str if k in ("instruction", "scene") else np.int64) for k, v in segs.items()}
+    frames = {k: np.array(v, np.uint8 if k.startswith("rgb") else np.float32).reshape(-1, *shapes[k]) for k, v in frames.items()}
+    return frames | {f"seg_{k}": np.array(v, str if k in ("instruction", "scene") else np.int64) for k, v in segs.items()}
 
 
 def collect_demonstrations(path, *, n_chains, scenes=("A",), image_size=64, gripper_size=32, seed=0, progress=True, workers=None):

@@ -186,7 +186,8 @@ def main(argv=None):
     try:
         if args.grounding:
             return grounding(args.scene)
-        env, own_agent = evaluate.make_agent(args.policy, scene=args.scene, runs_dir=evaluate.RUNS, device=device, replan=0)
+        env, own_agent = evaluate.make_agent(args.policy, scene=args.scene, runs_dir=evaluate.RUNS, device=device,
+                                             replan=0)
     except sim.FileError as err:
         raise SystemExit(f"error: {err}") from None
     offset, runner, attempts = sim.VALIDATION_SEED_OFFSET if args.validation else sim.EVAL_SEED_OFFSET, own_agent.runner, []
