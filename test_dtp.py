@@ -272,7 +272,7 @@ def test_labels_of_a_straight_motion_are_straight_and_ordered():
     np.testing.assert_allclose(uv[30:], np.broadcast_to(pb, (10, 8, 2)), atol=1e-4)  # still segment: one point
 
 
-def test_handover_samples_ask_the_next_subtask_where_the_previous_one_succeeded():
+def test_handover_samples_ask_the_next_subtask_at_the_previous_ones_success():
     """train.handover_samples, by hand: the follow-through frames of a segment the next one of its chain continues carry
     that next segment, labelled with the recorded path from the frame to that segment's end."""
     import train
@@ -1512,7 +1512,7 @@ def test_whole_chains_with_the_expert_path_write_evaluate_pys_numbers(tiny_runs,
 def _result(row, policy, seed, rates, avg_len, scene="A"):
     """A hand-made result file of tools/table2.py: the fields the table reads."""
     return {"row": row, "preset": "tiny", "policy": policy, "seed": seed, "train_data": "40 chains, A",
-            "eval_scene": scene, "n_chains": 100, "success_rates": rates, "avg_len": avg_len, "commit": "abc1234",
+            "eval_scene": scene, "n_chains": 100, "success_rates": rates, "avg_len": avg_len, "commit": "c",
             "per_category": {"lift": {"attempts": 4, "successes": seed + 1, "rate": (seed + 1) / 4}},
             "first_per_category": {"lift": {"attempts": 2, "successes": seed, "rate": seed / 2}}}
 
