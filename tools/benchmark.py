@@ -31,38 +31,77 @@ def timed(fn, repeats):
     return np.median(times), min(times)
 
 
-def training_steps(dtm_path, profile, repeats=30):
-    """ms per optimiser step of both stages at the tiny defaults on `dtm_path`'s data, with train.py's own batches and steps."""
-    try:
-        dtm_model, vocab, _, path = dtm.load_dtm(dtm_path)
-        demos = sim.load_demonstrations(path)
-    except sim.FileError as err:
-        raise SystemExit(f"error: {err}") from None
+def expert_steps(chains):  # env.step (physics, IK, rendering), the expert and the oracle, as evaluated
+    env, frames = sim.TabletopEnv("A"), {"state": []}
+    wall, cpu = time.perf_counter(), time.process_time()
+    for seed in range(sim.EVAL_SEED_OFFSET, sim.EVAL_SEED_OFFSET + chains):
+        sim.run_chain(env, sim.sample_chain(seed), sim.Expert(env), seed=seed, record=frames)
+    wall, cpu, n = time.perf_counter() - wall, time.process_time() - cpu, len(frames["state"])
+    print(f"expert: {n} control steps, static camera {env.image_size} px and gripper camera {env.gripper_size} px: "
+          f"{n / wall:.0f} steps/s wall clock, {n / cpu:.0f} per CPU second")
+
+
+def dtm_sampling():  # what evaluate.py pays per plan
+    model, vocab, config, _ = dtm.load_dtm("runs/dtm.pt")
+    rgb, start = torch.rand(1, 3, config.image_size, config.image_size), torch.zeros(1, dtm.POINT_DIM)  # (1, 3, H, W)
+    tokens = vocab.encode(" ".join(vocab.words[1:3]))[None]  # (1, L)
+    for method, steps, repeats in (("ddim", config.ddim_steps, 50), ("ddpm", None, 5)):
+        med, low = timed(lambda: model.sample(rgb, tokens, method=method, steps=steps, start=start), repeats)
+        print(f"DTM {f'DDIM-{steps}' if steps else f'DDPM-{config.K}'}, batch 1: median {med:.1f} ms, min {low:.1f} ms")
+
+
+def policy_step():  # the tiny-default DTP with a full history; random weights time the same
+    vocab = dtm.Vocabulary.build(["open the drawer"])
+    config = PolicyConfig(vocab_size=len(vocab), max_len=vocab.max_len)
+    rng, camera = np.random.default_rng(0), sim.Camera(config.image_size)
+    plan = rng.uniform(-1, 1, (config.n_points, dtm.POINT_DIM))
+    agent = evaluate.PolicyAgent(PolicyRunner(DTPPolicy(config), vocab), camera, lambda *_: plan)
+    agent.reset("open_drawer", "open the drawer")
+    obs = {"rgb_static": rng.integers(0, 256, (config.image_size, config.image_size, 3), dtype=np.uint8),
+           "rgb_gripper": rng.integers(0, 256, (config.gripper_size, config.gripper_size, 3), dtype=np.uint8),
+           "state": np.array([0.4, 0.0, 0.1, 0, 0, 0, 0.08], np.float32)}
+    for _ in range(config.history):
+        agent.act(obs)
+    med, low = timed(lambda: agent.act(obs), 200)
+    print(f"policy: PolicyAgent.act (the plan follower and the DTP, both cameras, history {config.history}): "
+          f"median {med:.2f} ms, min {low:.2f} ms")
+
+
+def training_steps(profile, repeats=30):
+    """ms per optimiser step of both stages at the tiny defaults on runs/dtm.pt's data, as train.py steps them."""
+    dtm_model, vocab, _, path = dtm.load_dtm("runs/dtm.pt")
+    demos = sim.load_demonstrations(path)
     generator, cpu = torch.Generator().manual_seed(0), torch.device("cpu")
     config = dtm.DTMConfig()  # stage 1
     data = train.prepare_dtm_data(demos, config, cpu)
     model, ema, optimiser, schedule = train.build_dtm(config, vocab, cpu)
-    pick = lambda n: data["train"][torch.randint(len(data["train"]), (n,), generator=generator)]  # noqa: E731
-    step_dtm = lambda: train.dtm_step(model, ema, optimiser, schedule, train.dtm_batch(data, pick(config.batch_size),  # noqa: E731
-                                                                                    generator), 1, config)
-    pconfig = PolicyConfig(image_size=config.image_size, gripper_size=config.gripper_size, image_dim=config.dim,  # stage 2
-                           vocab_size=len(vocab), max_len=vocab.max_len, n_points=config.n_points)
+
+    def step_dtm():
+        idx = data["train"][torch.randint(len(data["train"]), (config.batch_size,), generator=generator)]
+        train.dtm_step(model, ema, optimiser, schedule, train.dtm_batch(data, idx, generator), 1, config)
+
+    pconfig = PolicyConfig(image_size=config.image_size, gripper_size=config.gripper_size, image_dim=config.dim,
+                           vocab_size=len(vocab), max_len=vocab.max_len, n_points=config.n_points)  # stage 2
     policy = DTPPolicy(pconfig)
     policy.image_encoder.load_state_dict(dtm_model.image_encoder.state_dict())
     pdata = train.prepare_policy_data(demos, policy, vocab, cpu)
     policy.state_encoder.set_stats(pdata["state"])
     popt = torch.optim.AdamW([p for p in policy.parameters() if p.requires_grad], fused=True)
-    pconstant, frames = torch.optim.lr_scheduler.LambdaLR(popt, lambda step: 1.0), torch.arange(len(pdata["state"]))
-    step_policy = lambda: train.policy_step(policy, popt, pconstant, train.sample_windows(pdata, frames, pconfig, generator), 1)  # noqa: E731
+    constant, frames = torch.optim.lr_scheduler.LambdaLR(popt, lambda step: 1.0), torch.arange(len(pdata["state"]))
+
+    def step_policy():
+        train.policy_step(policy, popt, constant, train.sample_windows(pdata, frames, pconfig, generator), 1)
+
     for name, fn in (("DTM", step_dtm), ("policy (DTP)", step_policy)):
         med, low = timed(fn, repeats)
-        print(f"{name} training step at {torch.get_num_threads()} threads: median {med:.1f} ms, min {low:.1f} ms", flush=True)
+        print(f"{name} training step at {torch.get_num_threads()} threads: median {med:.1f} ms, min {low:.1f} ms",
+              flush=True)
         if profile:
             with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU], record_shapes=True) as prof:
                 for _ in range(10):
                     fn()
-            print(prof.key_averages(group_by_input_shape=True).table(sort_by="self_cpu_time_total", row_limit=12,
-                                                                     max_name_column_width=40, max_shapes_column_width=60))
+            print(prof.key_averages(group_by_input_shape=True).table(
+                sort_by="self_cpu_time_total", row_limit=12, max_name_column_width=40, max_shapes_column_width=60))
 
 
 def main(argv=None):
@@ -71,42 +110,19 @@ def main(argv=None):
     parser.add_argument("--profile", action="store_true", help="with --only train: torch.profiler's top operators")
     parser.add_argument("--chains", type=int, default=20, help="evaluation chains the expert plays")
     args = parser.parse_args(argv)
-    if args.only == "train":  # at torch's default threads, as train.py runs
-        return training_steps("runs/dtm.pt", args.profile)
-    torch.set_num_threads(1)  # as evaluate.py runs the networks
-    if args.only in (None, "expert"):  # env.step (physics, IK, rendering), the expert and the oracle, as evaluated
-        env, frames = sim.TabletopEnv("A"), {"state": []}
-        wall, cpu = time.perf_counter(), time.process_time()
-        for seed in range(sim.EVAL_SEED_OFFSET, sim.EVAL_SEED_OFFSET + args.chains):
-            sim.run_chain(env, sim.sample_chain(seed), sim.Expert(env), seed=seed, record=frames)
-        wall, cpu, n = time.perf_counter() - wall, time.process_time() - cpu, len(frames["state"])
-        print(f"expert: {n} control steps, static camera {env.image_size} px and gripper camera {env.gripper_size} px: "
-              f"{n / wall:.0f} steps/s wall clock, {n / cpu:.0f} per CPU second")
-    if args.only in (None, "dtm"):  # what evaluate.py pays per plan
-        try:
-            model, vocab, config, _ = dtm.load_dtm("runs/dtm.pt")
-        except sim.FileError as err:
-            raise SystemExit(f"error: {err}") from None
-        rgb, start = torch.rand(1, 3, config.image_size, config.image_size), torch.zeros(1, dtm.POINT_DIM)  # (1, 3, H, W), (1, 3)
-        tokens = vocab.encode(" ".join(vocab.words[1:3]))[None]  # (1, L)
-        for method, steps, repeats in (("ddim", config.ddim_steps, 50), ("ddpm", None, 5)):
-            med, low = timed(lambda: model.sample(rgb, tokens, method=method, steps=steps, start=start), repeats)
-            print(f"DTM {f'DDIM-{steps}' if steps else f'DDPM-{config.K}'}, batch 1: median {med:.1f} ms, min {low:.1f} ms")
-    if args.only in (None, "policy"):  # the tiny-default DTP with a full history; random weights time the same
-        vocab = dtm.Vocabulary.build(["open the drawer"])
-        config = PolicyConfig(vocab_size=len(vocab), max_len=vocab.max_len)
-        rng, camera = np.random.default_rng(0), sim.Camera(config.image_size)
-        plan = rng.uniform(-1, 1, (config.n_points, dtm.POINT_DIM))
-        agent = evaluate.PolicyAgent(PolicyRunner(DTPPolicy(config), vocab), camera, lambda *_: plan)
-        agent.reset("open_drawer", "open the drawer")
-        obs = {"rgb_static": rng.integers(0, 256, (config.image_size, config.image_size, 3), dtype=np.uint8),
-               "rgb_gripper": rng.integers(0, 256, (config.gripper_size, config.gripper_size, 3), dtype=np.uint8),
-               "state": np.array([0.4, 0.0, 0.1, 0, 0, 0, 0.08], np.float32)}
-        for _ in range(config.history):
-            agent.act(obs)
-        med, low = timed(lambda: agent.act(obs), 200)
-        print(f"policy: PolicyAgent.act (the plan follower and the DTP, both cameras, history {config.history}): "
-              f"median {med:.2f} ms, min {low:.2f} ms")
+    try:
+        if args.only == "train":  # at torch's default threads, as train.py runs
+            return training_steps(args.profile)
+        torch.set_num_threads(1)  # as evaluate.py runs the networks
+        if args.only in (None, "expert"):
+            expert_steps(args.chains)
+        if args.only in (None, "dtm"):
+            dtm_sampling()
+        if args.only in (None, "policy"):
+            policy_step()
+    except sim.FileError as err:
+        raise SystemExit(f"error: {err}") from None
+
 
 if __name__ == "__main__":
     main()

@@ -1,15 +1,11 @@
 """Where does the closed loop fail: the DTM's plans or the policy; on the way, or where the task is done?
 
-Plays chains' first subtasks (what SR@1 measures) with evaluate.py's agent, the plan made by the DTM or by an oracle:
-the expert's path from the same reset, made a plan as a label is, so the oracle row is what perfect plans reach. Each
-step compares the xyz action with the expert's. Per category: done, reached but not done (within REACH_M of the
-expert's lowest point, where it acts), never reached. --whole plays whole chains, each subtask given the expert's path
-from where the chain is: against evaluate.py, what the DTM's plans cost in the states later subtasks start in.
+Plays chains' first subtasks (what SR@1 measures) with evaluate.py's agent, its plan made by the DTM or (--trajectory
+oracle) the expert's path from the same reset: what perfect plans reach. Each step's xyz action is compared with the
+expert's; per category: done, reached but not done (within REACH_M of where the expert acts), never reached.
 
-    python tools/diagnose.py --trajectory oracle               # perfect plans: the policy's own limit
+    python tools/diagnose.py --trajectory oracle --whole --chains 100   # whole chains, the expert's path in each
     python tools/diagnose.py --policy baseline --validation --chains 100   # where the GR-1 baseline fails
-    python tools/diagnose.py --trajectory oracle --only lift   # the first 20 chains that start with a lift
-    python tools/diagnose.py --trajectory oracle --whole --chains 100   # whole chains, the expert's path in each subtask
     python tools/diagnose.py --grounding                       # the DTM alone: does it find the block it is told?
 """
 import argparse
@@ -31,39 +27,43 @@ REACH_M = 0.02  # within 2 cm of where the expert acts: about one pixel of the s
 
 
 def expert_path(env, chain, seed, task, instruction, actions=()):
-    """The expert's grasp-point path (T, 3) world xyz for a subtask from the state `actions` lead to from the chain's reset,
-    followed through as demonstrations are (sim.FOLLOW_THROUGH), and its steps to success."""
-    obs, record = env.reset(seed=seed, options={"initial_state": chain.initial_state})[0], {"ee_xyz": []}
+    """The expert's grasp-point path (T, 3) world xyz, recorded as demonstrations are, from where `actions` lead."""
+    obs = env.reset(seed=seed, options={"initial_state": chain.initial_state})[0]
     for action in actions:
         obs = env.step(action)[0]
+    record = {"ee_xyz": []}
     _, steps, _ = sim.run_subtask(env, sim.Expert(env), task, instruction, obs, record=record,
                                   follow_through=sim.FOLLOW_THROUGH)
     return np.array(record["ee_xyz"]), steps
 
 
 def plan_of(env, path, n_points):
-    """A world path (T, 3) made a plan as a label is at its first frame (dtm.make_labels) -> (N, 3) normalised points."""
+    """A world path (T, 3) made a plan as a label is at its first frame -> (N, 3) normalised points."""
     return dtm.make_labels(path, [0], [len(path)], env.camera.intrinsics, env.camera.extrinsics, env.image_size,
                            n_points)[0]
 
 
 def expert_plan(env, chain, seed, task, instruction, n_points, actions=()):
-    """`expert_path` made a plan (PyBullet repeats the same actions from the same reset bit for bit) -> (plan (N, 3)
-    normalised points, the expert's steps to success)."""
+    """`expert_path` made a plan -> ((N, 3), steps); PyBullet replays the same actions from a reset bit for bit."""
     path, steps = expert_path(env, chain, seed, task, instruction, actions)
     return plan_of(env, path, n_points), steps
 
 
 class ExpertPathAgent:
-    """--whole: evaluate.PolicyAgent, each subtask's plan the expert's path from where the chain is (`expert_plan` in a
-    second env that replays the chain's reset and the actions taken so far)."""
+    """--whole: evaluate.PolicyAgent given the expert's path from where the chain is (a second env replays it)."""
 
     def __init__(self, runner, env):
-        self.replay, self.n_points = sim.TabletopEnv(env.scene, env.image_size, env.gripper_size), runner.config.n_points
+        self.replay = sim.TabletopEnv(env.scene, env.image_size, env.gripper_size)
+        self.n_points = runner.config.n_points
         self.agent = evaluate.PolicyAgent(runner, env.camera, lambda *_: self.plan)
 
-    def start_chain(self, seed):  # whole_chains calls it before the chain of `seed` starts
-        self.chain, self.seed, self.actions = sim.sample_chain(seed), seed, []
+    def play(self, env, n_chains, offset):  # evaluate.evaluate_chains, each chain's seed told before it starts
+        chains, t0 = [], time.time()
+        for seed in range(offset, offset + n_chains):
+            self.chain, self.seed, self.actions = sim.sample_chain(seed), seed, []
+            chains.append(evaluate.play_chain(env, self, seed))
+            print(f"chain {len(chains)}/{n_chains}: {chains[-1]['n_done']}/5 done", flush=True)
+        return evaluate.summarise(chains, seconds=time.time() - t0, scene=env.scene, step_budget=sim.STEP_BUDGET)
 
     def reset(self, task, instruction):
         self.plan, _ = expert_plan(self.replay, self.chain, self.seed, task, instruction, self.n_points, self.actions)
@@ -73,16 +73,6 @@ class ExpertPathAgent:
         action = self.agent.act(obs)
         self.actions.append(action)
         return action
-
-
-def whole_chains(env, agent, n_chains, offset):
-    """evaluate.evaluate_chains' chains for an ExpertPathAgent, which is told each chain's seed before it plays it."""
-    chains, t0 = [], time.time()
-    for i in range(n_chains):
-        agent.start_chain(offset + i)
-        chains.append(evaluate.play_chain(env, agent, offset + i))
-        print(f"chain {i + 1}/{n_chains}: {chains[-1]['n_done']}/5 done", flush=True)
-    return evaluate.summarise(chains, seconds=time.time() - t0, scene=env.scene, step_budget=sim.STEP_BUDGET)
 
 
 class ComparedAgent:
@@ -103,61 +93,75 @@ class ComparedAgent:
         return action
 
 
-def grounding_chains(scene, config):
-    """The subtask starts of 40 fresh chains (seeds 900,000.., data/grounding_<scene>.npz): frames (S, 3, H, W), labels (S,
-    N, 3), instructions (S,), kinds (S,) push / lift / fixture / hidden (a block no pixel shows, most often behind the arm)."""
-    d = train.load_or_collect_demos(os.path.join("data", f"grounding_{scene}.npz"), n_chains=40, scenes=(scene,),
-                                    image_size=config.image_size, gripper_size=config.gripper_size, seed=900_000)
-    labels = torch.from_numpy(dtm.make_labels(d["ee_xyz"], d["seg_start"], d["seg_end"], d["intrinsics"], d["extrinsics"],
-                                            config.image_size, config.n_points)[d["seg_start"]])  # (S, N, 3) at starts
-    rgb = torch.from_numpy(d["rgb_static"][d["seg_start"]]).permute(0, 3, 1, 2).float() / 255  # (S, 3, H, W)
-    kinds = np.array([n[:4] if n[:4] in ("push", "lift") else "fixture" for n in d["task_names"][d["seg_task"]]])
-    colours = list(sim.BLOCK_COLOURS)
-    named = torch.tensor([[next((i + 1 for i, c in enumerate(colours) if c in str(n)), 0)] for n in d["task_names"][d["seg_task"]]])
-    index = train.block_index(rgb, torch.tensor([sim.BLOCK_COLOURS[c][:3] for c in colours]))  # (S, H, W)
-    shown = ((index == named.view(-1, 1, 1)) & (named.view(-1, 1, 1) > 0)).flatten(1).any(1)   # (S,) the named block in view
-    kinds[(kinds != "fixture") & ~shown.numpy()] = "hidden"
-    return rgb, labels, [str(text) for text in d["seg_instruction"]], kinds
+def first_tasks(prefix, n, offset=sim.EVAL_SEED_OFFSET):
+    """The indices i of the first n chains (seed offset + i) whose first task starts with prefix."""
+    found = (i for i in itertools.count() if sim.sample_chain(offset + i).tasks[0].startswith(prefix))
+    return list(itertools.islice(found, n))
 
 
-def print_end_errors(error, instructions, kinds, what):
-    """error (S,) px from the label's end per kind of task, per colour named (a filter that never formed: one colour far
-    off) and per fixture category (keypoints that learned a layout, not the fixture: one category far off)."""
-    category = {text: task.category for task in sim.TASKS.values() for text in task.instructions}
-    groups = {kind: kinds == kind for kind in ("push", "lift", "fixture", "hidden")}
-    groups |= {colour: np.array([f" {colour} " in f" {t} " for t in instructions]) & (kinds != "hidden")
-               for colour in sim.BLOCK_COLOURS}
-    groups |= {name: np.array([category[t] == name for t in instructions]) for name in sim.FIXTURE_ANCHORS}
-    for name, m in groups.items():
-        print(f"{name:8s} {m.sum():3d} subtasks: {what} {error[m].mean():5.2f} px (median {np.median(error[m]):.2f}), "
-              f"within 2 px {np.mean(error[m] < 2):.2f}")
+def first_subtasks(env, own_agent, trajectory, chains, offset):
+    """The chains' first subtasks, a line each -> [(task, done)], {category: [(done, closest m to where it acts)]}."""
+    runner, attempts, phases = own_agent.runner, [], {}
+    for i in chains:
+        chain = sim.sample_chain(offset + i)
+        task = chain.tasks[0]
+        instruction = sim.instruction_for(task, np.random.default_rng(offset + i))  # as sim.run_chain draws it
+        path, expert_steps = expert_path(env, chain, offset + i, task, instruction)  # (T, 3)
+        oracle = plan_of(env, path, runner.config.n_points)
+        # the same agent evaluate.py runs, the DTP's plan made by the DTM or by the expert's own path
+        agent = ComparedAgent(own_agent if trajectory == "dtm" else
+                              evaluate.PolicyAgent(runner, env.camera, lambda *_, plan=oracle: plan), env)
+        obs, _ = env.reset(seed=offset + i, options={"initial_state": chain.initial_state})
+        ok, steps, _ = sim.run_subtask(env, agent, task, instruction, obs)
+        attempts.append((task, ok))
+        closest = np.linalg.norm(np.array(agent.xyz) - path[path[:, 2].argmin()], axis=1).min()
+        phases.setdefault(sim.TASKS[task].category, []).append((ok, closest))
+        e = np.array(agent.errors)
+        late = f"{e[20:].mean():.2f}" if len(e) > 20 else "  - "
+        print(f"{i:4d} {task:24s} {'done' if ok else 'fail'} in {steps:3d} steps (expert {expert_steps:3d}); "
+              f"|a - expert| steps 0-4 {e[:5].mean():.2f}, 5-19 {e[5:20].mean():.2f}, 20+ {late}", flush=True)
+    return attempts, phases
 
 
 def grounding(scene, seeds=4):
-    """The DTM alone, sampled as evaluate.py does at `grounding_chains`' subtask starts: FDE (px, mean of `seeds`) per kind
-    and colour, then for block tasks told another block's colour: far off if the DTM reads the colour word."""
+    """The DTM alone at 40 fresh chains' subtask starts: FDE per kind, colour (one far off: a filter never formed) and
+    fixture (one far off: a learned layout); then told the wrong colour: far off if the DTM reads the word."""
     model, vocab, config, _ = dtm.load_dtm(os.path.join(evaluate.RUNS, "dtm.pt"))
-    rgb, labels, right, kinds = grounding_chains(scene, config)
+    # 1. the subtask starts: frames, labels, instructions, kinds push / lift / fixture / hidden (no pixel shows it)
+    d = train.load_or_collect_demos(os.path.join("data", f"grounding_{scene}.npz"), n_chains=40, scenes=(scene,),
+                                    image_size=config.image_size, gripper_size=config.gripper_size, seed=900_000)
+    starts, names, right = d["seg_start"], d["task_names"][d["seg_task"]], [str(t) for t in d["seg_instruction"]]
+    labels = torch.from_numpy(dtm.make_labels(d["ee_xyz"], starts, d["seg_end"], d["intrinsics"], d["extrinsics"],
+                                              config.image_size, config.n_points)[starts])  # (S, N, 3)
+    rgb = torch.from_numpy(d["rgb_static"][starts]).permute(0, 3, 1, 2).float() / 255  # (S, 3, H, W)
+    kinds = np.array([n[:4] if n[:4] in ("push", "lift") else "fixture" for n in names])  # (S,)
+    colours = list(sim.BLOCK_COLOURS)
+    named = torch.tensor([next((i + 1 for i, c in enumerate(colours) if c in str(n)), 0) for n in names])  # (S,)
+    index = train.block_index(rgb, torch.tensor([sim.BLOCK_COLOURS[c][:3] for c in colours]))  # (S, H, W)
+    shown = (index == named.view(-1, 1, 1)).flatten(1).any(1) & (named > 0)  # (S,) the named block in view
+    kinds[(kinds != "fixture") & ~shown.numpy()] = "hidden"
 
-    def fde(instructions):  # (S,) mean over `seeds` noise seeds of the end point's distance to the label's
+    # 2. the plans' end points, told the right colour and the wrong one
+    def fde(instructions):  # (S,) px from the label's end, mean over `seeds` noise seeds
         tokens = torch.stack([vocab.encode(text) for text in instructions])  # (S, L)
         ends = [model.sample(rgb, tokens, method="ddim", steps=config.ddim_steps, start=labels[:, 0],
                              generator=torch.Generator().manual_seed(seed))[:, -1] for seed in range(seeds)]
         return np.mean([((e - labels[:, -1])[:, :2].norm(dim=-1) * config.image_size / 2).numpy() for e in ends], 0)
 
-    colours = list(sim.BLOCK_COLOURS)
     wrong = [next((t.replace(c, n) for c, n in zip(colours, colours[1:] + colours[:1]) if f" {c} " in f" {t} "), t)
              for t in right]  # each block colour told as the next one: red -> blue -> pink -> red
     e_right, e_wrong = fde(right), fde(wrong)
-    print_end_errors(e_right, right, kinds, "FDE")
+    # 3. per group
+    category = {text: task.category for task in sim.TASKS.values() for text in task.instructions}
+    groups = {kind: kinds == kind for kind in ("push", "lift", "fixture", "hidden")}
+    groups |= {c: np.array([f" {c} " in f" {t} " for t in right]) & (kinds != "hidden") for c in colours}
+    groups |= {name: np.array([category[t] == name for t in right]) for name in sim.FIXTURE_ANCHORS}
+    for name, m in groups.items():
+        print(f"{name:8s} {m.sum():3d} subtasks: FDE {e_right[m].mean():5.2f} px (median {np.median(e_right[m]):.2f}), "
+              f"within 2 px {np.mean(e_right[m] < 2):.2f}")
     blocks = np.isin(kinds, ("push", "lift"))  # in view
     print(f"block tasks in view told the wrong colour: FDE {e_wrong[blocks].mean():5.2f} px from the right block's "
           f"end (told the right colour: {e_right[blocks].mean():.2f} px)")
-
-
-def first_tasks(prefix, n, offset=sim.EVAL_SEED_OFFSET):
-    """The indices i of the first n chains (seed offset + i) whose first task starts with prefix."""
-    return list(itertools.islice((i for i in itertools.count() if sim.sample_chain(offset + i).tasks[0].startswith(prefix)), n))
 
 
 def main(argv=None):
@@ -175,8 +179,8 @@ def main(argv=None):
     parser.add_argument("--device", default="auto", help="auto (cuda, mps, cpu), or force one")
     args = parser.parse_args(argv)
     if args.whole and (args.trajectory != "oracle" or args.only):
-        parser.error("--whole plays evaluate.py's chains with --trajectory oracle (for the DTM's: evaluate.py --chains N); "
-                     "--only is for first subtasks")
+        parser.error("--whole plays evaluate.py's chains with --trajectory oracle (for the DTM's: evaluate.py "
+                     "--chains N); --only is for first subtasks")
     if args.policy == "baseline" and (args.trajectory != "dtm" or args.whole):
         parser.error("the baseline reads no plan: --trajectory and --whole are for the DTP")
     if not any(name.startswith(args.only) for name in sim.TASK_NAMES):
@@ -190,32 +194,15 @@ def main(argv=None):
                                              replan=0)
     except sim.FileError as err:
         raise SystemExit(f"error: {err}") from None
-    offset, runner, attempts = sim.VALIDATION_SEED_OFFSET if args.validation else sim.EVAL_SEED_OFFSET, own_agent.runner, []
-    phases = {}  # category: [(done, closest approach in m to the expert's lowest point)]
+    offset = sim.VALIDATION_SEED_OFFSET if args.validation else sim.EVAL_SEED_OFFSET
     if args.whole:  # evaluate.py's chains and tables, the expert's path as every plan
-        results = whole_chains(env, ExpertPathAgent(runner, env), args.chains, offset)
+        results = ExpertPathAgent(own_agent.runner, env).play(env, args.chains, offset)
         evaluate.print_results(results, "expert path")
         if args.json:
             evaluate.write_json({**results, "trajectory": "oracle", "seed_offset": offset}, args.json)
         return results
-    for i in first_tasks(args.only, args.chains, offset):
-        chain = sim.sample_chain(offset + i)
-        task = chain.tasks[0]
-        instruction = sim.instruction_for(task, np.random.default_rng(offset + i))  # as sim.run_chain draws it
-        path, expert_steps = expert_path(env, chain, offset + i, task, instruction)  # (T, 3)
-        oracle = plan_of(env, path, runner.config.n_points)
-        # the same agent evaluate.py runs, the DTP's plan made by the DTM or by the expert's own path
-        agent = ComparedAgent(own_agent if args.trajectory == "dtm" else
-                              evaluate.PolicyAgent(runner, env.camera, lambda *_, plan=oracle: plan), env)
-        obs, _ = env.reset(seed=offset + i, options={"initial_state": chain.initial_state})
-        ok, steps, _ = sim.run_subtask(env, agent, task, instruction, obs)
-        attempts.append((task, ok))
-        closest = np.linalg.norm(np.array(agent.xyz) - path[path[:, 2].argmin()], axis=1).min()
-        phases.setdefault(sim.TASKS[task].category, []).append((ok, closest))
-        e = np.array(agent.errors)
-        late = f"{e[20:].mean():.2f}" if len(e) > 20 else "  - "
-        print(f"{i:4d} {task:24s} {'done' if ok else 'fail'} in {steps:3d} steps (expert {expert_steps:3d}); "
-              f"|a - expert| steps 0-4 {e[:5].mean():.2f}, 5-19 {e[5:20].mean():.2f}, 20+ {late}", flush=True)
+    chains = first_tasks(args.only, args.chains, offset)
+    attempts, phases = first_subtasks(env, own_agent, args.trajectory, chains, offset)
     (per_task, per_cat), rate = evaluate.success_table(attempts), float(np.mean([ok for _, ok in attempts]))
     print(f"\nfirst subtasks per category: {'n':>4s} {'done':>5s} {'reached, not done':>18s} {'never reached':>14s} "
           f"{'closest cm (median)':>20s}")

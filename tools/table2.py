@@ -1,8 +1,8 @@
 """The paper's Table II in miniature (Section IV-C, rows without pre-training). One command per row runs its data and
-DTM, the DTP and the GR-1 baseline for policy seeds 0, 1, 2, their 100-chain evaluations, the DTP given the expert's
-path (tools/diagnose.py's oracle) and the expert, writing a JSON file per policy and seed to docs/results/. Jobs run
-side by side (--jobs) in rows/tiny/<row>/; one whose output exists is skipped, so the same command carries on after an
-interruption (training with --resume). --table prints the table from the result files, --figure draws it.
+DTM, then for policy seeds 0, 1, 2 the DTP and the GR-1 baseline, their 100-chain evaluations and the DTP given the
+expert's path (tools/diagnose.py's oracle), beside the expert's; one JSON file per policy and seed in docs/results/.
+Jobs run side by side (--jobs) in rows/tiny/<row>/; one whose output exists is skipped, so the same command carries on
+after an interruption (training with --resume). --table prints the table from the result files, --figure draws it.
 
     python tools/table2.py --row A-A                    # 120 chains of scene A -> 100 chains of A
     python tools/table2.py --table docs/results/tiny_*.json docs/results/expert_*.json --figure docs/table2.png
@@ -33,14 +33,14 @@ import sim  # noqa: E402
 class Row:
     scenes: tuple  # scenes the demonstrations are played in (dtm.DTMConfig.scenes)
     fraction: float  # of the preset's demonstration chains (dtm.DTMConfig.n_chains)
-    eval_scene: str  # where the 100 evaluation chains are played
+    eval_scene: str  # where the evaluation chains are played
     paper: str  # the paper's name for the setting
 
 
 ROWS = {"A-A": Row(("A",), 1.0, "A", "D -> D"),
         "ABC-D": Row(("A", "B", "C"), 1.0, "D", "ABC -> D"),
         "10pct": Row(("A",), 0.1, "A", "10 % ABCD -> D")}
-SEEDS, PRESET = (0, 1, 2), "tiny"  # policy seeds per row; both stages' preset
+SEEDS, PRESET, CHAINS = (0, 1, 2), "tiny", 100  # policy seeds per row; both stages' preset; evaluation chains
 
 
 @dataclasses.dataclass
@@ -51,7 +51,7 @@ class Job:
     output: str  # the file the job makes: it is skipped when this exists
     needs: tuple = ()  # names of jobs that must end first (an evaluation's: the training it evaluates)
     threads: int = 1
-    seed: int = None  # a policy seed: cwd is work/seed<s>/, linked to the row's data and DTM (link_seed_folder)
+    seed: int = None  # a policy seed: cwd is work/seed<s>/, linked to the row's data and DTM
     result: str = ""  # the policy its numbers go to docs/results/ under ("": none)
     resume: str = ""  # a training job's resume checkpoint: when it exists, the job carries on from it
 
@@ -62,51 +62,41 @@ def n_chains(row, preset):
 
 
 def plan_jobs(row, preset, seeds, chains, work, threads):
-    """The row's jobs in order of need, in its folder `work`; each seed's in work/seed<s>/ (`link_seed_folder`)."""
-    spec, py = ROWS[row], sys.executable
-    script = lambda name: os.path.join(ROOT, name)  # noqa: E731
-    on_chains = ["--chains", str(chains), "--scene", spec.eval_scene]  # the row's evaluation chains
+    """The row's jobs in order of need, in its folder `work`; each seed's in work/seed<s>/."""
+    spec = ROWS[row]
+    script = lambda name, *args: [sys.executable, os.path.join(ROOT, name), *args]  # noqa: E731
     runs = lambda cwd, name: os.path.join(cwd, "runs", name)  # noqa: E731
-    jobs = [Job("dtm", [py, script("train.py"), "--stage", "dtm", "--preset", preset,
-                               f"--n_chains={n_chains(row, preset)}", f"--scenes={','.join(spec.scenes)}"], work,
-                runs(work, "dtm.pt"), threads=threads, resume=runs(work, "dtm_resume.pt")),
-            Job("expert", [py, script("evaluate.py"), "--policy", "expert", *on_chains, "--json",
-                                     "runs/eval_expert.json"], work, runs(work, "eval_expert.json"), ("dtm",),
-                result="expert")]
+    on_chains = ["--chains", str(chains), "--scene", spec.eval_scene]  # the row's evaluation chains
+    dtm_cmd = script("train.py", "--stage", "dtm", "--preset", preset, f"--n_chains={n_chains(row, preset)}",
+                     f"--scenes={','.join(spec.scenes)}")
+    expert_cmd = script("evaluate.py", "--policy", "expert", *on_chains, "--json", "runs/eval_expert.json")
+    jobs = [Job("dtm", dtm_cmd, work, runs(work, "dtm.pt"), threads=threads, resume=runs(work, "dtm_resume.pt")),
+            Job("expert", expert_cmd, work, runs(work, "eval_expert.json"), ("dtm",), result="expert")]
     for s in seeds:
         cwd = os.path.join(work, f"seed{s}")
         for policy, flags, checkpoint in (("dtp", [], "policy"), ("baseline", ["--no-traj"], "policy_baseline")):
-            jobs.append(Job(f"{policy}_s{s}", [py, script("train.py"), "--stage", "policy", "--preset", preset,
-                                                       *flags, f"--seed={s}"], cwd, runs(cwd, f"{checkpoint}.pt"),
-                            ("dtm",), seed=s, resume=runs(cwd, f"{checkpoint}_resume.pt")))
-            jobs.append(Job(f"eval_{policy}_s{s}", [py, script("evaluate.py"), "--policy", policy,
-                                                                      *on_chains, "--json", f"runs/eval_{policy}.json"],
-                            cwd, runs(cwd, f"eval_{policy}.json"), (f"{policy}_s{s}",), seed=s, result=policy))
-        # the DTM's cost: the same first subtasks given the expert's own path (in A-A's table; in the others, a diagnosis)
-        jobs.append(Job(f"oracle_s{s}", [py, script("tools/diagnose.py"), "--trajectory", "oracle", *on_chains,
-                                                   "--json", "runs/eval_oracle.json"], cwd, runs(cwd, "eval_oracle.json"),
-                        (f"dtp_s{s}",), seed=s, result="dtp_expert_path"))
+            train_cmd = script("train.py", "--stage", "policy", "--preset", preset, *flags, f"--seed={s}")
+            eval_cmd = script("evaluate.py", "--policy", policy, *on_chains, "--json", f"runs/eval_{policy}.json")
+            jobs.append(Job(f"{policy}_s{s}", train_cmd, cwd, runs(cwd, f"{checkpoint}.pt"), ("dtm",), seed=s,
+                            resume=runs(cwd, f"{checkpoint}_resume.pt")))
+            jobs.append(Job(f"eval_{policy}_s{s}", eval_cmd, cwd, runs(cwd, f"eval_{policy}.json"),
+                            (f"{policy}_s{s}",), seed=s, result=policy))
+        # the DTM's cost: the first subtasks given the expert's own path (in A-A's table; in the others, a diagnosis)
+        oracle = script("tools/diagnose.py", "--trajectory", "oracle", *on_chains, "--json", "runs/eval_oracle.json")
+        jobs.append(Job(f"oracle_s{s}", oracle, cwd, runs(cwd, "eval_oracle.json"), (f"dtp_s{s}",), seed=s,
+                        result="dtp_expert_path"))
     return jobs
 
 
-def link_seed_folder(cwd):
-    """cwd/data -> ../data and cwd/runs/dtm.pt -> the row's, so train.py and evaluate.py find them."""
-    os.makedirs(os.path.join(cwd, "runs"), exist_ok=True)
-    for link, target in ((os.path.join(cwd, "data"), os.path.join("..", "data")),
-                         (os.path.join(cwd, "runs", "dtm.pt"), os.path.join("..", "..", "runs", "dtm.pt"))):
-        if not os.path.lexists(link):
-            os.symlink(target, link)
-
-
 def git_commit():
-    """The code's commit, marked +dirty when tracked files other than docs/results/ (what rows write) differ from it."""
+    """The code's commit, marked +dirty when tracked files other than docs/results/ (what rows write) differ."""
     run = lambda *a: subprocess.run(["git", *a], cwd=ROOT, capture_output=True, text=True).stdout.strip()  # noqa: E731
-    commit = run("rev-parse", "--short", "HEAD") or "unknown"
-    return commit + ("+dirty" if run("status", "--porcelain", "--untracked-files=no", "--", ".", ":!docs/results") else "")
+    dirty = run("status", "--porcelain", "--untracked-files=no", "--", ".", ":!docs/results")
+    return (run("rev-parse", "--short", "HEAD") or "unknown") + ("+dirty" if dirty else "")
 
 
 def result_path(job, row, preset, results_dir):
-    """Where an evaluation job's numbers go: docs/results/<preset>_<row>_<policy>_s<seed>.json, or expert_<scene>.json."""
+    """docs/results/<preset>_<row>_<policy>_s<seed>.json, or expert_<scene>.json."""
     name = f"expert_{ROWS[row].eval_scene}" if job.result == "expert" else f"{preset}_{row}_{job.result}_s{job.seed}"
     return os.path.join(results_dir, f"{name}.json")
 
@@ -124,9 +114,11 @@ def write_result(job, row, preset, seconds, results_dir, meta):
 
 def start(job, log_dir):
     """Start one job in its folder with its threads, its output to log_dir/<name>.log -> the process."""
-    if job.seed is not None:
-        link_seed_folder(job.cwd)
     os.makedirs(os.path.join(job.cwd, "runs"), exist_ok=True)
+    if job.seed is not None:  # a seed's folder: data/ and runs/dtm.pt are the row's, where train.py looks for them
+        for link, target in (("data", "../data"), ("runs/dtm.pt", "../../runs/dtm.pt")):
+            if not os.path.lexists(os.path.join(job.cwd, link)):
+                os.symlink(target, os.path.join(job.cwd, link))
     cmd = job.cmd + (["--resume"] if job.resume and os.path.exists(job.resume) else [])
     env = dict(os.environ, OMP_NUM_THREADS=str(job.threads), MKL_NUM_THREADS=str(job.threads))
     with open(os.path.join(log_dir, f"{job.name}.log"), "w") as log:  # the child keeps its own handle
@@ -169,7 +161,8 @@ PAPER_ROWS = [("GR-1 baseline (the paper's)", "ABC -> D", [0.815, 0.651, 0.498, 
               ("DTP (the paper's)", "10 % ABCD -> D", [0.742, 0.511, 0.372, 0.269, 0.188], 2.08)]
 ROW_ORDER = (*ROWS, "expert")  # the rows, then the expert's
 POLICY_NAMES = {"baseline": "GR-1 baseline (no pre-training)", "dtp": "DTP (no pre-training)",
-                "dtp_expert_path": "DTP given the expert's path (first subtasks)", "expert": "scripted expert (upper bound)"}
+                "dtp_expert_path": "DTP given the expert's path (first subtasks)",
+                "expert": "scripted expert (upper bound)"}
 
 
 def load_results(paths):
@@ -178,14 +171,18 @@ def load_results(paths):
     for path in paths:
         try:
             r = json.loads(pathlib.Path(path).read_text())
-            need = {"row", "policy", "eval_scene", "success_rates", "avg_len", "per_category"}
-            missing = need - r.keys() | ({"preset", "seed", "train_data"} - r.keys() if r.get("row") != "expert" else set())
-            if missing or r["row"] not in ROW_ORDER or r["policy"] not in POLICY_NAMES or len(r["success_rates"]) not in (1, 5):
-                raise ValueError(f"missing {', '.join(sorted(missing))}" if missing else "unknown row, policy or rates")
+            missing = {"row", "policy", "eval_scene", "success_rates", "avg_len", "per_category"} - r.keys()
+            missing |= {"preset", "seed", "train_data"} - r.keys() if r.get("row") != "expert" else set()
+            if missing:
+                raise ValueError(f"missing {', '.join(sorted(missing))}")
+            if r["row"] not in ROW_ORDER or r["policy"] not in POLICY_NAMES or len(r["success_rates"]) not in (1, 5):
+                raise ValueError("unknown row, policy or rates")
         except (OSError, ValueError, TypeError, AttributeError) as err:
-            raise sim.FileError(f"{path} is not a result file of tools/table2.py ({err}); remove it or run its row again")
+            why = f"{path} is not a result file of tools/table2.py ({err})"
+            raise sim.FileError(f"{why}; remove it or run its row again")
         groups.setdefault((r["row"], r["policy"], r["eval_scene"]), []).append(r)
-    return dict(sorted(groups.items(), key=lambda kv: (ROW_ORDER.index(kv[0][0]), list(POLICY_NAMES).index(kv[0][1]))))
+    order = lambda kv: (ROW_ORDER.index(kv[0][0]), list(POLICY_NAMES).index(kv[0][1]))  # noqa: E731
+    return dict(sorted(groups.items(), key=order))
 
 
 def spread(values, digits):
@@ -196,7 +193,8 @@ def spread(values, digits):
 
 def results_table(groups):
     """The README's markdown table: SR@1..5 and Avg. Len., mean and min-max over seeds, the paper's rows for scale."""
-    lines = ["| method | data | seeds | 1 | 2 | 3 | 4 | 5 | Avg. Len. |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = ["| method | data | seeds | 1 | 2 | 3 | 4 | 5 | Avg. Len. |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for (row, policy, scene), rs in groups.items():
         rates = np.array([r["success_rates"] for r in rs])  # (seeds, 5), or (seeds, 1): first subtasks only
         cells = [spread(rates[:, i], 3) if i < rates.shape[1] else "-" for i in range(5)]
@@ -264,7 +262,6 @@ def main(argv=None):
     command.add_argument("--table", nargs="+", metavar="JSON", help="instead of a row: print the results table of "
                          "its result files (docs/results/*.json)")
     parser.add_argument("--figure", help="with --table: also draw SR@1..5 per row here (docs/table2.png)")
-    parser.add_argument("--chains", type=int, default=100, help="evaluation chains (default 100)")
     parser.add_argument("--jobs", type=int, default=2, help="jobs side by side, one thread each (default 2)")
     args = parser.parse_args(argv)
     if args.table:
@@ -278,11 +275,11 @@ def main(argv=None):
         return groups
     if args.figure:
         parser.error("--figure goes with --table")
-    if args.jobs < 1 or args.chains < 1:
-        parser.error("--jobs and --chains must be >= 1")
+    if args.jobs < 1:
+        parser.error("--jobs must be >= 1")
     work, results = os.path.join(ROOT, "rows", PRESET, args.row), os.path.join(ROOT, "docs", "results")
     os.makedirs(work, exist_ok=True)
-    jobs = plan_jobs(args.row, PRESET, SEEDS, args.chains, work, threads=args.jobs)
+    jobs = plan_jobs(args.row, PRESET, SEEDS, CHAINS, work, threads=args.jobs)
     machine = (f"{platform.system()} {platform.machine()}, {os.cpu_count()} CPU cores, torch {torch.__version__}, "
                f"{'cuda' if torch.cuda.is_available() else 'no GPU'}")
     meta = {"commit": git_commit(), "date": datetime.date.today().isoformat(), "machine": machine}
