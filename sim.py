@@ -1,7 +1,6 @@
-"""sim.py: the paper's benchmark tabletop in miniature (Section IV-A, CALVIN). It owns the PyBullet Franka scene with its
-static and gripper cameras, the tasks and their oracle, instruction chains, the scripted expert, the one subtask loop
-(`run_subtask`, `run_chain`) collection, evaluation and diagnosis share, demonstrations, and the one atomic file writer
-(`atomic_write`). It imports no other file of the project.
+"""sim.py: the paper's benchmark tabletop in miniature (Section IV-A, CALVIN), the bottom layer (it imports no project
+file): the PyBullet Franka scene and its two cameras, the tasks and their oracle, instruction chains, the scripted
+expert, the one subtask loop (`run_subtask`, `run_chain`), demonstrations, the one atomic file writer (`atomic_write`).
 
     python train.py --stage dtm --scenes=A,B,C --data=data/demos_abc.npz   # collects the expert's demonstrations
     python evaluate.py --policy expert --chains 20   # the expert's CALVIN table
@@ -9,10 +8,8 @@ static and gripper cameras, the tasks and their oracle, instruction chains, the 
 World frame: the robot base at the origin on the table top (z = 0), x away from the robot, y to its left. The static
 camera faces the robot, so "left" and "right" in task names are as its image shows them (as CALVIN's): left is -y.
 
-Tasks, grouped into CALVIN's categories (one task per category in a chain):
-    drawer     open_drawer, close_drawer                 slider    move_slider_left, move_slider_right
-    led        turn_on_led, turn_off_led (the button)    lightbulb turn_on_lightbulb, turn_off_lightbulb (the switch)
-    push       push_<colour>_block_left / _right         lift      lift_<colour>_block_table
+Tasks, in CALVIN's categories (one per category in a chain): drawer (open, close), slider (move left, right), led
+(turn on, off: the button), lightbulb (turn on, off: the switch), push (a block left, right), lift (a block).
 """
 import collections
 import concurrent.futures
@@ -32,21 +29,19 @@ import pybullet as p
 import pybullet_data
 
 # 1. constants -------------------------------------------------------------------------------------------
-PHYSICS_HZ = 240                    # PyBullet's default time step
-CONTROL_HZ = 20                     # CALVIN's control rate
+PHYSICS_HZ, CONTROL_HZ = 240, 20    # PyBullet's default time step, CALVIN's control rate
 SUBSTEPS = PHYSICS_HZ // CONTROL_HZ  # 12 physics steps per action
-POS_STEP_M = 0.02                   # action xyz unit in metres (CALVIN's relative-action scaling)
-ROT_STEP_RAD = 0.05                 # action Euler unit in radians (CALVIN)
-ARM_FORCE_N = 240.0                 # stronger than the URDF's efforts: the wrist sags under gravity otherwise
-ARM_POSITION_GAIN = 0.3
-FINGER_OPEN_M = 0.04                # per finger: 0.08 m between the fingers when open (Panda)
-FINGER_FORCE_N = 20.0
+POS_STEP_M, ROT_STEP_RAD = 0.02, 0.05  # action units: xyz in metres, Euler in radians (CALVIN's relative actions)
+ARM_FORCE_N, ARM_POSITION_GAIN = 240.0, 0.3  # a force above the URDF's efforts: the wrist sags under gravity otherwise
+FINGER_OPEN_M, FINGER_FORCE_N = 0.04, 20.0   # per finger: 0.08 m between the fingers when open (Panda)
 WORKSPACE_LOW = np.array([0.15, -0.45, 0.01])    # grasp-point targets are clamped into this box (m):
 WORKSPACE_HIGH = np.array([0.80, 0.45, 0.40])    # the fingertips, 9 mm below, stay off the table
 SCENES = ("A", "B", "C", "D")
 EVAL_SEED_OFFSET = 1_000_000        # evaluation chain i uses seed EVAL_SEED_OFFSET + i
 VALIDATION_SEED_OFFSET = 800_000    # validation chain i (the chains settings are chosen on) uses seed 800,000 + i
 FORMAT_VERSION = 4                  # of the demonstration file; bump when its keys or the expert change
+DEMO_KEYS = ("format_version", "image_size", "gripper_size", "task_names", "rgb_static", "rgb_gripper", "state", "action",
+             "ee_xyz", "seg_start", "seg_end", "seg_task", "seg_instruction", "seg_scene", "seg_chain", "intrinsics", "extrinsics")
 STEP_BUDGET = 160                   # control steps per subtask in evaluation: ~2x the expert's longest
 FOLLOW_THROUGH = 5                  # steps a demonstration goes on past the oracle's success, as the expert's motion does
 
@@ -67,6 +62,7 @@ SCENE_LAYOUTS = {
     "D": dict(table=(0.42, 0.45, 0.52, 1), drawer=(0.50, 0.40), slider=(0.80, -0.06), button=(0.60, -0.37), switch=(0.38, -0.37)),
 }
 BLOCK_COLOURS = {"red": (0.85, 0.15, 0.15, 1), "blue": (0.15, 0.3, 0.85, 1), "pink": (0.95, 0.5, 0.75, 1)}
+WOOD, GREY, DARK, WHITE = (0.55, 0.38, 0.22, 1), (0.6, 0.6, 0.62, 1), (0.2, 0.2, 0.22, 1), (0.92, 0.92, 0.92, 1)
 
 
 class FileError(ValueError):
@@ -74,8 +70,7 @@ class FileError(ValueError):
 
 
 def atomic_write(path, write):
-    """Write `path` atomically: write(tmp) fills a temporary file beside it, then renamed over `path`, so a crash
-    never leaves a truncated file. tmp keeps the extension (savefig, PIL and np.savez choose the format by it)."""
+    """Write `path` atomically: write(tmp) fills a file beside it with its extension (savefig, np.savez read it)."""
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
     root, ext = os.path.splitext(path)
     tmp = f"{root}.tmp{os.getpid()}{ext}"
@@ -83,8 +78,7 @@ def atomic_write(path, write):
         write(tmp)
         os.replace(tmp, path)
     finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+        pathlib.Path(tmp).unlink(missing_ok=True)
     return path
 
 
@@ -134,17 +128,14 @@ def _make_tasks():
 TASKS = _make_tasks()
 TASK_NAMES = sorted(TASKS)
 CATEGORIES = sorted({t.category for t in TASKS.values()})
+Chain = collections.namedtuple("Chain", ["initial_state", "tasks"])  # a symbolic state (dict), 5 task names (list)
 
 
 def apply_effect(sym, task):
-    """The symbolic state after `task`. The expert puts a lifted block back down at the start of the next
-    subtask, so every task first returns lifted blocks to the table (CALVIN instead asks for a place task)."""
+    """The state after `task`, lifted blocks back on the table: the expert puts them down (CALVIN has a place task)."""
     new = {k: ("table" if v == "lifted" else v) for k, v in sym.items()}
     new.update(TASKS[task].effect)
     return new
-
-
-Chain = collections.namedtuple("Chain", ["initial_state", "tasks"])  # a symbolic state (dict), 5 task names (list)
 
 
 def sample_chain(seed):
@@ -172,12 +163,10 @@ def instruction_for(task, rng):
 
 def task_success(name, start, now):
     """The oracle: did task `name` happen between the scene states `start` and `now` (from env.scene_state())?"""
-    if name.endswith("_drawer"):
-        d = now["drawer"] - start["drawer"]
-        return d > DRAWER_SUCCESS if name == "open_drawer" else d < -DRAWER_SUCCESS
-    if name.startswith("move_slider"):
-        d = now["slider"] - start["slider"]
-        return d > SLIDER_SUCCESS if name.endswith("left") else d < -SLIDER_SUCCESS
+    if name.endswith("_drawer") or name.startswith("move_slider"):  # the joint moved far enough up or down
+        key, threshold = ("drawer", DRAWER_SUCCESS) if name.endswith("_drawer") else ("slider", SLIDER_SUCCESS)
+        d = now[key] - start[key]
+        return d > threshold if name in ("open_drawer", "move_slider_left") else d < -threshold
     if name.startswith("turn_"):  # turn_on_led, turn_off_lightbulb, ...: the state key is the last word
         key, want = name.split("_")[-1], 1 if name.startswith("turn_on") else 0
         return start[key] != want and now[key] == want
@@ -191,19 +180,6 @@ def task_success(name, start, now):
 
 
 # 3. the scene -------------------------------------------------------------------------------------------
-def low_poly_panda_urdf():
-    """The Panda URDF with its visual meshes pointed at the collision meshes: ~100k triangles fewer for TinyRenderer
-    to draw every step. Written once into the temp folder; returns its path."""
-    root = os.path.join(pybullet_data.getDataPath(), "franka_panda")
-    path = os.path.join(tempfile.gettempdir(), f"dtp_panda_low_poly_{zlib.crc32(root.encode()):08x}.urdf")
-    if not os.path.exists(path):
-        text = open(os.path.join(root, "panda.urdf")).read()
-        text = text.replace("package://meshes/visual/", f"{root}/meshes/collision/")
-        text = text.replace("package://meshes/collision/", f"{root}/meshes/collision/")
-        atomic_write(path, lambda tmp: pathlib.Path(tmp).write_text(text))
-    return path
-
-
 def _boxes(client, parts):
     """One compound shape from (half_extents, centre, rgba) boxes; returns (collision id, visual id)."""
     half, centre, rgba = map(list, zip(*parts))
@@ -211,9 +187,6 @@ def _boxes(client, parts):
     col = p.createCollisionShapeArray(kinds, halfExtents=half, collisionFramePositions=centre, physicsClientId=client)
     vis = p.createVisualShapeArray(kinds, halfExtents=half, visualFramePositions=centre, rgbaColors=rgba, physicsClientId=client)
     return col, vis
-
-
-WOOD, GREY, DARK, WHITE = (0.55, 0.38, 0.22, 1), (0.6, 0.6, 0.62, 1), (0.2, 0.2, 0.22, 1), (0.92, 0.92, 0.92, 1)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -247,18 +220,21 @@ FIXTURES = {  # built in this order
                       axis=(1, 0, 0), travel=0.06, motor=1.0, mass=0.05),                     # the knob slides away from the robot
 }
 
+# Where the DTM's grounding looks for each fixture category (train.fixture_masks), a part that never moves, (its
+# SCENE_LAYOUTS key, its top's height in m): the cabinets, the button's top, the switch's knob at mid-travel.
+FIXTURE_ANCHORS = {"drawer": ("drawer", 0.10), "slider": ("slider", 0.11), "led": ("button", 0.05), "lightbulb": ("switch", 0.045)}
+
 
 def build_fixtures(client, layout):
     """The FIXTURES at their xy in `layout`, the LED beside the button, the bulb beside the switch. Returns {name: body id}."""
     ids = {}
     for name, f in FIXTURES.items():
         (bcol, bvis), (lcol, lvis) = _boxes(client, f.base), _boxes(client, [*f.link, f.handle])
-        ids[name] = p.createMultiBody(0, bcol, bvis, basePosition=[*layout[name], 0.0], linkMasses=[f.mass],
-                                      linkCollisionShapeIndices=[lcol], linkVisualShapeIndices=[lvis],
-                                      linkPositions=[f.origin], linkOrientations=[[0, 0, 0, 1]],
-                                      linkInertialFramePositions=[[0, 0, 0]], linkInertialFrameOrientations=[[0, 0, 0, 1]],
-                                      linkParentIndices=[0], linkJointTypes=[p.JOINT_PRISMATIC], linkJointAxis=[f.axis],
-                                      physicsClientId=client)
+        ids[name] = p.createMultiBody(
+            0, bcol, bvis, basePosition=[*layout[name], 0.0], linkMasses=[f.mass], linkCollisionShapeIndices=[lcol],
+            linkVisualShapeIndices=[lvis], linkPositions=[f.origin], linkOrientations=[[0, 0, 0, 1]],
+            linkInertialFramePositions=[[0, 0, 0]], linkInertialFrameOrientations=[[0, 0, 0, 1]], linkParentIndices=[0],
+            linkJointTypes=[p.JOINT_PRISMATIC], linkJointAxis=[f.axis], physicsClientId=client)
     # Joint limits once every body is built: set between the builds, they change PyBullet's results.
     for name, f in FIXTURES.items():
         p.changeDynamics(ids[name], 0, jointLowerLimit=0.0, jointUpperLimit=f.travel, physicsClientId=client)
@@ -273,11 +249,6 @@ def build_fixtures(client, layout):
     post = p.createVisualShape(p.GEOM_CYLINDER, radius=0.006, length=0.09, rgbaColor=GREY, physicsClientId=client)
     p.createMultiBody(0, -1, post, basePosition=(bulb_x, bulb_y, 0.045), physicsClientId=client)
     return ids
-
-
-# Where the DTM's grounding looks for each fixture category (train.fixture_masks), a part that never moves, (its
-# SCENE_LAYOUTS key, its top's height in m): the cabinets, the button's top, the switch's knob at mid-travel.
-FIXTURE_ANCHORS = {"drawer": ("drawer", 0.10), "slider": ("slider", 0.11), "led": ("button", 0.05), "lightbulb": ("switch", 0.045)}
 
 
 def fixture_anchor(scene, task_name):
@@ -306,8 +277,7 @@ class Camera:
         f = self.image_size / (2 * math.tan(math.radians(self.fov_deg) / 2))  # the fov is vertical
         # TinyRenderer puts pixel centres at (column, row + 1) of the ideal pinhole centred on the image (measured
         # on a sphere's mask); a half-pixel shift of the centre makes pixel (row, col) cover [col, col+1) x [row, row+1).
-        c = self.image_size / 2
-        self.intrinsics = np.array([[f, 0, c + 0.5], [0, f, c - 0.5], [0, 0, 1.0]])
+        self.intrinsics = np.array([[f, 0, self.image_size / 2 + 0.5], [0, f, self.image_size / 2 - 0.5], [0, 0, 1.0]])
 
     def render(self, client, background, segmentation=False, pose=None):
         """(H, W, 3) uint8 rgb, `background` (rgb 0..1) where nothing is drawn; with `segmentation` also the (H, W)
@@ -324,21 +294,15 @@ class Camera:
         return (rgb, np.reshape(seg, size)) if segmentation else rgb
 
 
-# The hand camera (CALVIN's rgb_gripper, GR-1's), in the grasp point's frame (z along the fingers, y the way they close):
-# 8 cm beside the fingers, 6 cm behind the grasp point, looking 3 cm past it: fingertips at the bottom, the grasp in the centre.
-GRIPPER_CAMERA = dict(eye=(0.08, 0.0, -0.06), target=(0.0, 0.0, 0.03), up=(1.0, 0.0, 0.0), fov_deg=70.0, near=0.01)
-
-
 # 4. the environment -------------------------------------------------------------------------------------
 ARM_JOINTS, FINGER_JOINTS = list(range(7)), [9, 10]  # the Panda URDF's joint indices
 GRASP_LINK = 11                                     # panda_grasptarget: between the finger pads
 Q_DOWN = p.getQuaternionFromEuler([math.pi, 0, 0])  # gripper pointing down, fingers closing along y
 HOME_XYZ = (0.30, 0.0, 0.18)
 HOME_Q = [0.0, -0.2, 0.0, -2.3, 0.0, 2.1, math.pi / 4]
-
-
-def _quat_mul(a, b):
-    return p.multiplyTransforms([0, 0, 0], a, [0, 0, 0], b)[1]
+# The hand camera (CALVIN's rgb_gripper, GR-1's), in the grasp point's frame (z along the fingers, y the way they close):
+# 8 cm beside the fingers, 6 cm behind the grasp point, looking 3 cm past it: fingertips at the bottom, the grasp in the centre.
+GRIPPER_CAMERA = dict(eye=(0.08, 0.0, -0.06), target=(0.0, 0.0, 0.03), up=(1.0, 0.0, 0.0), fov_deg=70.0, near=0.01)
 
 
 class TabletopEnv:
@@ -354,7 +318,13 @@ class TabletopEnv:
         self.scene, self.image_size, self.gripper_size, self.layout = scene, image_size, gripper_size, SCENE_LAYOUTS[scene]
         self.client = p.connect(p.DIRECT)
         self.camera, self.gripper_camera = Camera(image_size), Camera(gripper_size, **GRIPPER_CAMERA)
-        self.urdf = low_poly_panda_urdf()
+        # A Panda URDF drawn with its collision meshes: ~100k triangles fewer for TinyRenderer. Written once.
+        root = os.path.join(pybullet_data.getDataPath(), "franka_panda")
+        self.urdf = os.path.join(tempfile.gettempdir(), f"dtp_panda_low_poly_{zlib.crc32(root.encode()):08x}.urdf")
+        if not os.path.exists(self.urdf):
+            text = pathlib.Path(root, "panda.urdf").read_text().replace("meshes/visual/", "meshes/collision/")
+            text = text.replace("package://", f"{root}/")
+            atomic_write(self.urdf, lambda tmp: pathlib.Path(tmp).write_text(text))
 
     def close(self):
         p.disconnect(self.client)
@@ -432,7 +402,8 @@ class TabletopEnv:
         # Relative actions are added to the measured pose, as in CALVIN.
         xyz, euler = self.grasp_pose()
         target = np.clip(xyz + a[:3] * POS_STEP_M, WORKSPACE_LOW, WORKSPACE_HIGH)
-        quat = _quat_mul(Q_DOWN, p.getQuaternionFromEuler(euler + a[3:6] * ROT_STEP_RAD))
+        turn = p.getQuaternionFromEuler(euler + a[3:6] * ROT_STEP_RAD)
+        quat = p.multiplyTransforms([0, 0, 0], Q_DOWN, [0, 0, 0], turn)[1]  # the turn is from pointing down
         self.gripper_cmd = a[6]
         self._hold_arm(self._ik(target, quat))
         for _ in range(SUBSTEPS):
@@ -441,8 +412,7 @@ class TabletopEnv:
         return self._obs(), 0.0, False, False, {}
 
     def _update_lights(self):
-        """The button toggles the LED once per press (it must come back up before the next toggle);
-        the bulb is lit while the switch is past half its travel."""
+        """A press of the button toggles the LED (once: it must rise between); the bulb is lit past half travel."""
         depth = p.getJointState(self.fixtures["button"], 0, physicsClientId=self.client)[0]
         if depth > BUTTON_TRIGGER and not self.button_down:
             self.led = 1 - self.led
@@ -456,7 +426,7 @@ class TabletopEnv:
     def grasp_pose(self):
         """(3,) world xyz of the grasp point (between the finger pads), (3,) its Euler angles from pointing down."""
         s = p.getLinkState(self.robot, GRASP_LINK, physicsClientId=self.client)
-        rel = _quat_mul(p.invertTransform([0, 0, 0], Q_DOWN)[1], s[5])
+        rel = p.multiplyTransforms([0, 0, 0], p.invertTransform([0, 0, 0], Q_DOWN)[1], [0, 0, 0], s[5])[1]
         return np.array(s[4]), np.array(p.getEulerFromQuaternion(rel))
 
     def _obs(self):
@@ -481,13 +451,12 @@ class TabletopEnv:
 
     def scene_state(self):
         """A snapshot for the oracle: fixture joint positions (m), led / lightbulb (0/1), block poses."""
-        joint = lambda name: p.getJointState(self.fixtures[name], 0, physicsClientId=self.client)[0]
+        joints = {name: p.getJointState(self.fixtures[name], 0, physicsClientId=self.client)[0] for name in FIXTURES}
         held, blocks = self.held_block(), {}
         for colour, body in self.blocks.items():
             pos, quat = p.getBasePositionAndOrientation(body, physicsClientId=self.client)
             blocks[colour] = {"pos": list(pos), "quat": list(quat), "grasped": held == colour}
-        return {"drawer": joint("drawer"), "slider": joint("slider"), "switch": joint("switch"),
-                "button": joint("button"), "led": self.led, "lightbulb": self.bulb, "blocks": blocks}
+        return joints | {"led": self.led, "lightbulb": self.bulb, "blocks": blocks}
 
 
 # 5. the scripted expert ---------------------------------------------------------------------------------
@@ -497,11 +466,9 @@ WAYPOINT_M = 0.004       # the expert counts a waypoint as reached within this d
 GRASP_HOLD = 2           # steps held after a grasp or release: fingers settle in one; a longer pause is unobservable
 OPEN, CLOSE = 1.0, -1.0
 # Where the grasp point, between the closed fingers, goes (m).
-FINGER_HALF_X = 0.0135   # the fingers' half thickness along x
-FINGER_HALF_Y = 0.025    # closed fingers' half width along y (AABB 0.030, which overstates by ~4 mm)
+FINGER_HALF_X, FINGER_HALF_Y = 0.0135, 0.025  # closed fingers' half extents in x, y (y's AABB, 0.030, is ~4 mm over)
 FINGER_TIP_BELOW = 0.009 # fingertips sit this far below the grasp point (measured on the button)
-PUSH_GAP = 0.015         # a handle's push starts with the fingers this far from it
-STOP_SHORT = 0.005       # and ends with its joint this far short of the limit
+PUSH_GAP, STOP_SHORT = 0.015, 0.005  # a handle is pushed from this far off it to this far short of its joint's limit
 HOOK_BEHIND = 0.0275     # to open the drawer the fingers go down behind its bar, halfway along the 5.5 cm posts
 BAR_BELOW = 0.005        # the fingers meet the drawer's bar this far below its centre
 POST_IN, POST_UP = 0.01, 0.005  # and the door's post this far from its centre towards its tip, and above it
@@ -532,8 +499,7 @@ class Expert:
         down = np.array([e[0], e[1], PUT_DOWN_Z])
         self.plan = [(down, CLOSE, 0), (down, OPEN, GRASP_HOLD)] if held else []
         self.plan.append((np.array([e[0], e[1], TRAVEL_Z]), OPEN if held else self.grip, 0))
-        self.looked = False  # the task's own waypoints are planned once the gripper is clear
-        self.i, self.waited = 0, 0
+        self.looked, self.i, self.waited = False, 0, 0  # the task's own waypoints are planned once the gripper is clear
 
     def act(self, obs):
         xyz, euler = self.env.grasp_pose()
@@ -556,8 +522,7 @@ class Expert:
         return np.concatenate([move, turn, [grip]]).astype(np.float32)
 
     def _approach_and_act(self, name, s):
-        """Where to descend to, and the waypoints that do the task from there. A handle is pushed from the side away
-        from where it goes, from PUSH_GAP short of it until its joint is STOP_SHORT of the limit it goes to."""
+        """Where to descend to, then the waypoints that do the task; a handle is pushed from the side it leaves."""
         L, far = self.env.layout, lambda fixture: FIXTURES[fixture].travel - STOP_SHORT   # near the upper limit
         if name.endswith("_drawer"):
             (half, _, _), (bar_x, _, bar_z), _ = FIXTURES["drawer"].handle
@@ -592,17 +557,12 @@ class Expert:
         if name.startswith("lift"):
             grasp = np.array([bx, by, GRASP_Z])
             return grasp, [(grasp, CLOSE, GRASP_HOLD), (np.array([bx, by, LIFT_Z]), CLOSE, 0)]
-        side = BLOCK_REACH + FINGER_HALF_Y
-        sign = 1.0 if name.endswith("left") else -1.0   # left is -y: start on the +y side
+        side, sign = BLOCK_REACH + FINGER_HALF_Y, 1.0 if name.endswith("left") else -1.0  # left is -y: from the +y side
         start, end = by + sign * (side + BLOCK_GAP), by - sign * (PUSH_DISTANCE - side)
         return (bx, start, PUSH_Z), [(np.array([bx, end, PUSH_Z]), CLOSE, 0)]
 
 
 # 6. the subtask loop, demonstrations --------------------------------------------------------------------
-DEMO_KEYS = ("format_version", "image_size", "gripper_size", "task_names", "rgb_static", "rgb_gripper", "state", "action",
-             "ee_xyz", "seg_start", "seg_end", "seg_task", "seg_instruction", "seg_scene", "seg_chain", "intrinsics", "extrinsics")
-
-
 def run_subtask(env, agent, task, instruction, obs, *, step_budget=STEP_BUDGET, record=None, follow_through=0):
     """Play one subtask: `agent` (reset(task, instruction), act(obs) -> action) acts until the oracle says success or the
     budget runs out, then `follow_through` steps more. record: None, or a dict of lists to which each step appends its
@@ -623,9 +583,8 @@ def run_subtask(env, agent, task, instruction, obs, *, step_budget=STEP_BUDGET, 
 
 
 def run_chain(env, chain, agent, *, seed, step_budget=STEP_BUDGET, record=None, follow_through=0):
-    """One chain with CALVIN's protocol: one reset into its initial state, then its subtasks with no reset between, the
-    oracle checked every step, stopping at the first failure. Phrasings are drawn from `seed`, so demonstrations and
-    evaluation ask alike. Returns one {"task", "instruction", "success", "steps"} dict per subtask attempted."""
+    """CALVIN's protocol: one reset into the chain's initial state, no reset between subtasks, a failure ends the chain;
+    phrasings from `seed` (evaluation asks as demonstrations do). -> [{"task", "instruction", "success", "steps"}]."""
     obs, _ = env.reset(seed=seed, options={"initial_state": chain.initial_state})
     rng, subtasks = np.random.default_rng(seed), []
     for task in chain.tasks:
@@ -638,9 +597,8 @@ def run_chain(env, chain, agent, *, seed, step_budget=STEP_BUDGET, record=None, 
 
 
 def play_chains(first, n_chains, scenes, image_size, gripper_size, seed, progress):
-    """The expert plays chains first..first+n_chains-1 (seeds seed + i, scene scenes[i % len(scenes)]) -> {key: array}:
-    the frames, then the segments (seg_ keys, frames counted from this block's first). A chain depends only on its seed,
-    so blocks played in separate processes join into what one process records (a test compares the two files)."""
+    """The expert plays chains first..first+n_chains-1 (seed seed + i, scene scenes[i % len(scenes)]) -> {key: array},
+    seg_ frames from this block's first. A chain depends only on its seed: blocks join into what one process plays."""
     frames = {k: [] for k in ("rgb_static", "rgb_gripper", "state", "action", "ee_xyz")}
     segs = {k: [] for k in ("start", "end", "task", "instruction", "scene", "chain")}
     envs = {s: TabletopEnv(s, image_size, gripper_size) for s in scenes}
@@ -669,9 +627,8 @@ def play_chains(first, n_chains, scenes, image_size, gripper_size, seed, progres
 
 
 def collect_demonstrations(path, *, n_chains, scenes=("A",), image_size=64, gripper_size=32, seed=0, progress=True, workers=None):
-    """The expert plays n_chains chains (seeds seed.., below EVAL_SEED_OFFSET) cycling through `scenes` (CALVIN's play
-    data); a segment is the steps to success and FOLLOW_THROUGH more, a failure drops the rest of its chain. `workers`
-    processes (default: one per core, >= 10 chains each) play blocks of chains, the same file for any number. -> path."""
+    """The expert's chains, seeds seed.. (below EVAL_SEED_OFFSET), `scenes` in turn: a segment is the steps to success
+    and FOLLOW_THROUGH more, a failure ends its chain. Any number of `workers` writes the same file. -> path"""
     if seed + n_chains > EVAL_SEED_OFFSET:
         raise ValueError("demonstration seeds must stay below EVAL_SEED_OFFSET (those are the evaluation chains)")
     workers = max(1, min(workers or min(os.cpu_count() or 1, n_chains // 10), n_chains))
@@ -705,8 +662,7 @@ def load_demonstrations(path):
         raise FileError(f"{path} is truncated, corrupt or not a demonstrations file ({type(e).__name__}); {again}") from None
     if version != FORMAT_VERSION:
         raise FileError(f"{path} has format version {version}, this sim.py writes {FORMAT_VERSION}: it is stale, {again}")
-    missing = [k for k in DEMO_KEYS if k not in data]
-    if missing:
+    if missing := [k for k in DEMO_KEYS if k not in data]:
         raise FileError(f"{path} lacks keys {missing}; {again}")
     T = len(data["rgb_static"])
     if {len(data[k]) for k in ("rgb_gripper", "state", "action", "ee_xyz")} != {T} or (len(data["seg_end"]) and data["seg_end"][-1] != T):
