@@ -5,12 +5,11 @@ DTM, `DTMConfig` and presets, the checkpoint reader and loader (`read_checkpoint
     python train.py --stage dtm          # collect demos if needed, train, evaluate -> runs/dtm.pt, runs/dtm_samples.png
 
 In:  the static-camera image o_t, the instruction l.   Out: p_{t:T}, N future end-effector points (normalised).
-  1. labels (III-C-1): end-effector world xyz --(intrinsics, extrinsics)--> pixels (u, v) --> p_{t:T} per frame, N
-     points, each with the end effector's height h (not in the paper)
-  2. encoders: image -> P patch tokens, instruction -> a token per word; WordGrounding -> the keypoint g of the thing
-     named, moved to the path's predicted end (not in the paper)
+  1. labels (III-C-1): end-effector world xyz --(intrinsics, extrinsics)--> pixels (u, v), height h --> p_{t:T}
+  2. encoders: image -> P patch tokens, instruction -> a token per word; WordGrounding -> the path's predicted end
   3. DDPM (III-C-2, Eq. (4)-(6)): noise schedule, forward noising, reverse step, K-step and DDIM samplers
-  4. the denoiser eps_theta(o_t, l, p^k, k) (or x_theta, predicting p^0): a causal transformer decoder over the N noisy points
+  4. the denoiser eps_theta(o_t, l, p^k, k) (or x_theta, predicting p^0): a causal transformer decoder over the N points
+Not in the paper: each point's height h; WordGrounding, the keypoint g of the thing named, moved to the path's end.
 
 Token layout of the denoiser (Diffusion Policy's TransformerForDiffusion, "causal diffusion decoding"):
 
@@ -75,8 +74,7 @@ def height_m(h):
 
 def make_labels(ee_xyz, seg_start, seg_end, intrinsics, extrinsics, image_size, n_points):
     """The labels p_{t:T} for every frame t: ee_xyz (T, 3) world xyz, seg_start, seg_end (S,) frame ranges [start, end) ->
-    ntraj (T, N, 3) float32 (plan_points), the frames t..end-1 resampled to N points on the frame index (first = t);
-    NaN outside every segment (sim.py has none)."""
+    ntraj (T, N, 3) float32 (plan_points): frames t..end-1 resampled to N points evenly in time; NaN outside them."""
     points = plan_points(ee_xyz, intrinsics, extrinsics, image_size)             # (T, 3)
     ntraj = np.full((len(ee_xyz), n_points, POINT_DIM), np.nan, np.float32)      # (T, N, 3)
     for start, end in zip(seg_start, seg_end):
@@ -95,8 +93,8 @@ def interpolate_path(path, index):
 
 # 2. attention and the transformer block; the instruction vocabulary, a text encoder and an image encoder ----
 class Attention(nn.Module):
-    """Multi-head attention of queries x (B, X, D) over a context (B, C, D) (the context is x for
-    self-attention). The one attention of the project: the text encoder, the denoiser and the policy use it."""
+    """Multi-head attention of queries x (B, X, D) over a context (B, C, D), x itself by default. The one attention
+    of the project: the text encoder, the denoiser and the policy use it."""
 
     def __init__(self, dim, heads):
         super().__init__()
@@ -131,9 +129,8 @@ class Block(nn.Module):
         return x + self.mlp(self.ln2(x))
 
 
-# The paper's frozen CLIP text encoder and MAE ViT are replaced by small encoders trained from scratch: no
-# pretrained weights can be downloaded; the paper's rows without pre-training (Table II). Separate modules,
-# so that policy.py reuses them and a pretrained encoder could be swapped in behind the same shapes.
+# The paper's frozen CLIP text encoder and MAE ViT are replaced by small encoders trained from scratch: no pretrained
+# weights can be downloaded (its rows without pre-training, Table II). Separate modules: policy.py reuses them.
 class Vocabulary:
     """Whitespace word vocabulary of the instructions (sim.py's instructions are lower-case words and spaces)."""
 
@@ -145,11 +142,11 @@ class Vocabulary:
         self.max_len = int(max_len)                                              # L: tokens per instruction
 
     @classmethod
-    def build(cls, instructions, max_len=None):
-        """Vocabulary of every word in `instructions`; max_len defaults to the longest instruction."""
+    def build(cls, instructions):
+        """Vocabulary of every word in `instructions`; max_len: the longest instruction."""
         tokenised = [text.split() for text in instructions]
         words = sorted({w for words in tokenised for w in words})
-        return cls([cls.PAD] + words, max_len or max(len(words) for words in tokenised))
+        return cls([cls.PAD] + words, max(len(words) for words in tokenised))
 
     def __len__(self):
         return len(self.words)
@@ -174,8 +171,7 @@ class TextEncoder(nn.Module):
     def __init__(self, *, vocab_size, dim, max_len, heads):
         super().__init__()
         self.word = nn.Embedding(vocab_size, dim)
-        self.pos = nn.Parameter(torch.zeros(1, max_len, dim))
-        nn.init.normal_(self.pos, std=0.02)
+        self.pos = nn.Parameter(0.02 * torch.randn(1, max_len, dim))
         self.layer = Block(dim, heads)
         self.norm = nn.LayerNorm(dim)
 
@@ -207,8 +203,7 @@ class ImageEncoder(nn.Module):
         self.convs = nn.Sequential(nn.Conv2d(3, 32, 4, stride=4), nn.ReLU(),      # (B, 32, H/4, W/4)
                                    nn.Conv2d(32, dim, 3, stride=2, padding=1))   # (B, D, H/8, W/8)
         self.n_patches = (image_size // 8) ** 2                                  # P
-        self.pos = nn.Parameter(torch.zeros(1, self.n_patches, dim))
-        nn.init.normal_(self.pos, std=0.02)
+        self.pos = nn.Parameter(0.02 * torch.randn(1, self.n_patches, dim))
         self.norm = nn.LayerNorm(dim)
 
     def forward(self, rgb):
@@ -313,17 +308,14 @@ class NoiseScheduler:
         return v.reshape(v.shape + (1,) * (like.dim() - v.dim()))
 
     def add_noise(self, x0, noise, k):
-        """Forward noising in closed form: x^k = sqrt(alpha-bar_k) x^0 + sqrt(1 - alpha-bar_k) eps.
-        x0, noise (B, ...); k (B,) long or an int. Returns x^k (B, ...)."""
+        """Forward noising: x^k = sqrt(abar_k) x^0 + sqrt(1 - abar_k) eps; x0, noise (B, ...), k (B,) or an int."""
         abar = self._per_sample(self.alphas_cumprod, k, x0)                        # (B, 1, ...)
         return abar.sqrt() * x0 + (1.0 - abar).sqrt() * noise
 
-    def step(self, eps, k, x_k, noise=None):
-        """One reverse step, Eq. (4)-(5): x^{k-1} = alpha (x^k - gamma eps_theta) + sigma z, z ~ N(0, I).
-        eps, x_k (B, ...); k (B,) long or an int; `noise` is z (drawn when None). Returns x^{k-1} (B, ...)."""
+    def step(self, eps, k, x_k, noise):
+        """Reverse step, Eq. (4)-(5): x^{k-1} = alpha (x^k - gamma eps) + sigma z; eps, x_k, noise z (B, ...)."""
         alpha, gamma, sigma = (self._per_sample(v, k, x_k) for v in (self.alpha, self.gamma, self.sigma))
-        z = torch.randn_like(x_k) if noise is None else noise
-        return alpha * (x_k - gamma * eps) + sigma * z                              # Eq. (4); sigma = 0 at k = 0
+        return alpha * (x_k - gamma * eps) + sigma * noise                          # Eq. (4); sigma = 0 at k = 0
 
     def clip_eps(self, eps, k, x_k):
         """Diffusion Policy's clip_sample in the eps form of Eq. (4): the eps whose x^0_hat = (x^k - sqrt(1 - abar_k)
@@ -410,8 +402,7 @@ class TrajectoryDenoiser(nn.Module):
 # While training, the end token is the label's last point p_T plus this much Gaussian noise (normalised units:
 # 0.03 = 1 px at 64 px), not the predicted end: fed its own prediction, the denoiser kept ignoring the token.
 END_NOISE = 0.03
-# The weight of `grounding_loss` in DiffusionTrajectoryModel.loss.
-GROUND_WEIGHT = 0.1
+GROUND_WEIGHT = 0.1  # the weight of `grounding_loss` in DiffusionTrajectoryModel.loss
 PREDICTIONS = ("epsilon", "sample")  # what the denoiser may output (DiffusionTrajectoryModel, DTMConfig.prediction)
 
 
@@ -436,26 +427,22 @@ class DiffusionTrajectoryModel(nn.Module):
 
     def condition(self, rgb, tokens, end=None, colour_rgb=None):
         """rgb (B, 3, H, W) in [0, 1], tokens (B, L), end (B, 3) or None -> cond (B, L + 1 + P, D) = [words, end, img], its
-        mask (B, L + 1 + P) (False at padding), `predict_end`'s end (B, 3) and heat map (B, H, W). The end token carries
+        mask (B, L + 1 + P) (False at padding), the predicted end (B, 3) and heat map (B, H, W). The end token carries
         `end` if given (training), else the prediction. A token per word: pooled, "lift the red/blue block" came out alike."""
         words, keep = self.text_encoder.words(tokens)                              # (B, L, D), (B, L)
         img = self.image_encoder(rgb)                                               # (B, P, D)
-        predicted, heat = self.predict_end(rgb, tokens, words, keep, colour_rgb)
+        # where the path ends: WordGrounding's g, moved by end_offset of the instruction's mean word, + the height
+        g, heat = self.grounding(rgb, tokens, colour_rgb)                           # (B, 2), (B, H, W)
+        predicted = F.pad(g, (0, 1)) + self.end_offset(self.text_encoder.mean(words, keep))  # (B, 3)
         token = predicted if end is None else end                                   # training: the label's end
         cond = torch.cat([words, self.ground_in(token)[:, None], img], 1)           # (B, L + 1 + P, D)
         return cond, torch.cat([keep, keep.new_ones(len(rgb), 1 + img.shape[1])], 1), predicted, heat
 
-    def predict_end(self, rgb, tokens, words, keep, colour_rgb=None):
-        """Where the path ends (B, 3): WordGrounding's g (B, 2), then end_offset of the instruction's mean word
-        (`words`, `keep` from text_encoder.words) moves it and gives the height; and the heat map (B, H, W)."""
-        g, heat = self.grounding(rgb, tokens, colour_rgb)                           # (B, 2), (B, H, W)
-        return F.pad(g, (0, 1)) + self.end_offset(self.text_encoder.mean(words, keep)), heat  # (B, 3)
-
     def loss(self, rgb, tokens, ntraj, named=None, colour_rgb=None):
-        """rgb (B, 3, H, W), tokens (B, L), ntraj (B, N, 3) labels, named and colour_rgb as `end_loss`, `condition` -> a
-        scalar. Eq. (6) ("epsilon"): L_DTM = MSE(eps_k, eps_theta(o_t, l, p^k, k)), p^k the label noised to a random step k.
-        "sample" regresses MSE(p^0, x_theta(...)), Eq. (6) weighted by the SNR: lower held-out error, as eps-MSE weights
-        least the noisiest steps, where image and instruction decide the path. + `end_loss` (not in the paper)."""
+        """rgb (B, 3, H, W), tokens (B, L), ntraj (B, N, 3) labels, named (B, H, W) bool or None (`grounding_loss`),
+        colour_rgb as `condition` -> a scalar. Eq. (6) ("epsilon"): L_DTM = MSE(eps_k, eps_theta(o_t, l, p^k, k)), p^k
+        the label noised to a random step k. "sample" regresses MSE(p^0, x_theta(...)), Eq. (6) weighted by the SNR:
+        lower held-out error, as eps-MSE weights least the noisiest steps, where image and words decide the path."""
         k = torch.randint(0, self.scheduler.K, (len(ntraj),), device=ntraj.device)  # (B,)
         eps = torch.randn_like(ntraj)                                               # (B, N, 3)
         nx_k = self.scheduler.add_noise(ntraj, eps, k)                              # (B, N, 3)
@@ -463,13 +450,10 @@ class DiffusionTrajectoryModel(nn.Module):
         end = ntraj[:, -1] + END_NOISE * torch.randn_like(ntraj[:, -1])           # (B, 3) the label's end, jittered
         cond, cond_mask, predicted, heat = self.condition(rgb, tokens, end=end, colour_rgb=colour_rgb)
         eps_term = F.mse_loss(self.denoiser(nx_k, k, cond, cond_mask), target)
-        return eps_term + self.end_loss(predicted, heat, ntraj[:, -1], named)
-
-    @staticmethod
-    def end_loss(predicted, heat, end, named=None):
-        """MSE(end_hat, p_T), predicted and end (B, 3), + GROUND_WEIGHT * `grounding_loss(heat, named)` if named is given."""
-        loss = F.mse_loss(predicted, end)
-        return loss if named is None else loss + GROUND_WEIGHT * grounding_loss(heat, named)
+        end_term = F.mse_loss(predicted, ntraj[:, -1])                              # not in the paper: MSE(end, p_T)
+        if named is not None:
+            end_term = end_term + GROUND_WEIGHT * grounding_loss(heat, named)
+        return eps_term + end_term
 
     def predict_eps(self, nx_k, k, cond, cond_mask):
         """eps_theta(o_t, l, p^k, k) for one reverse step at the int index k, clipped (NoiseScheduler.clip_eps).
@@ -486,11 +470,10 @@ class DiffusionTrajectoryModel(nn.Module):
         if start is not None and tuple(start.shape) != (len(rgb), POINT_DIM):
             raise ValueError(f"start must be (B, {POINT_DIM}) = ({len(rgb)}, {POINT_DIM}) normalised points, "
                              f"got {tuple(start.shape)}")
-        # inference_mode skips autograd bookkeeping; the clone outside it is an ordinary tensor callers may modify
-        with torch.inference_mode():
-            nx = self._reverse_process(rgb, tokens, method, steps, generator, start)  # (B, N, 3)
-        return nx.clone()
+        # cloned outside inference_mode: an ordinary tensor, which callers may modify
+        return self._reverse_process(rgb, tokens, method, steps, generator, start).clone()  # (B, N, 3)
 
+    @torch.inference_mode()  # no autograd bookkeeping
     def _reverse_process(self, rgb, tokens, method, steps, generator, start=None):
         cond, cond_mask, _, _ = self.condition(rgb, tokens)                         # (B, L + 1 + P, D), (B, L + 1 + P)
         B, sched = len(rgb), self.scheduler
@@ -507,23 +490,21 @@ class DiffusionTrajectoryModel(nn.Module):
         if method == "ddpm":
             if steps not in (None, sched.K):
                 raise ValueError(f"DDPM sampling runs all K={sched.K} steps; got steps={steps} (use method='ddim')")
-            nx = inpaint(nx, sched.K - 1)
-            for k in reversed(range(sched.K)):
-                # 2. predict the noise in p^k, 3. remove it and add sigma z (Eq. (5))
-                eps = self.predict_eps(nx, k, cond, cond_mask)
-                z = torch.randn(nx.shape, generator=generator, device=rgb.device)
-                nx = inpaint(sched.step(eps, k, nx, noise=z), k - 1)
+            timesteps = list(reversed(range(sched.K)))
         elif method == "ddim":
             if steps is None:
                 raise ValueError("DDIM sampling needs its number of steps (DTMConfig.ddim_steps)")
             timesteps = sched.ddim_timesteps(steps)
-            nx = inpaint(nx, timesteps[0])
-            for k, k_prev in zip(timesteps, timesteps[1:] + [-1]):
-                # 2. predict the noise in p^k, 3. jump deterministically to p^{k_prev}
-                eps = self.predict_eps(nx, k, cond, cond_mask)
-                nx = inpaint(sched.ddim_step(eps, k, k_prev, nx), k_prev)
         else:
             raise ValueError(f"unknown sampling method {method!r}; use 'ddim' or 'ddpm'")
+        nx = inpaint(nx, timesteps[0])
+        for k, k_prev in zip(timesteps, timesteps[1:] + [-1]):
+            eps = self.predict_eps(nx, k, cond, cond_mask)                          # 2. predict the noise in p^k
+            if method == "ddpm":  # 3. remove it and add sigma z (Eq. (5))
+                nx = sched.step(eps, k, nx, noise=torch.randn(nx.shape, generator=generator, device=rgb.device))
+            else:  # 3. jump deterministically to p^{k_prev}
+                nx = sched.ddim_step(eps, k, k_prev, nx)
+            nx = inpaint(nx, k_prev)
         return nx.clamp(-1.0, 1.0)                                                   # labels live in [-1, 1]
 
 
@@ -594,8 +575,7 @@ def pick_device(name="auto"):
 
 
 def read_checkpoint(path, kind, retrain):
-    """The dict of a torch checkpoint whose "format" is `kind`; any other file is a one-line FileError
-    that names it and says how to make a new one (`retrain`, a command)."""
+    """The dict of a torch checkpoint whose "format" is `kind`; else a one-line FileError naming it and `retrain`."""
     if not os.path.exists(path):
         raise FileError(f"no checkpoint at {path}; train one with: {retrain}")
     try:

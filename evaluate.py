@@ -30,6 +30,7 @@ import sim  # noqa: E402
 from policy import PolicyRunner, load_policy  # noqa: E402
 
 RUNS = "runs"
+GIF_EVERY, GIF_SIDE = 2, 256  # --gif: every 2nd control step (10 fps); each camera drawn 256 px wide
 
 
 # 1. the metric --------------------------------------------------------------------------------
@@ -60,12 +61,8 @@ class PolicyAgent:
     def reset(self, task, instruction):
         self.runner.reset(instruction)
         self.instruction, self.t, self.ntraj, self.follower = instruction, 0, None, None
+        self.plan = None  # the latest plan p_{0:T} (N, 3) as the planner made it; None before one is made
         self.n_subtasks += 1
-
-    @property
-    def plan(self):
-        """The latest plan p_{0:T} (N, 3) as the planner made it; None without a planner or before the first step."""
-        return None if self.follower is None else self.follower.plan
 
     def gripper_point(self, obs):
         """p_t: the grasp point obs["state"][:3] as a label's point (dtm.plan_points): its pixel and height (3,)."""
@@ -76,10 +73,10 @@ class PolicyAgent:
         if self.planner is not None:
             p_t = self.gripper_point(obs)  # (3,)
             if self.t == 0 or (self.replan > 0 and self.t % self.replan == 0):
-                plan = self.planner(obs["rgb_static"], self.instruction, p_t, self.n_subtasks)  # (N, 3)
-                self.follower = PlanFollower(plan)
+                self.plan = self.planner(obs["rgb_static"], self.instruction, p_t, self.n_subtasks)  # (N, 3)
+                self.follower = PlanFollower(self.plan)
                 if self.t == 0 and len(self.generated) < PICTURED_PLANS:
-                    self.generated.append((obs["rgb_static"], self.instruction, plan))
+                    self.generated.append((obs["rgb_static"], self.instruction, self.plan))
             self.ntraj = self.follower.step(p_t, obs["state"][6])  # (N, 3)
         self.t += 1
         return self.runner.act(obs["rgb_static"], obs["rgb_gripper"], obs["state"], traj=self.ntraj)
@@ -152,16 +149,19 @@ def evaluate_chains(env, agent, *, n_chains, gif_path=None, offset=sim.EVAL_SEED
     chain; with gif_path the chain that went furthest (the first, on ties) as a GIF (`Film`). -> summarise's dict."""
     if n_chains < 1:
         raise ValueError(f"--chains must be >= 1, got {n_chains}")
-    chains, film, best, t0 = [], Film(agent) if gif_path else None, (-1, []), time.time()
+    chains, best, t0 = [], (-1, []), time.time()
     for i in range(n_chains):
-        chains.append(play_chain(env, film.start() if film else agent, offset + i))
+        film = Film(agent) if gif_path else None
+        chains.append(play_chain(env, film or agent, offset + i))
         if film and chains[-1]["n_done"] > best[0]:
             best = chains[-1]["n_done"], film.frames
         eta = (time.time() - t0) / (i + 1) * (n_chains - i - 1)
         print(f"chain {i + 1}/{n_chains}: {chains[-1]['n_done']}/5 done  (running Avg. Len. "
               f"{np.mean([c['n_done'] for c in chains]):.2f}, ETA {eta:.0f} s)", flush=True)
-    if film:
-        save_gif([film_frame(*frame) for frame in best[1][::GIF_EVERY]], gif_path)
+    if best[1]:  # every GIF_EVERY-th step, so that it plays at the control rate; looping
+        images = [film_frame(*frame) for frame in best[1][::GIF_EVERY]]
+        sim.atomic_write(gif_path, lambda tmp: images[0].save(tmp, save_all=True, append_images=images[1:], loop=0,
+                                                              duration=1000 * GIF_EVERY // sim.CONTROL_HZ))
     return summarise(chains, seconds=time.time() - t0, scene=env.scene, step_budget=sim.STEP_BUDGET)
 
 
@@ -173,15 +173,11 @@ def play_chain(env, agent, seed):
 
 
 class Film:
-    """--gif: wraps an agent and keeps, for every step of the chain under way, what film_frame draws: both cameras,
-    the p_{t:T} the policy is fed (none for the baseline and the expert) and the subtask's instruction."""
+    """--gif: wraps an agent for one chain and keeps, for every step, what film_frame draws: both cameras, the p_{t:T}
+    the policy is fed (none for the baseline and the expert) and the subtask's instruction."""
 
     def __init__(self, agent):
-        self.agent = agent
-
-    def start(self):
-        self.frames, self.n = [], 0
-        return self
+        self.agent, self.frames, self.n = agent, [], 0
 
     def reset(self, task, instruction):
         self.agent.reset(task, instruction)
@@ -192,9 +188,6 @@ class Film:
         ntraj = getattr(self.agent, "ntraj", None)
         self.frames.append((obs["rgb_static"], obs["rgb_gripper"], ntraj, f"{self.n}/5: {self.instruction}"))
         return action
-
-
-GIF_EVERY, GIF_SIDE = 2, 256  # every 2nd control step (10 fps); each camera drawn 256 px wide
 
 
 def film_frame(static, gripper, ntraj, caption):
@@ -234,25 +227,14 @@ def summarise(chains, **extra):
 
 
 # 4. reporting ------------------------------------------------------------------------------------
-def format_table(rows):
-    """rows: {name: results}. Returns the paper's table as text: SR@1..5 (tasks completed in a row), Avg. Len."""
-    head = f"{'':<12} | {'1':>5} {'2':>5} {'3':>5} {'4':>5} {'5':>5} | Avg. Len.\n{'-' * 13}+{'-' * 31}+{'-' * 10}"
-    return "\n".join([head] + [f"{name:<12} | {' '.join(f'{x:5.3f}' for x in r['success_rates'])} | {r['avg_len']:.2f}"
-                               for name, r in rows.items()])
-
-
 def print_results(results, name="policy"):
-    """Print evaluate_chains' results: the table, then the success per category and per task."""
+    """Print evaluate_chains' results: the paper's table (SR@1..5, Avg. Len.), then success per category and task."""
     print(f"\n{results['n_chains']} chains, scene {results['scene']}, {results['seconds']:.0f} s")
-    print(format_table({name: results}))
-    print_success(results["per_category"], "per category (attempted subtasks only)")
-    print_success(results["per_task"], "per task")
-
-
-def print_success(table, title):
-    """table: one of success_table's; prints `title`, then successes/attempts and rate, one line per name."""
-    print("\n".join([f"\n{title}:"] + [f"  {name:<28} {e['successes']:>4}/{e['attempts']:<4} {e['rate']:6.1%}"
-                                       for name, e in table.items()]))
+    print(f"{'':<12} | {'1':>5} {'2':>5} {'3':>5} {'4':>5} {'5':>5} | Avg. Len.\n{'-' * 13}+{'-' * 31}+{'-' * 10}")
+    print(f"{name:<12} | {' '.join(f'{x:5.3f}' for x in results['success_rates'])} | {results['avg_len']:.2f}")
+    for key, title in (("per_category", "per category (attempted subtasks only)"), ("per_task", "per task")):
+        print("\n".join([f"\n{title}:"] + [f"  {row:<28} {e['successes']:>4}/{e['attempts']:<4} {e['rate']:6.1%}"
+                                           for row, e in results[key].items()]))
 
 
 def write_json(results, path):
@@ -297,13 +279,6 @@ def plot_generated(generated, path):
         ax.set_title(instruction, fontsize=7)
     save_figure(fig, path)
     return path
-
-
-def save_gif(images, path):
-    """PIL images -> a GIF at `path` that plays at the control rate over GIF_EVERY, looping."""
-    if images:
-        sim.atomic_write(path, lambda tmp: images[0].save(tmp, save_all=True, append_images=images[1:], loop=0,
-                                                          duration=1000 * GIF_EVERY // sim.CONTROL_HZ))
 
 
 # 5. command line ---------------------------------------------------------------------------------

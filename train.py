@@ -18,7 +18,6 @@ import os
 import time
 
 import matplotlib
-
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
@@ -27,6 +26,8 @@ import torch  # noqa: E402
 import dtm  # noqa: E402
 import sim  # noqa: E402
 from policy import BASELINE_RECIPE, BASELINE_STEPS, PRESETS, DTPPolicy, PolicyConfig, make_checkpoint, policy_loss  # noqa: E402
+
+RESUME_FORMAT = "dtp-resume-1"  # runs/<stage>_resume.pt: a run's whole training state, for --resume
 
 
 # ---- shared helpers ----
@@ -42,9 +43,6 @@ def check_finite(step, terms):
         losses = ", ".join(f"{k} {v:.4g}" for k, v in values.items())
         raise SystemExit(f"error: non-finite loss at step {step} ({losses}); no checkpoint was written by this run: "
                          f"check the data, or lower --lr")
-
-
-RESUME_FORMAT = "dtp-resume-1"  # runs/<stage>_resume.pt: a run's whole training state, for --resume
 
 
 def save_training_state(path, config, step, parts, generator):
@@ -73,8 +71,7 @@ def load_training_state(path, config, parts, generator, command):
 
 
 def apply_overrides(config, overrides, fixed=()):
-    """Apply `--key=value` strings to a config dataclass, type-checked; unknown keys, and the `fixed` ones (set by
-    the stage itself), raise SystemExit."""
+    """Apply `--key=value` strings to a config dataclass, type-checked; unknown and `fixed` keys raise SystemExit."""
     names, changes = {f.name for f in dataclasses.fields(config)}, {}
     for item in overrides:
         if not item.startswith("--") or "=" not in item:
@@ -120,19 +117,21 @@ def load_or_collect_demos(path, *, n_chains, scenes, image_size, gripper_size, s
 
 
 def dtm_errors(model, rgb, tokens, ntraj, *, method, steps, seed, chunk=256, inpaint=False):
-    """ADE (mean over the N points) and FDE (last point) in pixels of the DTM's samples: rgb (F, 3, I, I), tokens (F, L),
-    ntraj (F, N, 3) -> ((ADE, FDE), samples (F, N, 3)). inpaint: give the sampler the true p_t (the robot state's)."""
+    """`trajectory_errors` of the DTM's samples: rgb (F, 3, I, I), tokens (F, L), ntraj (F, N, 3) -> ((ADE, FDE, height
+    cm), samples (F, N, 3)). inpaint: give the sampler the true p_t (the robot state's)."""
     generator = torch.Generator(device=rgb.device).manual_seed(seed)
     samples = torch.cat([model.sample(rgb[i:i + chunk], tokens[i:i + chunk], method=method, steps=steps,
                                       generator=generator, start=ntraj[i:i + chunk, 0] if inpaint else None)
                          for i in range(0, len(rgb), chunk)])  # (F, N, 3)
-    return pixel_errors(dtm.denormalise_pixels(samples, model.image_size), dtm.denormalise_pixels(ntraj, model.image_size)), samples
+    return trajectory_errors(samples, ntraj, model.image_size), samples
 
 
-def pixel_errors(uv, uv_true):
-    """(ADE, FDE) in pixels of trajectories uv (F, N, 2) against uv_true (F, N, 2) (the points' pixels only)."""
+def trajectory_errors(ntraj, ntraj_true, image_size):
+    """ADE (mean over the N points), FDE (last point) in pixels and mean height error in cm of ntraj against labels."""
+    uv, uv_true = dtm.denormalise_pixels(ntraj, image_size), dtm.denormalise_pixels(ntraj_true, image_size)  # (F, N, 2)
     dist = (uv - uv_true).norm(dim=-1)  # (F, N)
-    return dist.mean().item(), dist[:, -1].mean().item()
+    cm = (dtm.height_m(ntraj[..., 2]) - dtm.height_m(ntraj_true[..., 2])).abs().mean() * 100
+    return dist.mean().item(), dist[:, -1].mean().item(), cm.item()
 
 
 def save_trajectory_grid(path, rgb, titles, ntraj, samples, suptitle, heat=None, ends=None):
@@ -162,27 +161,19 @@ def save_trajectory_grid(path, rgb, titles, ntraj, samples, suptitle, heat=None,
     plt.close(fig)
 
 
-def height_error(ntraj, ntraj_true):
-    """The mean distance in cm between the heights h of trajectories (F, N, 3) and of the labels (F, N, 3)."""
-    return ((dtm.height_m(ntraj[..., 2]) - dtm.height_m(ntraj_true[..., 2])).abs().mean() * 100).item()
-
-
 def dtm_table(model, rgb, tokens, ntraj, task_mean, *, ddim_steps, seed):
     """Print and return {name: {"ade_px", "fde_px", "height_cm"}} of DDPM-K and DDIM samples on held-out frames, and of
     two baselines: task_mean (F, N, 3), each frame's task's mean training path, and a line from p_t to its end."""
     rows = []
     for method, steps, inpaint in (("ddpm", None, False), ("ddim", ddim_steps, False), ("ddim", ddim_steps, True)):
         t0 = time.time()
-        (ade, fde), samples = dtm_errors(model, rgb, tokens, ntraj, method=method, steps=steps, seed=seed, inpaint=inpaint)
+        errors, _ = dtm_errors(model, rgb, tokens, ntraj, method=method, steps=steps, seed=seed, inpaint=inpaint)
         name = f"DTM, DDPM-{model.scheduler.K}" if method == "ddpm" else f"DTM, DDIM-{steps}"
-        rows.append((name + (", p_t inpainted" if inpaint else ""), ade, fde, height_error(samples, ntraj),
-                     (time.time() - t0) / len(rgb) * 1000))
+        rows.append((name + (", p_t inpainted" if inpaint else ""), *errors, (time.time() - t0) / len(rgb) * 1000))
     start, end = ntraj[:, :1], task_mean[:, -1:]  # (F, 1, 3) each
     line = start + torch.linspace(0.0, 1.0, ntraj.shape[1], device=ntraj.device)[None, :, None] * (end - start)  # (F, N, 3)
-    uv_true = dtm.denormalise_pixels(ntraj, model.image_size)  # (F, N, 2)
     for name, guess in (("mean training trajectory of the task", task_mean), ("straight line to the task's mean end", line)):
-        rows.append((name, *pixel_errors(dtm.denormalise_pixels(guess, model.image_size), uv_true),
-                     height_error(guess, ntraj), None))
+        rows.append((name, *trajectory_errors(guess, ntraj, model.image_size), None))
     print(f"{'method':40s} {'ADE px':>7s} {'FDE px':>7s} {'height cm':>10s} {'ms/frame':>9s}")
     for name, ade, fde, cm, ms in rows:
         print(f"{name:40s} {ade:7.2f} {fde:7.2f} {cm:10.2f} " + (f"{ms:9.1f}" if ms is not None else ""))
@@ -229,18 +220,9 @@ def repaint_table(rgb, table, paint):
     return torch.where(is_table, paint.view(-1, 3, 1, 1).expand_as(rgb), rgb)
 
 
-def dtm_vocabulary(demos):
-    """The DTM's Vocabulary: every word of the demonstrations' instructions and of every phrasing sim.py can ask."""
-    return dtm.Vocabulary.build([str(s) for s in demos["seg_instruction"]] +
-                                [text for task in sim.TASKS.values() for text in task.instructions])
-
-
-FIXTURE_RADIUS_PX = 2.0  # of the disc `fixture_masks` names around a fixture's anchor (about 13 pixels at 64 px)
-
-
-def fixture_masks(seg_scene, seg_task, task_names, intrinsics, extrinsics, image_size, radius=FIXTURE_RADIUS_PX):
-    """What a fixture task names, for `dtm.grounding_loss`: per segment (S, I, I) bool, the pixels within `radius` of its
-    projected sim.fixture_anchor, none for a block task. seg_scene, seg_task (S,) (indices into task_names)."""
+def fixture_masks(seg_scene, seg_task, task_names, intrinsics, extrinsics, image_size, radius=2.0):
+    """What a fixture task names, for `dtm.grounding_loss`: per segment (S, I, I) bool, the pixels within `radius` px of
+    its projected sim.fixture_anchor (about 13 pixels at 64 px), none for a block task. seg_task indexes task_names."""
     centres = np.arange(image_size) + 0.5
     v, u = np.meshgrid(centres, centres, indexing="ij")                    # (I, I) each: pixel centres
     masks = np.zeros((len(seg_scene), image_size, image_size), bool)
@@ -289,7 +271,9 @@ def prepare_dtm_data(demos, config, device):
         raise SystemExit(f"error: the demonstrations hold {len(chains)} chain(s); need >= 2 to hold some out (raise --n_chains)")
     val_chains = chains[-max(1, round(config.val_fraction * len(chains))):]  # the last chains: never trained on
     is_val = np.isin(demos["seg_chain"][frame_seg], val_chains)  # (T,)
-    vocab = dtm_vocabulary(demos)
+    # every word of the demonstrations' instructions and of every phrasing sim.py can ask
+    vocab = dtm.Vocabulary.build([str(s) for s in demos["seg_instruction"]] +
+                                 [text for task in sim.TASKS.values() for text in task.instructions])
     colours = torch.tensor([rgba[:3] for rgba in sim.BLOCK_COLOURS.values()])  # (C, 3)
     ntraj = dtm.make_labels(demos["ee_xyz"], seg_start, seg_end, demos["intrinsics"], demos["extrinsics"],
                             config.image_size, config.n_points)  # (T, N, 3)
@@ -401,7 +385,6 @@ def train_dtm(preset, overrides, device, resume=False):
     config = apply_overrides(dtm.DTMConfig(**dtm.DTM_PRESETS[preset]), overrides)
     print(f"stage 1 (DTM), preset {preset!r}, device {device}: {config}")
     torch.manual_seed(config.seed)
-
     # 1. data: demonstrations -> labels p_{t:T} per frame, split by chain
     path = config.data or os.path.join("data", f"demos_{preset}.npz")
     demos = load_or_collect_demos(path, n_chains=config.n_chains, scenes=config.scenes, image_size=config.image_size,
@@ -410,11 +393,9 @@ def train_dtm(preset, overrides, device, resume=False):
     vocab, train_idx = data["vocab"], data["train"]
     print(f"data: {path}: {len(data['rgb'])} frames, {len(demos['seg_start'])} segments, {len(np.unique(demos['seg_chain']))} "
           f"chains; train {len(train_idx)} samples ({np.sum(train_idx >= len(data['rgb']))} of them handovers), "
-          f"held out {len(data['val'])} frames of {len(data['val_chains'])} chains; "
-          f"vocabulary {len(vocab)} words")
+          f"held out {len(data['val'])} frames of {len(data['val_chains'])} chains; vocabulary {len(vocab)} words")
     save_label_figure(demos, data, config)
     val_pick, eval_pick, task_mean, left_out = held_out_frames(demos, data, config)
-
     # 2. model, its weights' moving average and a warm-up + cosine learning-rate schedule
     model, ema_model, optimiser, schedule = build_dtm(config, vocab, device)
     # 3. train: Eq. (6) on random training frames; the whole training state is saved every save_every steps
@@ -431,27 +412,22 @@ def train_dtm(preset, overrides, device, resume=False):
             print(f"step {step:5d}/{config.steps}  loss {np.mean(losses[-config.log_every:]):.4f}  "
                   f"{ms:.0f} ms/step  ETA {ms * (config.steps - step) / 1000:.0f} s", flush=True)
         if step % config.val_every == 0 or step == config.steps:
-            (ade, fde), _ = dtm_errors(ema_model, *dtm_batch(data, val_pick), method="ddim", steps=config.ddim_steps,
-                                       seed=config.seed)
+            (ade, fde, _), _ = dtm_errors(ema_model, *dtm_batch(data, val_pick), method="ddim",
+                                          steps=config.ddim_steps, seed=config.seed)
             print(f"  validation ({len(val_pick)} held-out frames, DDIM-{config.ddim_steps}): ADE {ade:.2f} px  FDE {fde:.2f} px",
                   flush=True)
         if step % config.save_every == 0 and step < config.steps:
             save_training_state(resume_path, config, step, parts, generator)
-
     # 4. evaluate on held-out frames: DDPM-K and DDIM against two baselines that know the task
     print(f"\nheld-out frames: {len(eval_pick)} from {len(data['val_chains'])} chains never trained on, errors in pixels of "
           f"the {config.image_size} x {config.image_size} image" +
           (f" ({left_out} frames of tasks absent from training left out)" if left_out else ""))
-    metrics = {}
-    if len(eval_pick):
-        metrics = dtm_table(ema_model, *dtm_batch(data, eval_pick), torch.from_numpy(task_mean).to(device),
-                            ddim_steps=config.ddim_steps, seed=config.seed)
-
+    metrics = dtm_table(ema_model, *dtm_batch(data, eval_pick), torch.from_numpy(task_mean).to(device),
+                        ddim_steps=config.ddim_steps, seed=config.seed) if len(eval_pick) else {}
     # 5. save the checkpoint (everything load_dtm needs) and the picture: three noise seeds per held-out frame
     save_checkpoint({"format": dtm.CHECKPOINT_FORMAT, "config": dataclasses.asdict(config),
-                     "model_kwargs": dtm_model_kwargs(config, vocab),
-                     "model": ema_model.state_dict(), "vocab": vocab.to_dict(), "data": path, "metrics": metrics},
-                    os.path.join("runs", "dtm.pt"))
+                     "model_kwargs": dtm_model_kwargs(config, vocab), "model": ema_model.state_dict(),
+                     "vocab": vocab.to_dict(), "data": path, "metrics": metrics}, os.path.join("runs", "dtm.pt"))
     save_sample_figure(ema_model, demos, data, config)
     print(f"saved runs/dtm.pt, runs/dtm_labels.png and runs/dtm_samples.png ({time.time() - t0:.0f} s since training started)")
     return metrics
@@ -461,8 +437,7 @@ def train_dtm(preset, overrides, device, resume=False):
 def prepare_policy_data(demos, policy, vocab, device):
     """The demonstrations as torch tensors, once: patches (T, P, image_dim) float16, the frozen image encoder's tokens;
     hand (T, 3, G, G) uint8, the gripper camera's frames; state, action (T, 7); ntraj (T, N, 3) the labels p_{t:T};
-    video (T, 3, V, V) uint8, the frames area-averaged;
-    tokens (T, L) of each frame's instruction; start, end and chain (T,) of each frame's segment."""
+    video (T, 3, V, V) uint8, the frames area-averaged; tokens (T, L) of the instructions; start, end, chain (T,)."""
     config = policy.config
     ntraj = dtm.make_labels(demos["ee_xyz"], demos["seg_start"], demos["seg_end"], demos["intrinsics"],
                             demos["extrinsics"], int(demos["image_size"]), n_points=config.n_points)  # (T, N, 3)
