@@ -61,8 +61,11 @@ class PolicyAgent:
     def reset(self, task, instruction):
         self.runner.reset(instruction)
         self.instruction, self.t, self.ntraj, self.follower = instruction, 0, None, None
-        self.plan = None  # the latest plan p_{0:T} (N, 3) as the planner made it; None before one is made
         self.n_subtasks += 1
+
+    @property
+    def plan(self):  # the latest plan p_{0:T} (N, 3), which its PlanFollower holds; None before one is made
+        return None if self.follower is None else self.follower.plan
 
     def gripper_point(self, obs):
         """p_t: the grasp point obs["state"][:3] as a label's point (dtm.plan_points): its pixel and height (3,)."""
@@ -73,8 +76,7 @@ class PolicyAgent:
         if self.planner is not None:
             p_t = self.gripper_point(obs)  # (3,)
             if self.t == 0 or (self.replan > 0 and self.t % self.replan == 0):
-                self.plan = self.planner(obs["rgb_static"], self.instruction, p_t, self.n_subtasks)  # (N, 3)
-                self.follower = PlanFollower(self.plan)
+                self.follower = PlanFollower(self.planner(obs["rgb_static"], self.instruction, p_t, self.n_subtasks))
                 if self.t == 0 and len(self.generated) < PICTURED_PLANS:
                     self.generated.append((obs["rgb_static"], self.instruction, self.plan))
             self.ntraj = self.follower.step(p_t, obs["state"][6])  # (N, 3)
