@@ -1637,3 +1637,29 @@ def test_the_readme_table_is_the_table_command_on_docs_results():
     files = sorted(glob.glob(os.path.join(here, "docs", "results", "tiny_*.json"))) + \
         sorted(glob.glob(os.path.join(here, "docs", "results", "expert_*.json")))
     assert shown == table2.results_table(table2.load_results(files)), "rebuild the README's table from docs/results/"
+
+
+def test_shift_with_labels_moves_the_label_with_the_renderers_pixels():
+    """train.shift_with_labels on PyBullet's segmentation of a small sphere: after the shift the sphere's centroid is
+    still at its label's pixel (within half a pixel), the named mask moved alike, the heights unchanged."""
+    import train
+    camera = sim.Camera(64)
+    client = pybullet.connect(pybullet.DIRECT)
+    vis = pybullet.createVisualShape(pybullet.GEOM_SPHERE, radius=0.04, physicsClientId=client)
+    ball = pybullet.createMultiBody(0, -1, vis, [0, 0, 0], physicsClientId=client)
+    rng, generator = np.random.default_rng(0), torch.Generator().manual_seed(0)
+    for _ in range(8):
+        xyz = rng.uniform([0.4, -0.2, 0.0], [0.65, 0.2, 0.2])  # central: a 4 px shift keeps it in view
+        pybullet.resetBasePositionAndOrientation(ball, xyz, [0, 0, 0, 1], physicsClientId=client)
+        _, seg = camera.render(client, (0, 0, 0), segmentation=True)
+        mask = torch.from_numpy(seg == ball)[None]                                   # (1, 64, 64)
+        rgb = mask[:, None].float().expand(1, 3, 64, 64)
+        label = torch.from_numpy(dtm.plan_points(xyz, camera.intrinsics, camera.extrinsics, 64)).float()
+        ntraj = label.expand(1, 4, 3)
+        out, _, moved, named, own = train.shift_with_labels(rgb, None, ntraj, mask, rgb, 4, generator)
+        rows, cols = np.nonzero(out[0, 0].numpy() > 0.5)
+        centroid = np.array([cols.mean() + 0.5, rows.mean() + 0.5])
+        np.testing.assert_allclose(dtm.denormalise_pixels(moved[0, 0].numpy(), 64), centroid, atol=0.5)
+        assert torch.equal(named, out[:, 0] > 0.5) and torch.equal(own, out)
+        assert torch.equal(moved[..., 2], ntraj[..., 2])
+    pybullet.disconnect(client)

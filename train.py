@@ -304,7 +304,24 @@ def dtm_batch(data, idx, generator=None):
         return rgb, tokens, ntraj
     rgb, tokens, named, own = augment(rgb, data["blocks"][frame], tokens, data["table"][seg], data["fixture"][seg],
                                       data["colours"], data["colour_tokens"], generator)
-    return rgb, tokens, ntraj, named, own
+    return shift_with_labels(rgb, tokens, ntraj, named, own, DTM_SHIFT_PX, generator)
+
+
+DTM_SHIFT_PX = 4  # each training frame moved by up to this many pixels, its labels alike (DrQ, GR-1): an unseen layout
+
+
+def shift_with_labels(rgb, tokens, ntraj, named, own, pad, generator):
+    """Each frame (and its `own`, `named`) moved by one random (du, dv) in [-pad, pad] px, edges repeated; the labels'
+    pixels moved alike: u_n += 2 du / I, v_n += 2 dv / I. Heights stay."""
+    B, I = len(rgb), rgb.shape[-1]
+    du, dv = torch.randint(-pad, pad + 1, (2, B), generator=generator)  # (B,) each
+    def move(x):  # (B, C, I, I): out[v + dv, u + du] = x[v, u]
+        padded = torch.nn.functional.pad(x, (pad,) * 4, mode="replicate")
+        return torch.stack([padded[b, :, pad - dv[b]:pad - dv[b] + I, pad - du[b]:pad - du[b] + I] for b in range(B)])
+    ntraj = ntraj.clone()
+    ntraj[..., 0] += 2.0 * du[:, None] / I
+    ntraj[..., 1] += 2.0 * dv[:, None] / I
+    return move(rgb), tokens, ntraj, move(named[:, None].float())[:, 0] > 0.5, move(own)
 
 
 def held_out_frames(demos, data, config):
