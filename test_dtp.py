@@ -1656,7 +1656,7 @@ def test_shift_with_labels_moves_the_label_with_the_renderers_pixels():
         rgb = mask[:, None].float().expand(1, 3, 64, 64)
         label = torch.from_numpy(dtm.plan_points(xyz, camera.intrinsics, camera.extrinsics, 64)).float()
         ntraj = label.expand(1, 4, 3)
-        out, _, moved, named, own = train.shift_with_labels(rgb, None, ntraj, mask, rgb, 4, generator)
+        out, moved, named, own = train.shift_with_labels(rgb, ntraj, mask, rgb, 4, generator)
         rows, cols = np.nonzero(out[0, 0].numpy() > 0.5)
         centroid = np.array([cols.mean() + 0.5, rows.mean() + 0.5])
         np.testing.assert_allclose(dtm.denormalise_pixels(moved[0, 0].numpy(), 64), centroid, atol=0.5)

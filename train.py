@@ -304,24 +304,30 @@ def dtm_batch(data, idx, generator=None):
         return rgb, tokens, ntraj
     rgb, tokens, named, own = augment(rgb, data["blocks"][frame], tokens, data["table"][seg], data["fixture"][seg],
                                       data["colours"], data["colour_tokens"], generator)
-    return shift_with_labels(rgb, tokens, ntraj, named, own, DTM_SHIFT_PX, generator)
+    rgb, ntraj, named, own = shift_with_labels(rgb, ntraj, named, own, DTM_SHIFT_PX, generator)
+    return rgb, tokens, ntraj, named, own
 
 
 DTM_SHIFT_PX = 4  # each training frame moved by up to this many pixels, its labels alike (DrQ, GR-1): an unseen layout
 
 
-def shift_with_labels(rgb, tokens, ntraj, named, own, pad, generator):
-    """Each frame (and its `own`, `named`) moved by one random (du, dv) in [-pad, pad] px, edges repeated; the labels'
+def move_frames(x, pad, du, dv):
+    """x (B, C, S, S) moved by (du[b], dv[b]) px each, |du|, |dv| <= pad, edges repeated: out[v + dv, u + du] = x[v, u]."""
+    S = x.shape[-1]
+    padded = torch.nn.functional.pad(x, (pad,) * 4, mode="replicate")
+    return torch.stack([padded[b, :, pad - dv[b]:pad - dv[b] + S, pad - du[b]:pad - du[b] + S] for b in range(len(x))])
+
+
+def shift_with_labels(rgb, ntraj, named, own, pad, generator):
+    """Each frame (and its `own`, `named`) moved by one random (du, dv) in [-pad, pad] px (`move_frames`); the labels'
     pixels moved alike: u_n += 2 du / I, v_n += 2 dv / I. Heights stay."""
     B, I = len(rgb), rgb.shape[-1]
     du, dv = torch.randint(-pad, pad + 1, (2, B), generator=generator)  # (B,) each
-    def move(x):  # (B, C, I, I): out[v + dv, u + du] = x[v, u]
-        padded = torch.nn.functional.pad(x, (pad,) * 4, mode="replicate")
-        return torch.stack([padded[b, :, pad - dv[b]:pad - dv[b] + I, pad - du[b]:pad - du[b] + I] for b in range(B)])
     ntraj = ntraj.clone()
     ntraj[..., 0] += 2.0 * du[:, None] / I
     ntraj[..., 1] += 2.0 * dv[:, None] / I
-    return move(rgb), tokens, ntraj, move(named[:, None].float())[:, 0] > 0.5, move(own)
+    moved = move_frames(named[:, None].float(), pad, du, dv)[:, 0] > 0.5
+    return move_frames(rgb, pad, du, dv), ntraj, moved, move_frames(own, pad, du, dv)
 
 
 def held_out_frames(demos, data, config):
@@ -494,10 +500,9 @@ def sample_windows(data, frames, config, generator):
 
 def random_shift(x, pad, generator):
     """x (B, H, 3, S, S): each window's frames shifted by one random offset of up to pad pixels, edges repeated (DrQ)."""
-    B, H, C, S, _ = x.shape
-    padded = torch.nn.functional.pad(x.flatten(1, 2), (pad,) * 4, mode="replicate").unflatten(1, (H, C))
-    du, dv = torch.randint(0, 2 * pad + 1, (2, B), generator=generator).tolist()
-    return torch.stack([padded[b, :, :, dv[b]:dv[b] + S, du[b]:du[b] + S] for b in range(B)])
+    B, H, C = x.shape[:3]
+    du, dv = torch.randint(0, 2 * pad + 1, (2, B), generator=generator)  # a crop at (dv, du) of the padded frame
+    return move_frames(x.flatten(1, 2), pad, pad - du, pad - dv).unflatten(1, (H, C))
 
 
 def fresh_patches(policy, batch, generator=None):
