@@ -6,10 +6,11 @@ DTM, `DTMConfig` and presets, the checkpoint reader and loader (`read_checkpoint
 
 In:  the static-camera image o_t, the instruction l.   Out: p_{t:T}, N future end-effector points (normalised).
   1. labels (III-C-1): end-effector world xyz --(intrinsics, extrinsics)--> pixels (u, v), height h --> p_{t:T}
-  2. encoders: image -> P patch tokens, instruction -> a token per word; WordGrounding -> the path's predicted end
+  2. encoders: image -> P patch tokens, instruction -> a token per word
   3. DDPM (III-C-2, Eq. (4)-(6)): noise schedule, forward noising, reverse step, K-step and DDIM samplers
   4. the denoiser eps_theta(o_t, l, p^k, k) (or x_theta, predicting p^0): a causal transformer decoder over the N points
-Not in the paper: each point's height h; WordGrounding, the keypoint g of the thing named, moved to the path's end.
+  5. not in the paper: the EndPredictor (WordGrounding's keypoint of the thing named, moved to where the path ends)
+Also not in the paper: each point's height h (section 1).
 
 Token layout of the denoiser (Diffusion Policy's TransformerForDiffusion, "causal diffusion decoding"):
 
@@ -212,68 +213,6 @@ class ImageEncoder(nn.Module):
         return self.norm(x.flatten(2).transpose(1, 2) + self.pos)                # (B, P, D)
 
 
-HEAT_CHUNK = 8  # frames WordGrounding's per-pixel features are computed for at a time
-
-
-class WordGrounding(nn.Module):
-    """Where the instruction points in the image: a keypoint g (B, 2) in label units. Not in the paper: from scratch, a
-    denoiser over word and patch tokens memorised the layouts, never matching "red" to the red block (CLIP/MAE bring that
-    from pre-training). Instead:
-      1. every real word scores how much it names the thing to find: pi = softmax_i(score(e_i)) (B, L);
-      2. the filter f = sum_i pi_i W e_i (B, C) is dotted with every pixel's features phi(o) at full resolution:
-         phi = relu(a 1 x 1 conv of the pixel's RGB, so that W e_i can be a colour detector, + a small conv net at
-         half resolution with a 27 px view, upsampled, so that it can tell the drawer from the sliding door, both
-         wood and grey: the colour alone cannot);
-      3. spatial soft-argmax (Levine et al. 2016): a = softmax over the H x W pixels of exp(s) f . phi,
-         g = sum a (u_n, v_n) over the pixel centres (u_n, v_n), normalised as the labels.
-    e_i are the text encoder's raw word embeddings, not its contextual tokens: "red" is one filter in every sentence."""
-
-    def __init__(self, *, word_embedding, image_size, channels=16):
-        super().__init__()
-        self.word = word_embedding                                               # shared with the TextEncoder
-        dim = word_embedding.embedding_dim
-        self.colour = nn.Conv2d(3, channels, 1)
-        self.context = nn.Sequential(nn.Conv2d(3, channels, 4, stride=2, padding=1), nn.ReLU(),   # (B, C, H/2, W/2)
-                                     nn.Conv2d(channels, channels, 3, padding=1), nn.ReLU(),
-                                     nn.Conv2d(channels, channels, 3, padding=2, dilation=2))
-        self.out = nn.Conv2d(channels, channels, 1)                              # phi = out(hidden)
-        self.score = nn.Linear(dim, 1)
-        self.filter = nn.Linear(dim, channels)
-        self.log_scale = nn.Parameter(torch.tensor(2.0))                        # sharpness of the heat map
-        centres = torch.from_numpy(normalise_pixels(np.arange(image_size) + 0.5, image_size)).float()  # (W,)
-        v, u = torch.meshgrid(centres, centres, indexing="ij")                  # (H, W) each
-        self.register_buffer("grid", torch.stack([u.flatten(), v.flatten()], -1), persistent=False)  # (H*W, 2)
-
-    def forward(self, rgb, tokens, colour_rgb=None):
-        """rgb (B, 3, H, W) in [0, 1], tokens (B, L), 0 = padding -> g (B, 2), heat map (B, H, W). colour_rgb (training):
-        what the colour branch reads, the frame before train.augment repaints the table; the context branch reads rgb."""
-        e = self.word(tokens)                                                    # (B, L, D)
-        score = self.score(e).squeeze(-1).masked_fill(tokens == 0, float("-inf"))  # (B, L)
-        f = (score.softmax(-1).unsqueeze(-1) * self.filter(e)).sum(1)           # (B, C)
-        # f . phi = (W_out^T f) . hidden + f . b_out; the softmax ignores f . b_out, so it is never computed
-        f = f @ self.out.weight.flatten(1)                                       # (B, C) W_out^T f
-        colour_rgb = rgb if colour_rgb is None else colour_rgb
-        # HEAT_CHUNK frames at a time: their per-pixel tensors stay in a CPU's cache, a whole batch's do not
-        heat = torch.cat([self.heat_map(*chunk) for chunk in
-                          zip(f.split(HEAT_CHUNK), rgb.split(HEAT_CHUNK), colour_rgb.split(HEAT_CHUNK))])  # (B, H*W)
-        return heat @ self.grid, heat.view(len(rgb), *rgb.shape[-2:])            # (B, 2), (B, H, W)
-
-    def heat_map(self, f, rgb, colour_rgb):
-        """Steps 2-3 for f (B, C) = W_out^T f, rgb and colour_rgb (B, 3, H, W) -> the heat map a (B, H*W)."""
-        context = F.interpolate(self.context(rgb * 2.0 - 1.0), size=rgb.shape[-2:], mode="nearest")  # (B, C, H, W)
-        hidden = F.relu(self.colour(colour_rgb * 2.0 - 1.0) + context).flatten(2)  # (B, C, H*W)
-        return (self.log_scale.exp() * torch.einsum("bc,bcn->bn", f, hidden)).softmax(-1)  # (B, H*W)
-
-
-def grounding_loss(heat, named):
-    """Not in the paper, as Transporter Networks train a pick heat map: -log of heat's mass (B, H, W) on the named pixels
-    (B, H, W) bool (`train.recolour_blocks`' block, `train.fixture_masks`' disc), averaged over frames that name some.
-    Trained on the end alone, a colour's filter often settled between two blocks, and fixtures' keypoints learned layouts."""
-    shows = named.flatten(1).any(1)                                              # (B,) something is named
-    mass = (heat * named).flatten(1).sum(1)                                      # (B,)
-    return -(mass[shows] + 1e-6).log().sum() / shows.sum().clamp(min=1)
-
-
 # 3. the DDPM, by hand (Section III-C-2, Eq. (4)-(6); Ho et al. 2020; Diffusion Policy's settings) -----------
 # Index convention (diffusers'): k = 0 .. K-1, where k = 0 is the first, smallest noising step, so
 # the paper's step k is index k - 1 here and "x^{k-1}" for index 0 is the clean sample x^0.
@@ -399,10 +338,6 @@ class TrajectoryDenoiser(nn.Module):
         return self.head(self.norm(x))                                              # (B, N, 3)
 
 
-# While training, the end token is the label's last point p_T plus this much Gaussian noise (normalised units:
-# 0.03 = 1 px at 64 px), not the predicted end: fed its own prediction, the denoiser kept ignoring the token.
-END_NOISE = 0.03
-GROUND_WEIGHT = 0.1  # the weight of `grounding_loss` in DiffusionTrajectoryModel.loss
 PREDICTIONS = ("epsilon", "sample")  # what the denoiser may output (DiffusionTrajectoryModel, DTMConfig.prediction)
 
 
@@ -413,14 +348,12 @@ class DiffusionTrajectoryModel(nn.Module):
 
     def __init__(self, *, image_size, vocab_size, max_len, n_points, dim, layers, heads, K, prediction):
         super().__init__()
-        if prediction not in PREDICTIONS:  # else an unknown value would train as "sample" and sample as "epsilon"
-            raise ValueError(f"prediction must be one of {PREDICTIONS}, got {prediction!r}")
+        # else an unknown value would train as "sample" and sample as "epsilon"
+        require(prediction in PREDICTIONS, f"prediction must be one of {PREDICTIONS}, got {prediction!r}")
         self.image_size, self.n_points, self.prediction = image_size, n_points, prediction
         self.image_encoder = ImageEncoder(image_size=image_size, dim=dim)
         self.text_encoder = TextEncoder(vocab_size=vocab_size, dim=dim, max_len=max_len, heads=heads)
-        self.grounding = WordGrounding(word_embedding=self.text_encoder.word, image_size=image_size)
-        self.end_offset = nn.Linear(dim, POINT_DIM)                                 # g -> where the path ends, its height
-        self.ground_in = nn.Linear(POINT_DIM, dim)                                  # that end -> its memory token
+        self.end = EndPredictor(word_embedding=self.text_encoder.word, image_size=image_size, dim=dim)  # not in the paper
         self.denoiser = TrajectoryDenoiser(n_points=n_points, n_memory=1 + max_len + 1 + self.image_encoder.n_patches,
                                            K=K, dim=dim, layers=layers, heads=heads)
         self.scheduler = NoiseScheduler(K)
@@ -431,11 +364,9 @@ class DiffusionTrajectoryModel(nn.Module):
         `end` if given (training), else the prediction. A token per word: pooled, "lift the red/blue block" came out alike."""
         words, keep = self.text_encoder.words(tokens)                              # (B, L, D), (B, L)
         img = self.image_encoder(rgb)                                               # (B, P, D)
-        # where the path ends: WordGrounding's g, moved by end_offset of the instruction's mean word, + the height
-        g, heat = self.grounding(rgb, tokens, colour_rgb)                           # (B, 2), (B, H, W)
-        predicted = F.pad(g, (0, 1)) + self.end_offset(self.text_encoder.mean(words, keep))  # (B, 3)
+        predicted, heat = self.end(rgb, tokens, words, keep, colour_rgb)            # (B, 3), (B, H, W)
         token = predicted if end is None else end                                   # training: the label's end
-        cond = torch.cat([words, self.ground_in(token)[:, None], img], 1)           # (B, L + 1 + P, D)
+        cond = torch.cat([words, self.end.token(token)[:, None], img], 1)           # (B, L + 1 + P, D)
         return cond, torch.cat([keep, keep.new_ones(len(rgb), 1 + img.shape[1])], 1), predicted, heat
 
     def loss(self, rgb, tokens, ntraj, named=None, colour_rgb=None):
@@ -450,10 +381,7 @@ class DiffusionTrajectoryModel(nn.Module):
         end = ntraj[:, -1] + END_NOISE * torch.randn_like(ntraj[:, -1])           # (B, 3) the label's end, jittered
         cond, cond_mask, predicted, heat = self.condition(rgb, tokens, end=end, colour_rgb=colour_rgb)
         eps_term = F.mse_loss(self.denoiser(nx_k, k, cond, cond_mask), target)
-        end_term = F.mse_loss(predicted, ntraj[:, -1])                              # not in the paper: MSE(end, p_T)
-        if named is not None:
-            end_term = end_term + GROUND_WEIGHT * grounding_loss(heat, named)
-        return eps_term + end_term
+        return eps_term + self.end.loss(predicted, heat, ntraj[:, -1], named)      # not in the paper
 
     def predict_eps(self, nx_k, k, cond, cond_mask):
         """eps_theta(o_t, l, p^k, k) for one reverse step at the int index k, clipped (NoiseScheduler.clip_eps).
@@ -463,30 +391,14 @@ class DiffusionTrajectoryModel(nn.Module):
             return self.scheduler.eps_from_x0(out, k, nx_k)
         return self.scheduler.clip_eps(out, k, nx_k)
 
+    @torch.no_grad()
     def sample(self, rgb, tokens, method="ddim", steps=None, generator=None, start=None):
         """Generate p_{t:T}: rgb (B, 3, H, W) in [0, 1], tokens (B, L) -> (B, N, 3). method "ddpm": the K steps of Eq. (5);
         "ddim": `steps` DDIM steps. start (B, 3) or None: p_t, inpainted as Diffuser does: after each reverse step the first
         point := p_t noised to the new level, so the causal denoiser starts from the true p_t."""
-        if start is not None and tuple(start.shape) != (len(rgb), POINT_DIM):
-            raise ValueError(f"start must be (B, {POINT_DIM}) = ({len(rgb)}, {POINT_DIM}) normalised points, "
-                             f"got {tuple(start.shape)}")
-        # cloned outside inference_mode: an ordinary tensor, which callers may modify
-        return self._reverse_process(rgb, tokens, method, steps, generator, start).clone()  # (B, N, 3)
-
-    @torch.inference_mode()  # no autograd bookkeeping
-    def _reverse_process(self, rgb, tokens, method, steps, generator, start=None):
-        cond, cond_mask, _, _ = self.condition(rgb, tokens)                         # (B, L + 1 + P, D), (B, L + 1 + P)
         B, sched = len(rgb), self.scheduler
-
-        def inpaint(nx, k):  # the first point := p_t at noise level k (-1: clean)
-            if start is None:
-                return nx
-            z = torch.randn(start.shape, generator=generator, device=rgb.device)   # (B, 3)
-            first = sched.add_noise(start, z, k) if k >= 0 else start               # (B, 3)
-            return torch.cat([first[:, None], nx[:, 1:]], 1)                        # (B, N, 3)
-
-        # 1. start from pure noise p^K ~ N(0, I)
-        nx = torch.randn((B, self.n_points, POINT_DIM), generator=generator, device=rgb.device)  # (B, N, 3)
+        if start is not None and tuple(start.shape) != (B, POINT_DIM):
+            raise ValueError(f"start must be (B, {POINT_DIM}) = ({B}, {POINT_DIM}) normalised points, got {tuple(start.shape)}")
         if method == "ddpm":
             if steps not in (None, sched.K):
                 raise ValueError(f"DDPM sampling runs all K={sched.K} steps; got steps={steps} (use method='ddim')")
@@ -497,7 +409,17 @@ class DiffusionTrajectoryModel(nn.Module):
             timesteps = sched.ddim_timesteps(steps)
         else:
             raise ValueError(f"unknown sampling method {method!r}; use 'ddim' or 'ddpm'")
-        nx = inpaint(nx, timesteps[0])
+        cond, cond_mask, _, _ = self.condition(rgb, tokens)                         # (B, L + 1 + P, D), (B, L + 1 + P)
+
+        def inpaint(nx, k):  # the first point := p_t at noise level k (-1: clean)
+            if start is None:
+                return nx
+            z = torch.randn(start.shape, generator=generator, device=rgb.device)   # (B, 3)
+            first = sched.add_noise(start, z, k) if k >= 0 else start               # (B, 3)
+            return torch.cat([first[:, None], nx[:, 1:]], 1)                        # (B, N, 3)
+
+        # 1. start from pure noise p^K ~ N(0, I)
+        nx = inpaint(torch.randn((B, self.n_points, POINT_DIM), generator=generator, device=rgb.device), timesteps[0])
         for k, k_prev in zip(timesteps, timesteps[1:] + [-1]):
             eps = self.predict_eps(nx, k, cond, cond_mask)                          # 2. predict the noise in p^k
             if method == "ddpm":  # 3. remove it and add sigma z (Eq. (5))
@@ -508,7 +430,99 @@ class DiffusionTrajectoryModel(nn.Module):
         return nx.clamp(-1.0, 1.0)                                                   # labels live in [-1, 1]
 
 
-# 5. config, presets, checkpoint -----------------------------------------------------------------------------
+# 5. not in the paper: where the path ends, found from the instruction's words -----------------------------
+# While training, the end token is the label's last point p_T plus this much Gaussian noise (normalised units:
+# 0.03 = 1 px at 64 px), not the predicted end: fed its own prediction, the denoiser kept ignoring the token.
+END_NOISE = 0.03
+GROUND_WEIGHT = 0.1  # the weight of `grounding_loss` in EndPredictor.loss
+HEAT_CHUNK = 8  # frames WordGrounding's per-pixel features are computed for at a time
+
+
+class EndPredictor(nn.Module):
+    """Where the path ends, p_T (B, 3), from the image and the words; the denoiser reads it as one memory token. Why:
+    trained from scratch, a denoiser over word and patch tokens memorised the layouts and never matched "red" to the
+    red block (CLIP and MAE bring that from pre-training). `grounding` (WordGrounding) finds the keypoint g of the thing
+    the instruction names, `offset` moves it to where the path ends and adds the height, `token` embeds that end."""
+
+    def __init__(self, *, word_embedding, image_size, dim):
+        super().__init__()
+        self.grounding = WordGrounding(word_embedding=word_embedding, image_size=image_size)
+        self.offset = nn.Linear(dim, POINT_DIM)                                    # g -> where the path ends, its height
+        self.token = nn.Linear(POINT_DIM, dim)                                     # that end -> its memory token
+
+    def forward(self, rgb, tokens, words, keep, colour_rgb=None):
+        """rgb, tokens, colour_rgb as WordGrounding's; words (B, L, D), keep (B, L) the text encoder's -> the end
+        g + offset(the instruction's mean word) (B, 3) and the heat map (B, H, W)."""
+        g, heat = self.grounding(rgb, tokens, colour_rgb)                          # (B, 2), (B, H, W)
+        return F.pad(g, (0, 1)) + self.offset(TextEncoder.mean(words, keep)), heat
+
+    @staticmethod
+    def loss(predicted, heat, end, named=None):
+        """MSE(predicted, p_T) (B, 3) each, + GROUND_WEIGHT `grounding_loss` where named (B, H, W) is given."""
+        term = F.mse_loss(predicted, end)
+        return term if named is None else term + GROUND_WEIGHT * grounding_loss(heat, named)
+
+
+class WordGrounding(nn.Module):
+    """Where the instruction points in the image: a keypoint g (B, 2) in label units.
+      1. every real word scores how much it names the thing to find: pi = softmax_i(score(e_i)) (B, L);
+      2. the filter f = sum_i pi_i W e_i (B, C) is dotted with every pixel's features phi(o) at full resolution:
+         phi = relu(a 1 x 1 conv of the pixel's RGB, so that W e_i can be a colour detector, + a small conv net at
+         half resolution with a 27 px view, upsampled, so that it can tell the drawer from the sliding door, both
+         wood and grey: the colour alone cannot);
+      3. spatial soft-argmax (Levine et al. 2016): a = softmax over the H x W pixels of exp(s) f . phi,
+         g = sum a (u_n, v_n) over the pixel centres (u_n, v_n), normalised as the labels.
+    e_i are the text encoder's raw word embeddings, not its contextual tokens: "red" is one filter in every sentence."""
+
+    def __init__(self, *, word_embedding, image_size, channels=16):
+        super().__init__()
+        self.word = word_embedding                                               # shared with the TextEncoder
+        dim = word_embedding.embedding_dim
+        self.colour = nn.Conv2d(3, channels, 1)
+        self.context = nn.Sequential(nn.Conv2d(3, channels, 4, stride=2, padding=1), nn.ReLU(),   # (B, C, H/2, W/2)
+                                     nn.Conv2d(channels, channels, 3, padding=1), nn.ReLU(),
+                                     nn.Conv2d(channels, channels, 3, padding=2, dilation=2))
+        self.out = nn.Conv2d(channels, channels, 1)                              # phi = out(hidden)
+        self.score = nn.Linear(dim, 1)
+        self.filter = nn.Linear(dim, channels)
+        self.log_scale = nn.Parameter(torch.tensor(2.0))                        # sharpness of the heat map
+        centres = torch.from_numpy(normalise_pixels(np.arange(image_size) + 0.5, image_size)).float()  # (W,)
+        v, u = torch.meshgrid(centres, centres, indexing="ij")                  # (H, W) each
+        self.register_buffer("grid", torch.stack([u.flatten(), v.flatten()], -1), persistent=False)  # (H*W, 2)
+
+    def forward(self, rgb, tokens, colour_rgb=None):
+        """rgb (B, 3, H, W) in [0, 1], tokens (B, L), 0 = padding -> g (B, 2), heat map (B, H, W). colour_rgb (training):
+        what the colour branch reads, the frame before train.augment repaints the table; the context branch reads rgb."""
+        e = self.word(tokens)                                                    # (B, L, D)
+        score = self.score(e).squeeze(-1).masked_fill(tokens == 0, float("-inf"))  # (B, L)
+        f = (score.softmax(-1).unsqueeze(-1) * self.filter(e)).sum(1)           # (B, C)
+        # f . phi = (W_out^T f) . hidden + f . b_out; the softmax ignores f . b_out, so it is never computed
+        f = f @ self.out.weight.flatten(1)                                       # (B, C) W_out^T f
+        colour_rgb = rgb if colour_rgb is None else colour_rgb
+        # HEAT_CHUNK frames at a time: their per-pixel tensors stay in a CPU's cache, a whole batch's do not
+        heat = torch.cat([self.heat_map(*chunk) for chunk in
+                          zip(f.split(HEAT_CHUNK), rgb.split(HEAT_CHUNK), colour_rgb.split(HEAT_CHUNK))])  # (B, H*W)
+        return heat @ self.grid, heat.view(len(rgb), *rgb.shape[-2:])            # (B, 2), (B, H, W)
+
+    def heat_map(self, f, rgb, colour_rgb):
+        """Steps 2-3 for f (B, C) = W_out^T f, rgb and colour_rgb (B, 3, H, W) -> the heat map a (B, H*W)."""
+        context = F.interpolate(self.context(rgb * 2.0 - 1.0), size=rgb.shape[-2:], mode="nearest")  # (B, C, H, W)
+        hidden = F.relu(self.colour(colour_rgb * 2.0 - 1.0) + context).flatten(2)  # (B, C, H*W)
+        return (self.log_scale.exp() * torch.einsum("bc,bcn->bn", f, hidden)).softmax(-1)  # (B, H*W)
+
+
+def grounding_loss(heat, named):
+    """Not in the paper, as Transporter Networks train a pick heat map: -log of heat's mass (B, H, W) on the named pixels
+    (B, H, W) bool (`train.recolour_blocks`' block, `train.fixture_masks`' disc), averaged over frames that name some.
+    Trained on the end alone, a colour's filter often settled between two blocks, and fixtures' keypoints learned layouts."""
+    shows = named.flatten(1).any(1)                                              # (B,) something is named
+    mass = (heat * named).flatten(1).sum(1)                                      # (B,)
+    return -(mass[shows] + 1e-6).log().sum() / shows.sum().clamp(min=1)
+
+
+
+
+# 6. config, presets, checkpoint -----------------------------------------------------------------------------
 @dataclasses.dataclass
 class DTMConfig:
     """Stage 1 (Sec. III-C): the data, the model and its training. Tiny CPU defaults; DTM_PRESETS holds bigger ones."""
@@ -541,29 +555,29 @@ class DTMConfig:
     def __post_init__(self):
         for name in ("n_chains", "image_size", "gripper_size", "n_points", "dim", "layers", "heads", "K", "steps", "batch_size",
                      "log_every", "val_every", "save_every", "val_frames", "eval_frames", "ddim_steps"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"DTMConfig.{name} must be >= 1, got {getattr(self, name)}")
-        if self.n_points < 2:
-            raise ValueError(f"DTMConfig.n_points must be >= 2 (a start and an end), got {self.n_points}")
-        if self.dim % self.heads or self.dim % 2:
-            raise ValueError(f"DTMConfig.dim ({self.dim}) must be even and divisible by heads ({self.heads})")
-        if self.image_size % 8 or self.gripper_size % 8:
-            raise ValueError(f"DTMConfig.image_size ({self.image_size}) and gripper_size ({self.gripper_size}) must be "
-                             f"multiples of 8 (the image encoders)")
-        if self.prediction not in PREDICTIONS:
-            raise ValueError(f"DTMConfig.prediction must be one of {PREDICTIONS}, got {self.prediction!r}")
-        if not self.scenes or not set(self.scenes) <= set(SCENES):
-            raise ValueError(f"DTMConfig.scenes must be some of {SCENES}, got {self.scenes!r}")
-        if self.ddim_steps > self.K:
-            raise ValueError(f"DTMConfig.ddim_steps ({self.ddim_steps}) must be <= K ({self.K})")
-        if not 0 < self.val_fraction < 1 or not 0 < self.ema < 1 or self.lr <= 0 or self.warmup < 0:
-            raise ValueError("DTMConfig: need 0 < val_fraction < 1, 0 < ema < 1, lr > 0, warmup >= 0")
+            require(getattr(self, name) >= 1, f"DTMConfig.{name} must be >= 1, got {getattr(self, name)}")
+        require(self.n_points >= 2, f"DTMConfig.n_points must be >= 2 (a start and an end), got {self.n_points}")
+        require(self.dim % self.heads == 0 and self.dim % 2 == 0,
+                f"DTMConfig.dim ({self.dim}) must be even and divisible by heads ({self.heads})")
+        require(self.image_size % 8 == 0 and self.gripper_size % 8 == 0, f"DTMConfig.image_size ({self.image_size}) "
+                f"and gripper_size ({self.gripper_size}) must be multiples of 8 (the image encoders)")
+        require(self.prediction in PREDICTIONS, f"DTMConfig.prediction must be one of {PREDICTIONS}, got {self.prediction!r}")
+        require(self.scenes and set(self.scenes) <= set(SCENES), f"DTMConfig.scenes must be some of {SCENES}, got {self.scenes!r}")
+        require(self.ddim_steps <= self.K, f"DTMConfig.ddim_steps ({self.ddim_steps}) must be <= K ({self.K})")
+        require(0 < self.val_fraction < 1 and 0 < self.ema < 1 and self.lr > 0 and self.warmup >= 0,
+                "DTMConfig: need 0 < val_fraction < 1, 0 < ema < 1, lr > 0, warmup >= 0")
         self.scenes = tuple(self.scenes)
+
+
+def require(ok, message):
+    """A config's check (DTMConfig's, PolicyConfig's): a ValueError with `message` unless ok."""
+    if not ok:
+        raise ValueError(message)
 
 
 # Named presets override fields of the defaults (nanoGPT's config files); "tiny", the defaults, is the only one measured.
 DTM_PRESETS = {"tiny": {}}
-CHECKPOINT_FORMAT = "dtp-dtm-7"  # bump when the model or the checkpoint layout changes
+CHECKPOINT_FORMAT = "dtp-dtm-8"  # bump when the model or the checkpoint layout changes
 
 
 def pick_device(name="auto"):

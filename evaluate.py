@@ -63,10 +63,6 @@ class PolicyAgent:
         self.instruction, self.t, self.ntraj, self.follower = instruction, 0, None, None
         self.n_subtasks += 1
 
-    @property
-    def plan(self):  # the latest plan p_{0:T} (N, 3), which its PlanFollower holds; None before one is made
-        return None if self.follower is None else self.follower.plan
-
     def gripper_point(self, obs):
         """p_t: the grasp point obs["state"][:3] as a label's point (dtm.plan_points): its pixel and height (3,)."""
         camera = self.camera
@@ -78,7 +74,7 @@ class PolicyAgent:
             if self.t == 0 or (self.replan > 0 and self.t % self.replan == 0):
                 self.follower = PlanFollower(self.planner(obs["rgb_static"], self.instruction, p_t, self.n_subtasks))
                 if self.t == 0 and len(self.generated) < PICTURED_PLANS:
-                    self.generated.append((obs["rgb_static"], self.instruction, self.plan))
+                    self.generated.append((obs["rgb_static"], self.instruction, self.follower.plan))
             self.ntraj = self.follower.step(p_t, obs["state"][6])  # (N, 3)
         self.t += 1
         return self.runner.act(obs["rgb_static"], obs["rgb_gripper"], obs["state"], traj=self.ntraj)

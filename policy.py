@@ -40,7 +40,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from dtm import POINT_DIM, Attention, Block, ImageEncoder, TextEncoder, Vocabulary, mlp, read_checkpoint
+from dtm import POINT_DIM, Attention, Block, ImageEncoder, TextEncoder, Vocabulary, mlp, read_checkpoint, require
 from sim import FileError
 
 CHECKPOINT_FORMAT = "dtp-policy-5"  # bump when the checkpoint layout changes; load_policy refuses other versions
@@ -87,26 +87,21 @@ class PolicyConfig:
         for name in ("image_size", "gripper_size", "image_dim", "vocab_size", "max_len", "history", "n_points", "dim", "n_layers",
                      "n_heads", "n_img_latents", "n_traj_latents", "n_obs_queries", "video_size", "batch_size",
                      "steps", "log_every", "val_every", "save_every"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"PolicyConfig.{name} must be >= 1, got {getattr(self, name)}")
-        if self.dim % self.n_heads:
-            raise ValueError(f"PolicyConfig.dim ({self.dim}) must be divisible by n_heads ({self.n_heads})")
-        if self.n_points % self.n_traj_latents:
-            raise ValueError(f"PolicyConfig.n_points ({self.n_points}) must be divisible by n_traj_latents "
-                             f"({self.n_traj_latents}): each [TRAJ] query predicts N / R points")
+            require(getattr(self, name) >= 1, f"PolicyConfig.{name} must be >= 1, got {getattr(self, name)}")
+        require(self.dim % self.n_heads == 0, f"PolicyConfig.dim ({self.dim}) must be divisible by n_heads ({self.n_heads})")
+        require(self.n_points % self.n_traj_latents == 0, f"PolicyConfig.n_points ({self.n_points}) must be divisible "
+                f"by n_traj_latents ({self.n_traj_latents}): each [TRAJ] query predicts N / R points")
         side = math.isqrt(self.n_obs_queries)
-        if side * side != self.n_obs_queries or self.video_size % side:
-            raise ValueError(f"PolicyConfig.n_obs_queries ({self.n_obs_queries}) must be a square whose side "
-                             f"divides video_size ({self.video_size}): each [OBS] query predicts one patch")
-        if self.image_size % self.video_size:
-            raise ValueError(f"PolicyConfig.video_size ({self.video_size}) must divide image_size ({self.image_size})")
-        if not 0 < self.val_fraction < 1:
-            raise ValueError(f"PolicyConfig.val_fraction must be in (0, 1), got {self.val_fraction}")
-        if min(self.video_ahead, self.warmup, self.shift_px) < 0:
-            raise ValueError(f"PolicyConfig: video_ahead ({self.video_ahead}), warmup ({self.warmup}) and shift_px "
-                             f"({self.shift_px}) must be >= 0")
-        if self.huber_beta <= 0 or self.lr <= 0:
-            raise ValueError(f"PolicyConfig: huber_beta ({self.huber_beta}) and lr ({self.lr}) must be > 0")
+        require(side * side == self.n_obs_queries and self.video_size % side == 0, f"PolicyConfig.n_obs_queries "
+                f"({self.n_obs_queries}) must be a square whose side divides video_size ({self.video_size}): each [OBS] "
+                f"query predicts one patch")
+        require(self.image_size % self.video_size == 0,
+                f"PolicyConfig.video_size ({self.video_size}) must divide image_size ({self.image_size})")
+        require(0 < self.val_fraction < 1, f"PolicyConfig.val_fraction must be in (0, 1), got {self.val_fraction}")
+        require(min(self.video_ahead, self.warmup, self.shift_px) >= 0, f"PolicyConfig: video_ahead ({self.video_ahead}), "
+                f"warmup ({self.warmup}) and shift_px ({self.shift_px}) must be >= 0")
+        require(self.huber_beta > 0 and self.lr > 0,
+                f"PolicyConfig: huber_beta ({self.huber_beta}) and lr ({self.lr}) must be > 0")
 
 
 PRESETS = {"tiny": {}}  # as dtm.DTM_PRESETS

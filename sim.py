@@ -83,16 +83,9 @@ def atomic_write(path, write):
 
 
 # 2. tasks and chains (CALVIN's symbolic conditions and effects) ------------------------------------------
-@dataclasses.dataclass(frozen=True)
-class Task:
-    name: str
-    category: str
-    instructions: tuple  # >= 3 phrasings, lower-case words and spaces only
-    condition: dict      # symbolic state required to ask for the task (CALVIN's "condition")
-    effect: dict         # symbolic state after the task (CALVIN's "effect")
-
-    def precondition(self, sym):
-        return all(sym[k] == v for k, v in self.condition.items())
+# A task: its name, category, >= 3 phrasings (lower-case words and spaces only), the symbolic state required to ask for
+# it (CALVIN's "condition") and the symbolic state after it (CALVIN's "effect").
+Task = collections.namedtuple("Task", ["name", "category", "instructions", "condition", "effect"])
 
 
 def _make_tasks():
@@ -149,7 +142,8 @@ def sample_chain(seed):
     initial, names, unused = dict(sym), [], list(CATEGORIES)
     for _ in range(5):
         category = unused.pop(int(rng.integers(len(unused))))
-        valid = [n for n in TASK_NAMES if TASKS[n].category == category and TASKS[n].precondition(sym)]
+        valid = [n for n in TASK_NAMES if TASKS[n].category == category
+                 and all(sym[k] == v for k, v in TASKS[n].condition.items())]
         names.append(valid[int(rng.integers(len(valid)))])
         sym = apply_effect(sym, names[-1])
     return Chain(initial, names)
@@ -220,10 +214,6 @@ FIXTURES = {  # built in this order
                       axis=(1, 0, 0), travel=0.06, motor=1.0, mass=0.05),                     # the knob slides away from the robot
 }
 
-# Where the DTM's grounding looks for each fixture category (train.fixture_masks), a part that never moves, (its
-# SCENE_LAYOUTS key, its top's height in m): the cabinets, the button's top, the switch's knob at mid-travel.
-FIXTURE_ANCHORS = {"drawer": ("drawer", 0.10), "slider": ("slider", 0.11), "led": ("button", 0.05), "lightbulb": ("switch", 0.045)}
-
 
 def build_fixtures(client, layout):
     """The FIXTURES at their xy in `layout`, the LED beside the button, the bulb beside the switch. Returns {name: body id}."""
@@ -249,12 +239,6 @@ def build_fixtures(client, layout):
     post = p.createVisualShape(p.GEOM_CYLINDER, radius=0.006, length=0.09, rgbaColor=GREY, physicsClientId=client)
     p.createMultiBody(0, -1, post, basePosition=(bulb_x, bulb_y, 0.045), physicsClientId=client)
     return ids
-
-
-def fixture_anchor(scene, task_name):
-    """The world xyz (3,) of FIXTURE_ANCHORS' point for the task's fixture in the scene, or None for a block task."""
-    anchor = FIXTURE_ANCHORS.get(TASKS[task_name].category)
-    return None if anchor is None else np.array([*SCENE_LAYOUTS[scene][anchor[0]], anchor[1]])
 
 
 @dataclasses.dataclass
@@ -399,8 +383,7 @@ class TabletopEnv:
         if a.shape != (7,) or not np.all(np.isfinite(a)):
             raise ValueError(f"action must be 7 finite numbers, shape (7,); got shape {a.shape}: {a}")
         a = np.clip(a, -1.0, 1.0)
-        # Relative actions are added to the measured pose, as in CALVIN.
-        xyz, euler = self.grasp_pose()
+        xyz, euler = self.grasp_pose()  # relative actions are added to the measured pose, as in CALVIN
         target = np.clip(xyz + a[:3] * POS_STEP_M, WORKSPACE_LOW, WORKSPACE_HIGH)
         turn = p.getQuaternionFromEuler(euler + a[3:6] * ROT_STEP_RAD)
         quat = p.multiplyTransforms([0, 0, 0], Q_DOWN, [0, 0, 0], turn)[1]  # the turn is from pointing down
@@ -469,16 +452,14 @@ OPEN, CLOSE = 1.0, -1.0
 FINGER_HALF_X, FINGER_HALF_Y = 0.0135, 0.025  # closed fingers' half extents in x, y (y's AABB, 0.030, is ~4 mm over)
 FINGER_TIP_BELOW = 0.009 # fingertips sit this far below the grasp point (measured on the button)
 PUSH_GAP, STOP_SHORT = 0.015, 0.005  # a handle is pushed from this far off it to this far short of its joint's limit
-HOOK_BEHIND = 0.0275     # to open the drawer the fingers go down behind its bar, halfway along the 5.5 cm posts
-BAR_BELOW = 0.005        # the fingers meet the drawer's bar this far below its centre
+HOOK_BEHIND, BAR_BELOW = 0.0275, 0.005  # the drawer's bar: opened from behind it, halfway along the posts; met below its centre
 POST_IN, POST_UP = 0.01, 0.005  # and the door's post this far from its centre towards its tip, and above it
 KNOB_Z = 0.05            # and the switch's knob at this height, 5 mm above its centre
 HOVER, PRESS, RELEASE = 0.01, 0.014, 0.03  # fingertips above, into (past BUTTON_TRIGGER) and above the button's top
 PRESS_HOLD = 4           # steps the button is held in
 GRASP_Z, LIFT_Z = BLOCK_HALF + 0.003, 0.13  # a lift closes the fingers 3 mm above the cube's centre, then rises to 13 cm
 PUT_DOWN_Z = BLOCK_HALF + 0.004  # a lifted cube is let go from here: ~1 mm above the table
-BLOCK_GAP = 0.012        # a block's push starts with the fingers this far from the cube
-PUSH_Z = 0.022           # fingertips 13 mm above the table: push low, the cube must not tip
+BLOCK_GAP, PUSH_Z = 0.012, 0.022  # a push starts with the fingers 12 mm from the cube, fingertips 13 mm up: it must not tip
 BLOCK_REACH = BLOCK_HALF * (math.cos(BLOCK_YAW_RAD) + math.sin(BLOCK_YAW_RAD))  # a yawed cube's half extent
 PUSH_DISTANCE = 0.09     # how far the expert pushes a block (success at PUSH_SUCCESS)
 
@@ -493,8 +474,7 @@ class Expert:
     def reset(self, task, instruction=None):
         self.task = TASKS[task]
         self.grip = OPEN if self.task.name.startswith("lift") else CLOSE  # a lift descends with open fingers
-        # Put down a block lifted in the previous subtask, then rise straight up to TRAVEL_Z (the fingers open after a
-        # put-down, so they do not grab the block again). plan: [(xyz, gripper, hold steps after reaching)].
+        # plan: [(xyz, gripper, hold steps)]: put down a block lifted last subtask (fingers open), rise to TRAVEL_Z
         e, held = self.env.grasp_pose()[0], self.env.held_block() is not None
         down = np.array([e[0], e[1], PUT_DOWN_Z])
         self.plan = [(down, CLOSE, 0), (down, OPEN, GRASP_HOLD)] if held else []

@@ -519,7 +519,7 @@ def test_the_colour_branch_reads_colour_rgb_and_the_rest_reads_rgb():
     assert torch.equal(cond[:, L + 1:], cond_rgb[:, L + 1:])                           # the image tokens
     assert not torch.allclose(cond_rgb[:, L + 1:], cond_other[:, L + 1:])              # (which rgb changes)
     assert not torch.allclose(end, end_rgb) and not torch.allclose(end, end_other)     # both branches count
-    for silenced, reference in ((model.grounding.context[-1], other), (model.grounding.colour, rgb)):
+    for silenced, reference in ((model.end.grounding.context[-1], other), (model.end.grounding.colour, rgb)):
         saved = {k: v.clone() for k, v in silenced.state_dict().items()}
         with torch.no_grad():
             silenced.weight.zero_()                                                   # its biases stay: no input
@@ -549,7 +549,9 @@ def test_fixture_masks_lie_on_the_fixture_in_pybullets_segmentation():
             _, segmentation = env.camera.render(env.client, env.layout["table"], segmentation=True)
             for task, mask in zip(tasks[:-1], masks):
                 fixture = env.fixtures[body[sim.TASKS[task].category]]
-                u, v = dtm.project_points(sim.fixture_anchor(scene, task), env.camera.intrinsics, env.camera.extrinsics)
+                part, height = train.FIXTURE_ANCHORS[sim.TASKS[task].category]
+                u, v = dtm.project_points([*sim.SCENE_LAYOUTS[scene][part], height], env.camera.intrinsics,
+                                          env.camera.extrinsics)
                 assert segmentation[int(v), int(u)] == fixture, (scene, seed, task)
                 assert (segmentation[mask.numpy()] == fixture).mean() >= 0.5, (scene, seed, task)  # mostly on it
         env.close()
@@ -1106,7 +1108,7 @@ def test_a_gripper_that_can_go_no_lower_is_let_past_the_plans_lowest_point():
         agent.act({"point": np.array(point), "rgb_static": None, "rgb_gripper": None,
                    "state": np.array([0, 0, 0, 0, 0, 0, 0.0], np.float32)})
         places.append(agent.follower.progress)                      # the agent's follower counts the stall
-    assert agent.plan is plan                                       # made once, at the first step
+    assert agent.follower.plan is plan                              # made once, at the first step
     held = [i for i, p in enumerate(places) if p >= 4.75]           # steps its place was at the dip or beyond
     first_past = next(i for i, p in enumerate(places) if p > 5.0)
     assert all(places[i] <= 5.0 for i in range(held[0], held[0] + STALL_STEPS))  # held STALL_STEPS steps

@@ -220,16 +220,20 @@ def repaint_table(rgb, table, paint):
     return torch.where(is_table, paint.view(-1, 3, 1, 1).expand_as(rgb), rgb)
 
 
+# Where the grounding looks for each fixture category, a part that never moves: (its sim.SCENE_LAYOUTS key, its top's
+# height in m): the cabinets, the button's top, the switch's knob at mid-travel.
+FIXTURE_ANCHORS = {"drawer": ("drawer", 0.10), "slider": ("slider", 0.11), "led": ("button", 0.05), "lightbulb": ("switch", 0.045)}
+
+
 def fixture_masks(seg_scene, seg_task, task_names, intrinsics, extrinsics, image_size, radius=2.0):
     """What a fixture task names, for `dtm.grounding_loss`: per segment (S, I, I) bool, the pixels within `radius` px of
-    its projected sim.fixture_anchor (about 13 pixels at 64 px), none for a block task. seg_task indexes task_names."""
+    its FIXTURE_ANCHORS point projected (about 13 pixels at 64 px), none for a block task. seg_task indexes task_names."""
     centres = np.arange(image_size) + 0.5
     v, u = np.meshgrid(centres, centres, indexing="ij")                    # (I, I) each: pixel centres
     masks = np.zeros((len(seg_scene), image_size, image_size), bool)
     for i, (scene, task) in enumerate(zip(seg_scene, seg_task)):
-        anchor = sim.fixture_anchor(str(scene), str(task_names[task]))
-        if anchor is not None:
-            au, av = dtm.project_points(anchor, intrinsics, extrinsics)
+        if (anchor := FIXTURE_ANCHORS.get(sim.TASKS[str(task_names[task])].category)) is not None:  # (part, height)
+            au, av = dtm.project_points([*sim.SCENE_LAYOUTS[str(scene)][anchor[0]], anchor[1]], intrinsics, extrinsics)
             masks[i] = (u - au) ** 2 + (v - av) ** 2 <= radius ** 2
     return torch.from_numpy(masks)
 
@@ -311,11 +315,13 @@ def dtm_batch(data, idx, generator=None):
 DTM_SHIFT_PX = 4  # each training frame moved by up to this many pixels, its labels alike (DrQ, GR-1): an unseen layout
 
 
-def move_frames(x, pad, du, dv):
-    """x (B, C, S, S) moved by (du[b], dv[b]) px each, |du|, |dv| <= pad, edges repeated: out[v + dv, u + du] = x[v, u]."""
+def move_frames(x, du, dv):
+    """x (B, C, S, S) moved by (du[b], dv[b]) px each, edges repeated: out[b, :, v, u] = x[b, :, v - dv[b], u - du[b]],
+    the source row and column clamped into the frame."""
     S = x.shape[-1]
-    padded = torch.nn.functional.pad(x, (pad,) * 4, mode="replicate")
-    return torch.stack([padded[b, :, pad - dv[b]:pad - dv[b] + S, pad - du[b]:pad - du[b] + S] for b in range(len(x))])
+    v, u = ((torch.arange(S) - d[:, None]).clamp(0, S - 1) for d in (dv, du))  # (B, S) each: source rows, columns
+    return x[torch.arange(len(x))[:, None, None, None], torch.arange(x.shape[1])[None, :, None, None],
+             v[:, None, :, None], u[:, None, None, :]]  # (B, C, S, S)
 
 
 def shift_with_labels(rgb, ntraj, named, own, pad, generator):
@@ -326,8 +332,7 @@ def shift_with_labels(rgb, ntraj, named, own, pad, generator):
     ntraj = ntraj.clone()
     ntraj[..., 0] += 2.0 * du[:, None] / I
     ntraj[..., 1] += 2.0 * dv[:, None] / I
-    moved = move_frames(named[:, None].float(), pad, du, dv)[:, 0] > 0.5
-    return move_frames(rgb, pad, du, dv), ntraj, moved, move_frames(own, pad, du, dv)
+    return move_frames(rgb, du, dv), ntraj, move_frames(named[:, None], du, dv)[:, 0], move_frames(own, du, dv)
 
 
 def held_out_frames(demos, data, config):
@@ -502,7 +507,7 @@ def random_shift(x, pad, generator):
     """x (B, H, 3, S, S): each window's frames shifted by one random offset of up to pad pixels, edges repeated (DrQ)."""
     B, H, C = x.shape[:3]
     du, dv = torch.randint(0, 2 * pad + 1, (2, B), generator=generator)  # a crop at (dv, du) of the padded frame
-    return move_frames(x.flatten(1, 2), pad, pad - du, pad - dv).unflatten(1, (H, C))
+    return move_frames(x.flatten(1, 2), pad - du, pad - dv).unflatten(1, (H, C))
 
 
 def fresh_patches(policy, batch, generator=None):

@@ -155,7 +155,7 @@ def grounding(scene, seeds=4):
     category = {text: task.category for task in sim.TASKS.values() for text in task.instructions}
     groups = {kind: kinds == kind for kind in ("push", "lift", "fixture", "hidden")}
     groups |= {c: np.array([f" {c} " in f" {t} " for t in right]) & (kinds != "hidden") for c in colours}
-    groups |= {name: np.array([category[t] == name for t in right]) for name in sim.FIXTURE_ANCHORS}
+    groups |= {name: np.array([category[t] == name for t in right]) for name in train.FIXTURE_ANCHORS}
     for name, m in groups.items():
         print(f"{name:8s} {m.sum():3d} subtasks: FDE {e_right[m].mean():5.2f} px (median {np.median(e_right[m]):.2f}), "
               f"within 2 px {np.mean(e_right[m] < 2):.2f}")
