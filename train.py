@@ -202,10 +202,10 @@ def recolour_blocks(rgb, index, tokens, perm, colours, colour_tokens):
     out, new_tokens = rgb.clone(), tokens.clone()
     named = torch.zeros_like(rgb[:, 0], dtype=torch.bool)                       # (B, I, I)
     for i in range(len(colours)):
-        brightest = colours[i].argmax()
-        s = (rgb[:, brightest] / colours[i][brightest]).unsqueeze(1)             # (B, 1, I, I) shading
-        is_block = index == i + 1                                                # (B, I, I)
-        out = torch.where(is_block.unsqueeze(1), (s * colours[perm[:, i]].view(-1, 3, 1, 1)).clamp(0.0, 1.0), out)
+        brightest, is_block = colours[i].argmax(), index == i + 1                # (B, I, I): colour i's pixels
+        b, v, u = is_block.nonzero(as_tuple=True)                                # (n,) each: only those are repainted
+        s = rgb[b, brightest, v, u] / colours[i][brightest]                      # (n,) shading
+        out[b, :, v, u] = (s[:, None] * colours[perm[b, i]]).clamp(0.0, 1.0)     # (n, 3)
         new_tokens = torch.where(tokens == colour_tokens[i], colour_tokens[perm[:, i]].unsqueeze(1), new_tokens)
         named |= is_block & (tokens == colour_tokens[i]).any(1).view(-1, 1, 1)
     return out, new_tokens, named
@@ -318,10 +318,10 @@ DTM_SHIFT_PX = 4  # each training frame moved by up to this many pixels, its lab
 def move_frames(x, du, dv):
     """x (B, C, S, S) moved by (du[b], dv[b]) px each, edges repeated: out[b, :, v, u] = x[b, :, v - dv[b], u - du[b]],
     the source row and column clamped into the frame."""
-    S = x.shape[-1]
+    B, C, S, _ = x.shape
     v, u = ((torch.arange(S) - d[:, None]).clamp(0, S - 1) for d in (dv, du))  # (B, S) each: source rows, columns
-    return x[torch.arange(len(x))[:, None, None, None], torch.arange(x.shape[1])[None, :, None, None],
-             v[:, None, :, None], u[:, None, None, :]]  # (B, C, S, S)
+    source = (v[:, :, None] * S + u[:, None, :]).view(B, 1, S * S).expand(B, C, S * S)  # (B, C, S*S) source pixels
+    return x.flatten(2).gather(2, source).view(B, C, S, S)
 
 
 def shift_with_labels(rgb, ntraj, named, own, pad, generator):
