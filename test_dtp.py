@@ -1432,18 +1432,6 @@ def test_imports_run_one_way():
                 assert not inner, f"{name}.py: an import inside {node.name}"
 
 
-def test_diagnosis_picks_chains_by_their_first_task():
-    diagnose = _tool("diagnose")
-    for prefix in ("lift", "open_drawer", "turn_on"):
-        picked = diagnose.first_tasks(prefix, 4)
-        first = [sim.sample_chain(sim.EVAL_SEED_OFFSET + i).tasks[0] for i in range(picked[-1] + 1)]
-        assert len(picked) == 4 and all(first[i].startswith(prefix) for i in picked)
-        assert [i for i, task in enumerate(first) if task.startswith(prefix)] == picked  # the first ones, in order
-    assert diagnose.first_tasks("", 3) == [0, 1, 2]
-    with pytest.raises(SystemExit):  # a prefix no task has would search for ever
-        diagnose.main(["--only", "lifts"])
-
-
 def test_the_rollout_gif_shows_both_cameras_the_plan_fed_and_the_instruction(tiny_runs, monkeypatch):
     """evaluate.py --gif on the miniature pipeline: one frame per GIF_EVERY steps of the chain that went furthest,
     the static view (left) with p_{t:T} drawn in yellow for the DTP only, the gripper view (right), a caption strip."""
@@ -1486,7 +1474,7 @@ def test_the_expert_path_from_a_replayed_state_is_the_path_from_that_state():
     assert replay.scene_state() == env.scene_state()
     task = chain.tasks[1]
     instruction = sim.TASKS[task].instructions[0]
-    plan, steps = diagnose.expert_plan(replay, chain, seed, task, instruction, 16, actions)
+    plan, steps, _ = diagnose.expert_plan(replay, chain, seed, task, instruction, 16, actions)
     record = {"ee_xyz": []}
     ok, own_steps, _ = sim.run_subtask(env, sim.Expert(env), task, instruction, obs, record=record,
                                        follow_through=sim.FOLLOW_THROUGH)
@@ -1501,7 +1489,7 @@ def test_whole_chains_with_the_expert_path_write_evaluate_pys_numbers(tiny_runs,
     """tools/diagnose.py --trajectory oracle --whole on the miniature pipeline: evaluate.py's fields for the chains."""
     import json
     monkeypatch.chdir(tiny_runs)
-    _tool("diagnose").main(["--trajectory", "oracle", "--whole", "--chains", "1", "--device", "cpu", "--json", "runs/w.json"])
+    _tool("diagnose").main(["--trajectory", "oracle", "--whole", "--chains", "1", "--json", "runs/w.json"])
     r = json.loads((tiny_runs / "runs" / "w.json").read_text())
     assert r["n_chains"] == 1 and r["trajectory"] == "oracle" and len(r["success_rates"]) == 5
     assert r["chains"][0]["tasks"] == list(sim.sample_chain(sim.EVAL_SEED_OFFSET).tasks)

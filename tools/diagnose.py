@@ -9,7 +9,6 @@ expert's; per category: done, reached but not done (within REACH_M of where the 
     python tools/diagnose.py --grounding                       # the DTM alone: does it find the block it is told?
 """
 import argparse
-import itertools
 import os
 import sys
 import time
@@ -26,27 +25,18 @@ import train  # noqa: E402
 REACH_M = 0.02  # within 2 cm of where the expert acts: about one pixel of the static camera
 
 
-def expert_path(env, chain, seed, task, instruction, actions=()):
-    """The expert's grasp-point path (T, 3) world xyz, recorded as demonstrations are, from where `actions` lead."""
+def expert_plan(env, chain, seed, task, instruction, n_points, actions=()):
+    """The expert's grasp-point path (T, 3) world xyz, recorded as demonstrations are, from where `actions` lead (a
+    reset and the same actions replay a state bit for bit) -> (its label at its start (N, 3), steps, path)."""
     obs = env.reset(seed=seed, options={"initial_state": chain.initial_state})[0]
     for action in actions:
         obs = env.step(action)[0]
     record = {"ee_xyz": []}
     _, steps, _ = sim.run_subtask(env, sim.Expert(env), task, instruction, obs, record=record,
                                   follow_through=sim.FOLLOW_THROUGH)
-    return np.array(record["ee_xyz"]), steps
-
-
-def plan_of(env, path, n_points):
-    """A world path (T, 3) made a plan as a label is at its first frame -> (N, 3) normalised points."""
-    return dtm.make_labels(path, [0], [len(path)], env.camera.intrinsics, env.camera.extrinsics, env.image_size,
-                           n_points)[0]
-
-
-def expert_plan(env, chain, seed, task, instruction, n_points, actions=()):
-    """`expert_path` made a plan -> ((N, 3), steps); PyBullet replays the same actions from a reset bit for bit."""
-    path, steps = expert_path(env, chain, seed, task, instruction, actions)
-    return plan_of(env, path, n_points), steps
+    path, camera = np.array(record["ee_xyz"]), env.camera  # (T, 3)
+    plan = dtm.make_labels(path, [0], [len(path)], camera.intrinsics, camera.extrinsics, env.image_size, n_points)[0]
+    return plan, steps, path
 
 
 class ExpertPathAgent:
@@ -66,13 +56,12 @@ class ExpertPathAgent:
         return evaluate.summarise(chains, seconds=time.time() - t0, scene=env.scene, step_budget=sim.STEP_BUDGET)
 
     def reset(self, task, instruction):
-        self.plan, _ = expert_plan(self.replay, self.chain, self.seed, task, instruction, self.n_points, self.actions)
+        self.plan = expert_plan(self.replay, self.chain, self.seed, task, instruction, self.n_points, self.actions)[0]
         self.agent.reset(task, instruction)
 
-    def act(self, obs):
-        action = self.agent.act(obs)
-        self.actions.append(action)
-        return action
+    def act(self, obs):  # the chain's actions so far take the replay to where the chain is
+        self.actions.append(self.agent.act(obs))
+        return self.actions[-1]
 
 
 class ComparedAgent:
@@ -93,21 +82,15 @@ class ComparedAgent:
         return action
 
 
-def first_tasks(prefix, n, offset=sim.EVAL_SEED_OFFSET):
-    """The indices i of the first n chains (seed offset + i) whose first task starts with prefix."""
-    found = (i for i in itertools.count() if sim.sample_chain(offset + i).tasks[0].startswith(prefix))
-    return list(itertools.islice(found, n))
-
-
-def first_subtasks(env, own_agent, trajectory, chains, offset):
-    """The chains' first subtasks, a line each -> [(task, done)], {category: [(done, closest m to where it acts)]}."""
+def first_subtasks(env, own_agent, trajectory, n_chains, offset):
+    """The chains' first subtasks, a line each, then per category: done, reached but not done, never reached.
+    Returns [(task, done)]."""
     runner, attempts, phases = own_agent.runner, [], {}
-    for i in chains:
+    for i in range(n_chains):
         chain = sim.sample_chain(offset + i)
         task = chain.tasks[0]
         instruction = sim.instruction_for(task, np.random.default_rng(offset + i))  # as sim.run_chain draws it
-        path, expert_steps = expert_path(env, chain, offset + i, task, instruction)  # (T, 3)
-        oracle = plan_of(env, path, runner.config.n_points)
+        oracle, expert_steps, path = expert_plan(env, chain, offset + i, task, instruction, runner.config.n_points)
         # the same agent evaluate.py runs, the DTP's plan made by the DTM or by the expert's own path
         agent = ComparedAgent(own_agent if trajectory == "dtm" else
                               evaluate.PolicyAgent(runner, env.camera, lambda *_, plan=oracle: plan), env)
@@ -120,7 +103,14 @@ def first_subtasks(env, own_agent, trajectory, chains, offset):
         late = f"{e[20:].mean():.2f}" if len(e) > 20 else "  - "
         print(f"{i:4d} {task:24s} {'done' if ok else 'fail'} in {steps:3d} steps (expert {expert_steps:3d}); "
               f"|a - expert| steps 0-4 {e[:5].mean():.2f}, 5-19 {e[5:20].mean():.2f}, 20+ {late}", flush=True)
-    return attempts, phases
+    print(f"\nfirst subtasks per category: {'n':>4s} {'done':>5s} {'reached, not done':>18s} {'never reached':>14s} "
+          f"{'closest cm (median)':>20s}")
+    for category, rows in sorted(phases.items()) + [("all", sum(phases.values(), []))]:
+        done, closest = np.array([d for d, _ in rows]), np.array([c for _, c in rows])
+        reached = ~done & (closest < REACH_M)
+        print(f"  {category:26s} {len(rows):4d} {done.sum():5d} {reached.sum():18d} {(~done & ~reached).sum():14d} "
+              f"{100 * np.median(closest):20.1f}")
+    return attempts
 
 
 def grounding(scene, seeds=4):
@@ -169,29 +159,23 @@ def main(argv=None):
     parser.add_argument("--policy", choices=["dtp", "baseline"], default="dtp")
     parser.add_argument("--trajectory", choices=["dtm", "oracle"], default="dtm", help="the DTP's plans")
     parser.add_argument("--chains", type=int, default=20)
-    parser.add_argument("--only", default="", help="only chains whose first task starts with this, e.g. lift")
     parser.add_argument("--validation", action="store_true", help="validation chains (seeds 800,000 + i)")
     parser.add_argument("--scene", choices=sim.SCENES, default="A")
     parser.add_argument("--json", help="write the success rates (overall, per category, per task) here")
     parser.add_argument("--whole", action="store_true", help="with --trajectory oracle: whole chains, every subtask "
                         "given the expert's path from where the chain is (compare evaluate.py --chains N)")
     parser.add_argument("--grounding", action="store_true", help="the DTM alone: does it read the colour word?")
-    parser.add_argument("--device", default="auto", help="auto (cuda, mps, cpu), or force one")
     args = parser.parse_args(argv)
-    if args.whole and (args.trajectory != "oracle" or args.only):
-        parser.error("--whole plays evaluate.py's chains with --trajectory oracle (for the DTM's: evaluate.py "
-                     "--chains N); --only is for first subtasks")
+    if args.whole and args.trajectory != "oracle":
+        parser.error("--whole plays evaluate.py's chains with --trajectory oracle (the DTM's: evaluate.py --chains N)")
     if args.policy == "baseline" and (args.trajectory != "dtm" or args.whole):
         parser.error("the baseline reads no plan: --trajectory and --whole are for the DTP")
-    if not any(name.startswith(args.only) for name in sim.TASK_NAMES):
-        parser.error(f"no task starts with --only {args.only!r}; tasks: {', '.join(sim.TASK_NAMES)}")
     torch.set_num_threads(1)
-    device = dtm.pick_device(args.device)
     try:
         if args.grounding:
             return grounding(args.scene)
-        env, own_agent = evaluate.make_agent(args.policy, scene=args.scene, runs_dir=evaluate.RUNS, device=device,
-                                             replan=0)
+        env, own_agent = evaluate.make_agent(args.policy, scene=args.scene, runs_dir=evaluate.RUNS,
+                                             device=dtm.pick_device(), replan=0)
     except sim.FileError as err:
         raise SystemExit(f"error: {err}") from None
     offset = sim.VALIDATION_SEED_OFFSET if args.validation else sim.EVAL_SEED_OFFSET
@@ -201,16 +185,8 @@ def main(argv=None):
         if args.json:
             evaluate.write_json({**results, "trajectory": "oracle", "seed_offset": offset}, args.json)
         return results
-    chains = first_tasks(args.only, args.chains, offset)
-    attempts, phases = first_subtasks(env, own_agent, args.trajectory, chains, offset)
+    attempts = first_subtasks(env, own_agent, args.trajectory, args.chains, offset)
     (per_task, per_cat), rate = evaluate.success_table(attempts), float(np.mean([ok for _, ok in attempts]))
-    print(f"\nfirst subtasks per category: {'n':>4s} {'done':>5s} {'reached, not done':>18s} {'never reached':>14s} "
-          f"{'closest cm (median)':>20s}")
-    for category, rows in sorted(phases.items()) + [("all", sum(phases.values(), []))]:
-        done, closest = np.array([d for d, _ in rows]), np.array([c for _, c in rows])
-        reached = ~done & (closest < REACH_M)
-        print(f"  {category:26s} {len(rows):4d} {done.sum():5d} {reached.sum():18d} {(~done & ~reached).sum():14d} "
-              f"{100 * np.median(closest):20.1f}")
     print(f"{args.policy}{', trajectory=' + args.trajectory if args.policy == 'dtp' else ''}: first subtask done in "
           f"{rate:.2f} of {len(attempts)} chains (SR@1), {'validation' if args.validation else 'evaluation'} seeds")
     if args.json:  # evaluate.py's keys: SR@1 only, and every subtask here is a first one

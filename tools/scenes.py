@@ -14,21 +14,15 @@ import matplotlib.pyplot as plt  # noqa: E402
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import sim  # noqa: E402
 
-
-def save_scenes_png(path, image_size=200, seed=0):
+if __name__ == "__main__":
+    path = sys.argv[1] if len(sys.argv) > 1 else "docs/scenes.png"
     fig, axes = plt.subplots(1, len(sim.SCENES), figsize=(3 * len(sim.SCENES), 3.2))
     for ax, scene in zip(axes, sim.SCENES):
-        env = sim.TabletopEnv(scene, image_size)
-        env.reset(seed=seed)
+        env = sim.TabletopEnv(scene, 200)  # 200 px: larger than the policy's camera, to show the scene
+        env.reset(seed=0)
         ax.imshow(env.render())
         ax.set_title(f"scene {scene}")
         ax.axis("off")
         env.close()
     fig.tight_layout()
-    sim.atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=100))
-    plt.close(fig)
-    return path
-
-
-if __name__ == "__main__":
-    print(save_scenes_png(sys.argv[1] if len(sys.argv) > 1 else "docs/scenes.png"))
+    print(sim.atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=100)))

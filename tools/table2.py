@@ -8,8 +8,8 @@ after an interruption (training with --resume). --table prints the table from th
     python tools/table2.py --table docs/results/tiny_*.json docs/results/expert_*.json --figure docs/table2.png
 """
 import argparse
+import collections
 import dataclasses
-import datetime
 import json
 import os
 import pathlib
@@ -26,17 +26,10 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 import dtm  # noqa: E402
 import evaluate  # noqa: E402  (it sets matplotlib's Agg backend)
-import sim  # noqa: E402
 
-
-@dataclasses.dataclass(frozen=True)
-class Row:
-    scenes: tuple  # scenes the demonstrations are played in (dtm.DTMConfig.scenes)
-    fraction: float  # of the preset's demonstration chains (dtm.DTMConfig.n_chains)
-    eval_scene: str  # where the evaluation chains are played
-    paper: str  # the paper's name for the setting
-
-
+# a row: the scenes its demonstrations are played in (dtm.DTMConfig.scenes), its fraction of the preset's
+# demonstration chains (dtm.DTMConfig.n_chains), the scene it is evaluated in, the paper's name for the setting
+Row = collections.namedtuple("Row", "scenes fraction eval_scene paper")
 ROWS = {"A-A": Row(("A",), 1.0, "A", "D -> D"),
         "ABC-D": Row(("A", "B", "C"), 1.0, "D", "ABC -> D"),
         "10pct": Row(("A",), 0.1, "A", "10 % ABCD -> D")}
@@ -81,7 +74,7 @@ def plan_jobs(row, preset, seeds, chains, work, threads):
                             resume=runs(cwd, f"{checkpoint}_resume.pt")))
             jobs.append(Job(f"eval_{policy}_s{s}", eval_cmd, cwd, runs(cwd, f"eval_{policy}.json"),
                             (f"{policy}_s{s}",), seed=s, result=policy))
-        # the DTM's cost: the first subtasks given the expert's own path (in A-A's table; in the others, a diagnosis)
+        # the DTM's cost: the same policy's first subtasks given the expert's own path instead of the DTM's plans
         oracle = script("tools/diagnose.py", "--trajectory", "oracle", *on_chains, "--json", "runs/eval_oracle.json")
         jobs.append(Job(f"oracle_s{s}", oracle, cwd, runs(cwd, "eval_oracle.json"), (f"dtp_s{s}",), seed=s,
                         result="dtp_expert_path"))
@@ -112,23 +105,10 @@ def write_result(job, row, preset, seconds, results_dir, meta):
     return evaluate.write_json(out, result_path(job, row, preset, results_dir))
 
 
-def start(job, log_dir):
-    """Start one job in its folder with its threads, its output to log_dir/<name>.log -> the process."""
-    os.makedirs(os.path.join(job.cwd, "runs"), exist_ok=True)
-    if job.seed is not None:  # a seed's folder: data/ and runs/dtm.pt are the row's, where train.py looks for them
-        for link, target in (("data", "../data"), ("runs/dtm.pt", "../../runs/dtm.pt")):
-            if not os.path.lexists(os.path.join(job.cwd, link)):
-                os.symlink(target, os.path.join(job.cwd, link))
-    cmd = job.cmd + (["--resume"] if job.resume and os.path.exists(job.resume) else [])
-    env = dict(os.environ, OMP_NUM_THREADS=str(job.threads), MKL_NUM_THREADS=str(job.threads))
-    with open(os.path.join(log_dir, f"{job.name}.log"), "w") as log:  # the child keeps its own handle
-        print(f"  start {job.name}{' (resumed)' if '--resume' in cmd else ''}", flush=True)
-        return subprocess.Popen(cmd, cwd=job.cwd, env=env, stdout=log, stderr=subprocess.STDOUT)
-
-
 def run(jobs, workers, on_done, log_dir):
-    """Run jobs, needs first, `workers` at once, skipping those whose output exists; on_done(job, seconds) after each.
-    Stops at the first failure, naming its log in log_dir."""
+    """Run jobs, needs first, `workers` at once, each in its folder with its threads and its output in
+    log_dir/<name>.log, skipping those whose output exists; on_done(job, seconds) after each. Stops at the first
+    failure, naming its log."""
     os.makedirs(log_dir, exist_ok=True)
     done = {j.name for j in jobs if os.path.exists(j.output)}
     left, running = [j for j in jobs if j.name not in done], {}
@@ -137,7 +117,17 @@ def run(jobs, workers, on_done, log_dir):
     while left or running:
         for j in [j for j in left if set(j.needs) <= done][:workers - len(running)]:
             left.remove(j)
-            running[j.name] = (j, start(j, log_dir), time.time())
+            os.makedirs(os.path.join(j.cwd, "runs"), exist_ok=True)
+            if j.seed is not None:  # a seed's folder: data/ and runs/dtm.pt are the row's, where train.py looks
+                for link, target in (("data", "../data"), ("runs/dtm.pt", "../../runs/dtm.pt")):
+                    if not os.path.lexists(os.path.join(j.cwd, link)):
+                        os.symlink(target, os.path.join(j.cwd, link))
+            cmd = j.cmd + (["--resume"] if j.resume and os.path.exists(j.resume) else [])
+            env = dict(os.environ, OMP_NUM_THREADS=str(j.threads), MKL_NUM_THREADS=str(j.threads))
+            print(f"  start {j.name}{' (resumed)' if '--resume' in cmd else ''}", flush=True)
+            with open(os.path.join(log_dir, f"{j.name}.log"), "w") as log:  # the child keeps its own handle
+                proc = subprocess.Popen(cmd, cwd=j.cwd, env=env, stdout=log, stderr=subprocess.STDOUT)
+            running[j.name] = (j, proc, time.time())
         time.sleep(1)
         for name, (j, proc, t0) in list(running.items()):
             if proc.poll() is None:
@@ -166,7 +156,8 @@ POLICY_NAMES = {"baseline": "GR-1 baseline (no pre-training)", "dtp": "DTP (no p
 
 
 def load_results(paths):
-    """write_result's files -> {(row, policy, eval_scene): [result, one per seed]}, in ROW_ORDER."""
+    """write_result's files -> {(row, policy, eval_scene): [result, one per seed]}, in ROW_ORDER; one that is not
+    stops with a one-line error."""
     groups = {}
     for path in paths:
         try:
@@ -178,15 +169,14 @@ def load_results(paths):
             if r["row"] not in ROW_ORDER or r["policy"] not in POLICY_NAMES or len(r["success_rates"]) not in (1, 5):
                 raise ValueError("unknown row, policy or rates")
         except (OSError, ValueError, TypeError, AttributeError) as err:
-            why = f"{path} is not a result file of tools/table2.py ({err})"
-            raise sim.FileError(f"{why}; remove it or run its row again")
+            raise SystemExit(f"error: {path} is not a result file of tools/table2.py ({err}); remove it or run its "
+                             "row again") from None
         groups.setdefault((r["row"], r["policy"], r["eval_scene"]), []).append(r)
     order = lambda kv: (ROW_ORDER.index(kv[0][0]), list(POLICY_NAMES).index(kv[0][1]))  # noqa: E731
     return dict(sorted(groups.items(), key=order))
 
 
-def spread(values, digits):
-    """mean, and (min-max) where the values differ: the table's cells."""
+def spread(values, digits):  # the table's cells: the mean, and (min-max) where the values differ
     mean, low, high = (f"{x:.{digits}f}" for x in (np.mean(values), min(values), max(values)))
     return mean if low == high else f"{mean} ({low}-{high})"
 
@@ -265,10 +255,7 @@ def main(argv=None):
     parser.add_argument("--jobs", type=int, default=2, help="jobs side by side, one thread each (default 2)")
     args = parser.parse_args(argv)
     if args.table:
-        try:
-            groups = load_results(args.table)
-        except sim.FileError as err:
-            raise SystemExit(f"error: {err}") from None
+        groups = load_results(args.table)
         print(results_table(groups) + "\n\n" + results_details(groups))
         if args.figure:
             print(f"wrote {plot_table2(groups, args.figure)}")
@@ -278,19 +265,18 @@ def main(argv=None):
     if args.jobs < 1:
         parser.error("--jobs must be >= 1")
     work, results = os.path.join(ROOT, "rows", PRESET, args.row), os.path.join(ROOT, "docs", "results")
-    os.makedirs(work, exist_ok=True)
     jobs = plan_jobs(args.row, PRESET, SEEDS, CHAINS, work, threads=args.jobs)
     machine = (f"{platform.system()} {platform.machine()}, {os.cpu_count()} CPU cores, torch {torch.__version__}, "
                f"{'cuda' if torch.cuda.is_available() else 'no GPU'}")
-    meta = {"commit": git_commit(), "date": datetime.date.today().isoformat(), "machine": machine}
+    meta = {"commit": git_commit(), "date": time.strftime("%Y-%m-%d"), "machine": machine}
     print(f"row {args.row} ({ROWS[args.row].paper} in the paper), preset {PRESET}, seeds {SEEDS}, "
           f"{len(jobs)} jobs in {work}; commit {meta['commit']}", flush=True)
     seconds, t0 = {}, time.time()
 
-    def on_done(job, s):
-        seconds[job.name] = round(s) if s is not None else None
+    def on_done(job, s):  # s: None for a job an earlier run did
+        seconds[job.name] = None if s is None else round(s)
         if job.result:
-            parts = {k: seconds.get(k) for k in ("dtm", *job.needs, job.name)}  # None: done by an earlier run
+            parts = {k: seconds.get(k) for k in ("dtm", *job.needs, job.name)}
             elapsed = {"row_elapsed_s": round(time.time() - t0)}  # this command's wall time so far, its jobs included
             print(f"  wrote {write_result(job, args.row, PRESET, parts, results, meta | elapsed)}", flush=True)
 
