@@ -1497,6 +1497,8 @@ def test_whole_chains_with_the_expert_path_write_evaluate_pys_numbers(tiny_runs,
     assert r["chains"][0]["tasks"] == list(sim.sample_chain(sim.EVAL_SEED_OFFSET).tasks)
     with pytest.raises(SystemExit):                                         # --whole is for the expert's path only
         _tool("diagnose").main(["--whole", "--chains", "1"])
+    with pytest.raises(SystemExit):                                         # no chains: an error, not a nan
+        _tool("diagnose").main(["--chains", "0"])
 
 
 def _result(row, policy, seed, rates, avg_len, scene="A"):

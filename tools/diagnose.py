@@ -170,6 +170,8 @@ def main(argv=None):
         parser.error("--whole plays evaluate.py's chains with --trajectory oracle (the DTM's: evaluate.py --chains N)")
     if args.policy == "baseline" and (args.trajectory != "dtm" or args.whole):
         parser.error("the baseline reads no plan: --trajectory and --whole are for the DTP")
+    if args.chains < 1:
+        parser.error(f"--chains must be >= 1, got {args.chains}")
     torch.set_num_threads(1)
     try:
         if args.grounding:
