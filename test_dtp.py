@@ -83,7 +83,7 @@ def test_tasks_and_chains_follow_calvins_rules():
         assert len({sim.TASKS[t].category for t in chain.tasks}) == 5, chain.tasks
         state = chain.initial_state
         for task in chain.tasks:
-            assert sim.TASKS[task].precondition(state), (seed, chain.tasks, task, state)
+            assert all(state[k] == v for k, v in sim.TASKS[task].condition.items()), (seed, chain.tasks, task, state)
             state = sim.apply_effect(state, task)
     assert sim.sample_chain(3).tasks == sim.sample_chain(3).tasks
     # reset builds the chain's symbolic initial state
