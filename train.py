@@ -319,7 +319,7 @@ def move_frames(x, du, dv):
     """x (B, C, S, S) moved by (du[b], dv[b]) px each, edges repeated: out[b, :, v, u] = x[b, :, v - dv[b], u - du[b]],
     the source row and column clamped into the frame."""
     B, C, S, _ = x.shape
-    v, u = ((torch.arange(S) - d[:, None]).clamp(0, S - 1) for d in (dv, du))  # (B, S) each: source rows, columns
+    v, u = ((torch.arange(S, device=x.device) - d.to(x.device)[:, None]).clamp(0, S - 1) for d in (dv, du))  # (B, S)
     source = (v[:, :, None] * S + u[:, None, :]).view(B, 1, S * S).expand(B, C, S * S)  # (B, C, S*S) source pixels
     return x.flatten(2).gather(2, source).view(B, C, S, S)
 
