@@ -512,7 +512,7 @@ class WordGrounding(nn.Module):
 
 
 def grounding_loss(heat, named):
-    """Not in the paper, as Transporter Networks train a pick heat map: -log of heat's mass (B, H, W) on the named pixels
+    """As Transporter Networks train a pick heat map: -log of heat's mass (B, H, W) on the named pixels
     (B, H, W) bool (`train.recolour_blocks`' block, `train.fixture_masks`' disc), averaged over frames that name some.
     Trained on the end alone, a colour's filter often settled between two blocks, and fixtures' keypoints learned layouts."""
     shows = named.flatten(1).any(1)                                              # (B,) something is named

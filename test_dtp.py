@@ -1491,7 +1491,8 @@ def test_whole_chains_with_the_expert_path_write_evaluate_pys_numbers(tiny_runs,
     """tools/diagnose.py --trajectory oracle --whole on the miniature pipeline: evaluate.py's fields for the chains."""
     import json
     monkeypatch.chdir(tiny_runs)
-    _tool("diagnose").main(["--trajectory", "oracle", "--whole", "--chains", "1", "--json", "runs/w.json"])
+    _tool("diagnose").main(["--trajectory", "oracle", "--whole", "--chains", "1", "--device", "cpu",
+                            "--json", "runs/w.json"])
     r = json.loads((tiny_runs / "runs" / "w.json").read_text())
     assert r["n_chains"] == 1 and r["trajectory"] == "oracle" and len(r["success_rates"]) == 5
     assert r["chains"][0]["tasks"] == list(sim.sample_chain(sim.EVAL_SEED_OFFSET).tasks)

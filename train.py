@@ -506,7 +506,7 @@ def sample_windows(data, frames, config, generator):
 def random_shift(x, pad, generator):
     """x (B, H, 3, S, S): each window's frames shifted by one random offset of up to pad pixels, edges repeated (DrQ)."""
     B, H, C = x.shape[:3]
-    du, dv = torch.randint(0, 2 * pad + 1, (2, B), generator=generator)  # a crop at (dv, du) of the padded frame
+    du, dv = torch.randint(0, 2 * pad + 1, (2, B), generator=generator)  # a crop at (dv, du) of the frame padded by pad
     return move_frames(x.flatten(1, 2), pad - du, pad - dv).unflatten(1, (H, C))
 
 

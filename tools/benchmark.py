@@ -114,10 +114,12 @@ def main(argv=None):
         if args.only == "train":  # at torch's default threads, as train.py runs
             return training_steps(args.profile)
         torch.set_num_threads(1)  # as evaluate.py runs the networks
-        for name, benchmark in (("expert", lambda: expert_steps(args.chains)), ("dtm", dtm_sampling),
-                                ("policy", policy_step)):
-            if args.only in (None, name):
-                benchmark()
+        if args.only in (None, "expert"):
+            expert_steps(args.chains)
+        if args.only in (None, "dtm"):
+            dtm_sampling()
+        if args.only in (None, "policy"):
+            policy_step()
     except sim.FileError as err:
         raise SystemExit(f"error: {err}") from None
 

@@ -165,6 +165,7 @@ def main(argv=None):
     parser.add_argument("--whole", action="store_true", help="with --trajectory oracle: whole chains, every subtask "
                         "given the expert's path from where the chain is (compare evaluate.py --chains N)")
     parser.add_argument("--grounding", action="store_true", help="the DTM alone: does it read the colour word?")
+    parser.add_argument("--device", default="auto", help="auto (cuda, mps, cpu), or force one")
     args = parser.parse_args(argv)
     if args.whole and args.trajectory != "oracle":
         parser.error("--whole plays evaluate.py's chains with --trajectory oracle (the DTM's: evaluate.py --chains N)")
@@ -177,7 +178,7 @@ def main(argv=None):
         if args.grounding:
             return grounding(args.scene)
         env, own_agent = evaluate.make_agent(args.policy, scene=args.scene, runs_dir=evaluate.RUNS,
-                                             device=dtm.pick_device(), replan=0)
+                                             device=dtm.pick_device(args.device), replan=0)
     except sim.FileError as err:
         raise SystemExit(f"error: {err}") from None
     offset = sim.VALIDATION_SEED_OFFSET if args.validation else sim.EVAL_SEED_OFFSET
