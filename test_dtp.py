@@ -35,36 +35,55 @@ def _state_for(task, seed):
     return state
 
 
+# Short sequences in which every task is played once from a reset and once right after another task, as in a chain
+# (no reset between): the fixtures' tasks after their inverses, each block's pushes and lift after one another. A chain
+# never closes the drawer it opened (one task per category): the expert's open drawer stands just past DRAWER_SUCCESS,
+# too little travel to close it by as much, so here close_drawer follows the LED.
+EXPERT_SEQUENCES = [("close_drawer", "open_drawer"), ("open_drawer",), ("turn_on_led", "turn_off_led", "close_drawer"),
+                    ("turn_off_led", "turn_on_led")]
+EXPERT_SEQUENCES += [(task, inverse) for a, b in (("move_slider_left", "move_slider_right"),
+                     ("turn_on_lightbulb", "turn_off_lightbulb")) for task, inverse in ((a, b), (b, a))]
+EXPERT_SEQUENCES += [seq for c in sim.BLOCK_COLOURS for seq in ((f"push_{c}_block_left", f"push_{c}_block_right",
+                     f"lift_{c}_block_table"), (f"push_{c}_block_right", f"push_{c}_block_left"), (f"lift_{c}_block_table",))]
+
+
+def _state_for_sequence(sequence, seed):
+    """A chain's initial state, changed so that each task's precondition holds when its turn comes."""
+    state, changed = dict(sim.sample_chain(seed).initial_state), set()
+    for task in sequence:
+        state.update({key: value for key, value in sim.TASKS[task].condition.items() if key not in changed})
+        changed |= sim.TASKS[task].effect.keys()
+    return state
+
+
 @pytest.fixture(scope="module")
 def expert_runs():
-    """The expert on every task from two states (scene, block positions, fixtures, robot start differ):
-    a fresh reset, and right after the expert has done another task. [(task, ok, start, now)]"""
+    """The expert on every task from two states (scene, block positions, fixtures, robot start differ): a fresh
+    reset, and right after it has done another task. [(task, ok, start, now, after a reset)]"""
     runs = []
-    for k, task in enumerate(sim.TASK_NAMES):
+    for k, sequence in enumerate(EXPERT_SEQUENCES):
         env = sim.TabletopEnv(sim.SCENES[k % len(sim.SCENES)])
         expert = sim.Expert(env)
-        for trial in range(2):
-            obs, _ = env.reset(seed=100 + 2 * k + trial, options={"initial_state": _state_for(task, k + 10 * trial)})
-            if trial == 1:  # carry on from another task's end, as in a chain (no reset)
-                before = "turn_on_led" if sim.TASKS[task].category != "led" else "open_drawer"
-                env.reset(seed=200 + k, options={"initial_state": {**_state_for(task, k), **sim.TASKS[before].condition}})
-                ok, _, obs = sim.run_subtask(env, expert, before, "", env._obs())
-                assert ok, f"expert failed {before}"
+        obs, _ = env.reset(seed=100 + k, options={"initial_state": _state_for_sequence(sequence, k)})
+        for i, task in enumerate(sequence):
             start = env.scene_state()
             ok, _, obs = sim.run_subtask(env, expert, task, "", obs)
-            runs.append((task, ok, start, env.scene_state()))
+            runs.append((task, ok, start, env.scene_state(), i == 0))
+            if not ok:
+                break
         env.close()
     return runs
 
 
 def test_expert_solves_every_task_from_different_states(expert_runs):
-    failed = [task for task, ok, _, _ in expert_runs if not ok]
+    failed = [task for task, ok, *_ in expert_runs if not ok]
     assert not failed, f"expert failed {failed}"
-    assert {task for task, *_ in expert_runs} == set(sim.TASK_NAMES)
+    for fresh in (True, False):  # every task once from a reset, once after another task
+        assert sorted(task for task, *_, first in expert_runs if first == fresh) == sim.TASK_NAMES
 
 
 def test_oracle_says_no_when_another_task_was_done(expert_runs):
-    for task, ok, start, now in expert_runs:
+    for task, ok, start, now, _ in expert_runs:
         assert sim.task_success(task, start, now)
         wrong = [other for other in sim.TASK_NAMES if other != task and sim.task_success(other, start, now)]
         assert not wrong, f"after {task} the oracle also accepts {wrong}"
@@ -180,19 +199,18 @@ def test_bad_actions_raise_value_error():
     env.close()
 
 
-def test_demonstrations_replay_and_bad_files_are_reported(tmp_path):
-    path = str(tmp_path / "demos.npz")
-    sim.collect_demonstrations(path, n_chains=1, seed=5, progress=False)
+def test_demonstrations_replay_and_bad_files_are_reported(tiny_runs, tmp_path):
+    path = str(tiny_runs / "data" / "demos_tiny.npz")  # 3 chains from seed 0
     d = sim.load_demonstrations(path)
     T = len(d["rgb_static"])
     assert d["rgb_gripper"].shape == (T, 32, 32, 3)
     assert T > 0 and d["seg_start"][0] == 0 and d["seg_end"][-1] == T
     np.testing.assert_array_equal(d["seg_start"][1:], d["seg_end"][:-1])  # every frame in one segment
     np.testing.assert_allclose(d["ee_xyz"], d["state"][:, :3], atol=1e-6)
-    # replaying the recorded actions from the same seed reproduces the recorded frames
+    # replaying the first chain's recorded actions from the same seed reproduces its recorded frames
     env = sim.TabletopEnv("A")
-    obs, _ = env.reset(seed=5, options={"initial_state": sim.sample_chain(5).initial_state})
-    for t in range(T):
+    obs, _ = env.reset(seed=0, options={"initial_state": sim.sample_chain(0).initial_state})
+    for t in range(d["seg_end"][d["seg_chain"] == 0].max()):
         for key in ("rgb_static", "rgb_gripper"):
             np.testing.assert_array_equal(obs[key], d[key][t])
         obs = env.step(d["action"][t])[0]
@@ -218,13 +236,13 @@ def test_demonstrations_replay_and_bad_files_are_reported(tmp_path):
             sim.load_demonstrations(str(tmp_path / name))
 
 
-def test_chains_played_in_two_processes_give_the_file_one_process_writes(tmp_path):
+def test_chains_played_in_two_processes_give_the_file_one_process_writes(tiny_runs, tmp_path):
     """collect_demonstrations splits the chains over processes; a chain depends only on its seed, so the file must be
-    the same array for array (segment starts and ends shifted into one frame count)."""
-    one, two = str(tmp_path / "one.npz"), str(tmp_path / "two.npz")
-    sim.collect_demonstrations(one, n_chains=3, seed=7, progress=False, workers=1)
-    sim.collect_demonstrations(two, n_chains=3, seed=7, progress=False, workers=2)
-    a, b = sim.load_demonstrations(one), sim.load_demonstrations(two)
+    the same array for array (segment starts and ends shifted into one frame count). tiny_runs' 3 chains from seed 0
+    were played in one process (fewer than 10 chains a worker)."""
+    two = str(tmp_path / "two.npz")
+    sim.collect_demonstrations(two, n_chains=3, seed=0, progress=False, workers=2)
+    a, b = sim.load_demonstrations(str(tiny_runs / "data" / "demos_tiny.npz")), sim.load_demonstrations(two)
     assert sorted(a) == sorted(b) and len(set(b["seg_chain"])) == 3
     for key in a:
         np.testing.assert_array_equal(a[key], b[key], err_msg=key)
@@ -663,7 +681,7 @@ def test_overfitting_one_batch():
         return model.loss(rgb, tokens, ntraj)
 
     first = loss().item()
-    for _ in range(200):
+    for _ in range(50):
         optimiser.zero_grad()
         loss().backward()
         optimiser.step()
@@ -685,18 +703,17 @@ def test_load_dtm_rejects_missing_and_foreign_checkpoints(tmp_path):
         dtm.load_dtm(str(tmp_path / "config.pt"))
 
 
-def test_train_dtm_end_to_end_and_reload(tmp_path, monkeypatch):
-    """The README's stage-1 command in miniature: collect 3 chains, train a few steps, evaluate, save, reload."""
+def test_train_dtm_end_to_end_and_reload(tiny_runs, monkeypatch):
+    """The README's stage-1 command in miniature (tiny_runs: collect 3 chains, train a few steps, evaluate, save):
+    its files, the checkpoint reloaded, and the command's one-line errors."""
     import sim
     import train
-    monkeypatch.chdir(tmp_path)
-    train.main(["--stage", "dtm", "--device", "cpu", "--n_chains=3", "--steps=5", "--log_every=5", "--val_every=5",
-                "--val_frames=8", "--eval_frames=8", "--K=20", "--dim=32", "--heads=2"])
+    monkeypatch.chdir(tiny_runs)
     for name in ("data/demos_tiny.npz", "runs/dtm_labels.png", "runs/dtm_samples.png"):
-        assert (tmp_path / name).exists(), name
-    model, vocab, config, data = dtm.load_dtm(str(tmp_path / "runs" / "dtm.pt"), "cpu")
+        assert (tiny_runs / name).exists(), name
+    model, vocab, config, data = dtm.load_dtm(str(tiny_runs / "runs" / "dtm.pt"), "cpu")
     assert data == "data/demos_tiny.npz"  # the policy stage trains on the DTM's own demonstrations
-    assert (config.K, config.dim, model.n_points) == (20, 32, 16)
+    assert (config.K, config.dim, config.steps, model.n_points) == (10, 32, 3, 16)  # the overrides, and the default
     instruction = sim.TASKS[sim.TASK_NAMES[0]].instructions[0]  # every phrasing sim.py can ask is in the vocabulary
     ntraj = model.sample(torch.rand(2, 3, 64, 64), torch.stack([vocab.encode(instruction)] * 2), steps=4)
     assert ntraj.shape == (2, 16, 3) and ntraj.abs().max() <= 1
@@ -1195,9 +1212,10 @@ def tiny_runs(tmp_path_factory):
     os.chdir(folder)
     try:
         train.main(["--stage", "dtm", "--device", "cpu", "--n_chains=3", "--steps=3", "--log_every=3", "--val_every=3",
-                    "--val_frames=4", "--eval_frames=4", "--K=10", "--dim=32", "--heads=2"])
+                    "--val_frames=4", "--eval_frames=4", "--K=10", "--dim=32", "--heads=2", "--batch_size=8"])
         for flag in ([], ["--no-traj"]):
-            train.main(["--stage", "policy", "--device", "cpu", *flag, "--steps=3", "--log_every=3", "--val_every=3"])
+            train.main(["--stage", "policy", "--device", "cpu", *flag, "--steps=3", "--log_every=3", "--val_every=3",
+                        "--batch_size=8"])
     finally:
         os.chdir(old)
     return folder
@@ -1254,21 +1272,36 @@ def test_a_dtm_batch_shows_a_handover_sample_its_frame_and_the_next_instruction(
     assert data["val"].max() < T
 
 
-def test_readme_pipeline_end_to_end(tiny_runs, monkeypatch):
-    """The README's commands in miniature, through the same functions the CLI uses: evaluate the DTP, the
-    baseline and the expert of `tiny_runs` on one chain."""
+@pytest.fixture(scope="module")
+def evaluated(tiny_runs):
+    """The README's third command in miniature on `tiny_runs`, run once for the two tests below: evaluate.py --gif
+    for the DTP and the expert, on one chain and on two, and the baseline on one chain (without a GIF: a GIF costs
+    seconds). -> {policy: the results evaluate.main returns}"""
+    import evaluate
+    old = os.getcwd()
+    os.chdir(tiny_runs)
+    try:
+        return {policy: evaluate.main(["--chains", str(n), "--policy", policy, *gif])
+                for policy, n, gif in (("dtp", 1, ["--gif", "runs/dtp.gif"]), ("baseline", 1, []),
+                                       ("expert", 2, ["--gif", "runs/expert.gif"]))}
+    finally:
+        os.chdir(old)
+
+
+def test_readme_pipeline_end_to_end(tiny_runs, evaluated, monkeypatch):
+    """The README's commands in miniature, through the same functions the CLI uses: the DTP, the baseline and the
+    expert of `tiny_runs` evaluated, their JSON files and pictures."""
     import json
     import evaluate
     tmp_path = tiny_runs
     monkeypatch.chdir(tmp_path)
-    for policy in ("dtp", "baseline", "expert"):
-        results = evaluate.main(["--chains", "1", "--policy", policy, "--gif", f"runs/{policy}.gif"])
+    for policy, results in evaluated.items():
         with open(tmp_path / "runs" / f"eval_{policy}.json") as f:
             saved = json.load(f)
-        assert saved["success_rates"] == evaluate.count_success([results["chains"][0]["n_done"]])
-        assert saved["avg_len"] == results["chains"][0]["n_done"] and saved["n_chains"] == 1
-        assert (tmp_path / "runs" / f"{policy}.gif").stat().st_size > 0
-    assert saved["avg_len"] == 5  # the expert completes its chain
+        n_done = [chain["n_done"] for chain in results["chains"]]
+        assert saved["success_rates"] == evaluate.count_success(n_done)
+        assert saved["avg_len"] == np.mean(n_done) and saved["n_chains"] == len(n_done)
+    assert saved["avg_len"] == 5  # the expert completes its chains
     assert (tmp_path / "runs" / "eval_success.png").exists()
     assert (tmp_path / "runs" / "eval_dtp_trajectories.png").exists()  # the DTM's trajectories were drawn
     with pytest.raises(SystemExit, match="train.py --stage policy"):  # a missing checkpoint says how to make one
@@ -1357,10 +1390,10 @@ def test_a_non_finite_loss_stops_training_and_keeps_the_checkpoints(tiny_runs, t
         return batch
 
     monkeypatch.setattr(train, "sample_windows", poisoned)
-    message = _one_line_exit(train.main, ["--stage", "policy", "--steps=5", "--val_every=100"])
+    message = _one_line_exit(train.main, ["--stage", "policy", "--steps=5", "--val_every=100", "--batch_size=8"])
     assert "non-finite loss at step 2" in message and "arm nan" in message
     monkeypatch.setattr(train, "sample_windows", windows)
-    message = _one_line_exit(train.main, ["--stage", "dtm", "--steps=5", "--lr=1e30", "--K=10", "--dim=32", "--heads=2"])
+    message = _one_line_exit(train.main, ["--stage", "dtm", "--steps=5", "--lr=1e30", "--K=10", "--dim=32", "--heads=2", "--batch_size=8"])
     assert "non-finite loss at step" in message
     assert {name: (tmp_path / "runs" / name).read_bytes() for name in before} == before  # both checkpoints intact
 
@@ -1374,9 +1407,11 @@ def test_an_interrupted_run_resumes_to_the_same_weights(tiny_runs, tmp_path, mon
     shutil.copytree(tiny_runs / "data", tmp_path / "data")
     shutil.copytree(tiny_runs / "runs", tmp_path / "runs")
     dtm_args = ["--stage", "dtm", "--steps=6", "--save_every=2", "--val_every=3", "--log_every=3", "--K=10", "--dim=32",
-                "--heads=2", "--val_frames=4", "--eval_frames=4"]
-    policy_args = ["--stage", "policy", "--steps=6", "--save_every=2", "--val_every=3", "--log_every=3"]
+                "--heads=2", "--val_frames=4", "--eval_frames=4", "--batch_size=8"]
+    policy_args = ["--stage", "policy", "--steps=6", "--save_every=2", "--val_every=3", "--log_every=3", "--batch_size=8"]
     check = train.check_finite
+    for figure in ("save_label_figure", "save_sample_figure"):  # the weights are what is compared; a second a figure
+        monkeypatch.setattr(train, figure, lambda *args: None)
 
     def stop_at_5(step, terms):
         if step == 5:
@@ -1414,34 +1449,30 @@ def test_atomic_write_leaves_the_old_file_when_the_write_fails(tmp_path):
 
 
 def test_imports_run_one_way():
-    """sim <- dtm <- policy <- {train, evaluate}: importing a model file never imports the scripts, and no
-    function hides an import (an import inside a function to dodge a cycle is a cycle)."""
+    """sim <- dtm <- policy <- {train, evaluate}: a model file imports only the files below it, and no function hides
+    an import (an import inside a function to dodge a cycle is a cycle), so importing a model file never imports the
+    scripts."""
     import ast
-    import subprocess
-    import sys
     here = os.path.dirname(os.path.abspath(__file__))
-    lower = {"sim": set(), "dtm": {"sim"}, "policy": {"sim", "dtm"}}
+    lower = {"sim": set(), "dtm": {"sim"}, "policy": {"sim", "dtm"}, "train": {"sim", "dtm", "policy"},
+             "evaluate": {"sim", "dtm", "policy"}}
     for name, allowed in lower.items():
-        code = (f"import sys; import {name}; print(sorted(m for m in ('sim', 'dtm', 'policy', 'train', 'evaluate') "
-                f"if m in sys.modules))")
-        out = subprocess.run([sys.executable, "-c", code], cwd=here, capture_output=True, text=True, check=True)
-        assert eval(out.stdout) == sorted(allowed | {name}), (name, out.stdout)
-    for name in ("sim", "dtm", "policy", "train", "evaluate"):
         tree = ast.parse(open(os.path.join(here, f"{name}.py")).read())
+        imported = {alias.name.split(".")[0] for node in ast.walk(tree) if isinstance(node, ast.Import) for alias in node.names}
+        imported |= {node.module.split(".")[0] for node in ast.walk(tree) if isinstance(node, ast.ImportFrom) and node.module}
+        assert imported & set(lower) == allowed, (name, imported & set(lower))
         for node in ast.walk(tree):
             if isinstance(node, (ast.FunctionDef, ast.ClassDef)):
                 inner = [n for n in ast.walk(node) if isinstance(n, (ast.Import, ast.ImportFrom))]
                 assert not inner, f"{name}.py: an import inside {node.name}"
 
 
-def test_the_rollout_gif_shows_both_cameras_the_plan_fed_and_the_instruction(tiny_runs, monkeypatch):
+def test_the_rollout_gif_shows_both_cameras_the_plan_fed_and_the_instruction(tiny_runs, evaluated):
     """evaluate.py --gif on the miniature pipeline: one frame per GIF_EVERY steps of the chain that went furthest,
     the static view (left) with p_{t:T} drawn in yellow for the DTP only, the gripper view (right), a caption strip."""
     import evaluate
     from PIL import Image, ImageSequence
-    monkeypatch.chdir(tiny_runs)
     for policy in ("dtp", "expert"):
-        evaluate.main(["--chains", "2", "--policy", policy, "--gif", f"runs/{policy}.gif"])
         with Image.open(tiny_runs / "runs" / f"{policy}.gif") as gif:
             frames = [np.array(f.convert("RGB")) for f in ImageSequence.Iterator(gif)]
             seconds = sum(f.info["duration"] for f in ImageSequence.Iterator(gif)) / 1000  # PIL merges repeated frames
@@ -1551,9 +1582,12 @@ def test_table2_rows_plan_the_papers_settings():
     assert all(j.cmd[j.cmd.index("--scene") + 1] == "D" for j in unseen.values() if "--scene" in j.cmd)
 
 
-def test_table2_jobs_wait_for_their_needs_skip_what_exists_and_stop_at_a_failure(tmp_path):
+def test_table2_jobs_wait_for_their_needs_skip_what_exists_and_stop_at_a_failure(tmp_path, monkeypatch):
     import sys
+    import time
     table2 = _tool("table2")
+    sleep = time.sleep
+    monkeypatch.setattr(time, "sleep", lambda seconds: sleep(seconds / 20))  # its 1 s polls: the order is tested, not the pace
     def write(name, check="True"):  # a job that asserts `check`, then makes its output
         return [sys.executable, "-c", f"import os; assert {check}; open('{name}', 'w').write('x')"]
     out = lambda name: str(tmp_path / name)  # noqa: E731
