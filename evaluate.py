@@ -49,12 +49,14 @@ PICTURED_PLANS = 16  # first subtasks' plans kept for eval_<policy>_trajectories
 class PolicyAgent:
     """The learned policy as the protocol's agent (`reset(task, instruction)`, `act(obs)`): it sees the instruction, never
     the task. With a planner (the DTP) it plans p_{0:T} from the subtask's first observation (Sec. III-C: "initial visual
-    observations"), and again every `replan` steps if > 0; each plan's PlanFollower feeds the policy p_{t:T} at every
-    step. planner(rgb, instruction, start = the gripper's p_t, seed = subtasks so far) -> plan (N, 3): `dtm_planner`, or
-    the expert's path in tools/diagnose.py, followed alike. Without a planner (the baseline) it only runs the policy."""
+    observations"), again every `replan` steps if > 0, and with `replan_stuck` again from where the gripper is when it
+    has not moved along its plan for a while (PlanFollower.stuck); each plan's PlanFollower feeds the policy p_{t:T} at
+    every step. planner(rgb, instruction, start = the gripper's p_t, seed = subtasks so far, and a stuck replan's
+    step) -> plan (N, 3): `dtm_planner`, or the expert's path in tools/diagnose.py, followed alike. Without a planner
+    (the baseline) it only runs the policy."""
 
-    def __init__(self, runner, camera, planner=None, *, replan=0):
-        self.runner, self.camera, self.planner, self.replan = runner, camera, planner, replan
+    def __init__(self, runner, camera, planner=None, *, replan=0, replan_stuck=False):
+        self.runner, self.camera, self.planner, self.replan, self.replan_stuck = runner, camera, planner, replan, replan_stuck
         self.generated = []  # (rgb, instruction, plan) of the first subtasks, for the overlay picture
         self.n_subtasks = 0
 
@@ -71,8 +73,10 @@ class PolicyAgent:
     def act(self, obs):
         if self.planner is not None:
             p_t = self.gripper_point(obs)  # (3,)
-            if self.t == 0 or (self.replan > 0 and self.t % self.replan == 0):
-                self.follower = PlanFollower(self.planner(obs["rgb_static"], self.instruction, p_t, self.n_subtasks))
+            stuck = self.replan_stuck and self.t > 0 and self.follower.stuck()
+            if self.t == 0 or (self.replan > 0 and self.t % self.replan == 0) or stuck:
+                seed = self.n_subtasks * 100_000 + self.t if stuck else self.n_subtasks  # a stuck replan: new noise
+                self.follower = PlanFollower(self.planner(obs["rgb_static"], self.instruction, p_t, seed))
                 if self.t == 0 and len(self.generated) < PICTURED_PLANS:
                     self.generated.append((obs["rgb_static"], self.instruction, self.follower.plan))
             self.ntraj = self.follower.step(p_t, obs["state"][6])  # (N, 3)
@@ -96,12 +100,14 @@ class PlanFollower:
     REACHED_M = 0.002  # this near the plan's lowest height, a gripper has been down (the LED toggles 9 mm down of 14)
     STALL_M, STALL_STEPS = 0.001, 10  # at the lowest point, a gripper that has not gone 1 mm lower in 10 steps is down
     AT_LOWEST = 0.25  # this few points before the lowest counts as there: a gripper over a too-deep dip stops short
+    STUCK_POINTS, STUCK_STEPS = 0.1, 20  # a gripper under 0.1 plan points further in 20 steps is stuck: plan again
 
     def __init__(self, plan):
         self.plan = plan  # (N, 3), as the planner made it
         self.progress = 0.0  # the gripper's place: the fractional plan index reached so far
         self.deepest = np.inf  # the lowest h the gripper has been since the plan was made
         self.mark, self.still = np.inf, 0  # the h it last went STALL_M lower at; steps at the lowest point since
+        self.places = []  # its progress after each step, for `stuck`
 
     def step(self, p_t, opening):
         """p_t (3,) (PolicyAgent.gripper_point), opening obs["state"][6] (m) -> p_{t:T} (N, 3) float32: the plan from the
@@ -121,9 +127,16 @@ class PlanFollower:
         distance = np.linalg.norm(dtm.interpolate_path(plan, candidates) - p_t, axis=1)  # (M,) M candidates
         self.progress = float(candidates[np.argmin(distance)])
         self.still = self.still + 1 if self.progress >= lowest - self.AT_LOWEST else 0
+        self.places.append(self.progress)
         rest = dtm.interpolate_path(plan, np.linspace(self.progress, n - 1.0, n))  # (N, 3)
         rest[0] = p_t
         return rest.astype(np.float32)
+
+    def stuck(self):
+        """Has the gripper gone under STUCK_POINTS along the plan in its last STUCK_STEPS steps (hovering short of
+        a button, or at the plan's end with the task not done)?"""
+        places = self.places[-self.STUCK_STEPS:]
+        return len(places) == self.STUCK_STEPS and places[-1] - places[0] < self.STUCK_POINTS
 
 
 def dtm_planner(model, vocab, steps):
@@ -280,7 +293,7 @@ def plot_generated(generated, path):
 
 
 # 5. command line ---------------------------------------------------------------------------------
-def make_agent(policy, *, scene, runs_dir, device, replan):
+def make_agent(policy, *, scene, runs_dir, device, replan, replan_stuck=False):
     """policy: "dtp", "baseline" or "expert", its checkpoints read from runs_dir. Returns (env, agent)."""
     if policy == "expert":
         env = sim.TabletopEnv(scene=scene)
@@ -297,7 +310,8 @@ def make_agent(policy, *, scene, runs_dir, device, replan):
             raise SystemExit(f"error: {runs_dir}/dtm.pt was trained at {dtm_config.image_size} px but the policy at "
                              f"{config.image_size} px; retrain one of them with the same image size")
         planner = dtm_planner(dtm_model, dtm_vocab, dtm_config.ddim_steps)
-    return env, PolicyAgent(PolicyRunner(model, vocab, device=device), env.camera, planner, replan=replan)
+    return env, PolicyAgent(PolicyRunner(model, vocab, device=device), env.camera, planner, replan=replan,
+                            replan_stuck=replan_stuck)
 
 
 def main(argv=None):
@@ -307,6 +321,8 @@ def main(argv=None):
     parser.add_argument("--scene", choices=sim.SCENES, default="A", help="evaluation scene (default A)")
     parser.add_argument("--replan", type=int, default=0, help="DTP: also a new DTM plan every K steps (default 0: "
                         "one per subtask, from its first frame); the policy gets the rest of the latest plan")
+    parser.add_argument("--replan-stuck", action="store_true", help="DTP: also a new DTM plan from where the gripper is "
+                        "when it has stopped advancing along its plan (PlanFollower.stuck)")
     parser.add_argument("--validation", action="store_true", help="the validation chains (seeds 800,000 + i), on which "
                         "settings are chosen, instead of the evaluation chains")
     parser.add_argument("--runs", default=RUNS, help="folder with the checkpoints; results are written there too")
@@ -319,12 +335,12 @@ def main(argv=None):
     torch.set_num_threads(1)  # batch 1: a second thread's hand-off costs more than its share of the work
     try:
         env, agent = make_agent(args.policy, scene=args.scene, runs_dir=args.runs, device=dtm.pick_device(args.device),
-                                replan=args.replan)
+                                replan=args.replan, replan_stuck=args.replan_stuck)
     except sim.FileError as err:  # a missing, stale or corrupt checkpoint: one line that says what to do
         raise SystemExit(f"error: {err}") from None
     offset = sim.VALIDATION_SEED_OFFSET if args.validation else sim.EVAL_SEED_OFFSET
     results = evaluate_chains(env, agent, n_chains=args.chains, gif_path=args.gif, offset=offset)
-    results.update(policy=args.policy, replan=args.replan, seed_offset=offset)
+    results.update(policy=args.policy, replan=args.replan, replan_stuck=args.replan_stuck, seed_offset=offset)
     print_results(results, name=args.policy)
     written = [write_json(results, args.json or os.path.join(args.runs, f"eval_{args.policy}.json")),
                plot_success(args.runs)]

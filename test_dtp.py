@@ -1132,6 +1132,41 @@ def test_a_gripper_that_can_go_no_lower_is_let_past_the_plans_lowest_point():
     assert first_past <= held[0] + STALL_STEPS + 1                  # then let past
 
 
+def test_a_gripper_stuck_on_its_plan_gets_a_new_plan_from_where_it_is():
+    """PolicyAgent(replan_stuck=True) plans again when the gripper has gone under STUCK_POINTS along its plan in
+    STUCK_STEPS steps (a policy hovering short of a button): a hand-made planner and a policy that holds still; without
+    it, one plan per subtask. A gripper that follows its plan is never stuck."""
+    import evaluate
+    from evaluate import PlanFollower
+
+    class Still:  # a runner whose policy never moves the arm
+        def reset(self, instruction):
+            pass
+
+        def act(self, *args, traj=None):
+            return np.zeros(7, np.float32)
+
+    camera = sim.Camera(64)
+    line = np.stack([np.linspace(-0.5, 0.5, 16), np.zeros(16), np.zeros(16)], -1)  # (N, 3): along u
+    obs = {"rgb_static": np.zeros((64, 64, 3), np.uint8), "rgb_gripper": np.zeros((32, 32, 3), np.uint8),
+           "state": np.array([0.4, 0.0, 0.1, 0, 0, 0, 0.08], np.float32)}
+    seeds = {}
+    for replan_stuck in (False, True):
+        calls = []
+        agent = evaluate.PolicyAgent(Still(), camera, lambda rgb, text, start, seed: calls.append((start, seed)) or line,
+                                     replan_stuck=replan_stuck)
+        agent.reset("open_drawer", "open the drawer")
+        for _ in range(2 * PlanFollower.STUCK_STEPS + 1):
+            agent.act(obs)
+        seeds[replan_stuck] = [seed for _, seed in calls]
+    assert seeds == {False: [1], True: [1, 100_000 + PlanFollower.STUCK_STEPS, 100_000 + 2 * PlanFollower.STUCK_STEPS]}
+    assert all(np.allclose(start, agent.gripper_point(obs)) for start, _ in calls)  # each from where the gripper is
+    follower = PlanFollower(line)  # a gripper moving along the plan, a point every 2 steps, is not stuck
+    for i in range(2 * PlanFollower.STUCK_STEPS):
+        follower.step(evaluate.dtm.interpolate_path(line, np.array([min(i / 2, 15.0)]))[0], 0.0)  # closed
+        assert not follower.stuck()
+
+
 def test_an_open_gripper_is_never_handed_the_ascent_of_a_lift():
     from evaluate import PlanFollower
     # A lift by hand, points (u, v, h): across along u (points 0-6), down (6-9), held while the fingers close (9-10:
