@@ -13,6 +13,7 @@ Writes runs/eval_<policy>.json, runs/eval_success.png (SR@1..5 of every policy s
 (the DTM's plans on their frames) and, with --gif, a rollout GIF; tools/table2.py builds Table II from such results.
 """
 import argparse
+import collections
 import json
 import os
 import pathlib
@@ -107,7 +108,7 @@ class PlanFollower:
         self.progress = 0.0  # the gripper's place: the fractional plan index reached so far
         self.deepest = np.inf  # the lowest h the gripper has been since the plan was made
         self.mark, self.still = np.inf, 0  # the h it last went STALL_M lower at; steps at the lowest point since
-        self.places = []  # its progress after each step, for `stuck`
+        self.places = collections.deque(maxlen=self.STUCK_STEPS)  # its progress after the last steps, for `stuck`
 
     def step(self, p_t, opening):
         """p_t (3,) (PolicyAgent.gripper_point), opening obs["state"][6] (m) -> p_{t:T} (N, 3) float32: the plan from the
@@ -135,8 +136,7 @@ class PlanFollower:
     def stuck(self):
         """Has the gripper gone under STUCK_POINTS along the plan in its last STUCK_STEPS steps (hovering short of
         a button, or at the plan's end with the task not done)?"""
-        places = self.places[-self.STUCK_STEPS:]
-        return len(places) == self.STUCK_STEPS and places[-1] - places[0] < self.STUCK_POINTS
+        return len(self.places) == self.STUCK_STEPS and self.places[-1] - self.places[0] < self.STUCK_POINTS
 
 
 def dtm_planner(model, vocab, steps):

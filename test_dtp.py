@@ -28,10 +28,12 @@ def symbolic_state(s):
     return sym
 
 
-def _state_for(task, seed):
-    """A chain's initial state, changed so that `task`'s precondition holds."""
-    state = dict(sim.sample_chain(seed).initial_state)
-    state.update(sim.TASKS[task].condition)
+def _state_for_sequence(sequence, seed):
+    """A chain's initial state, changed so that each task's precondition holds when its turn comes."""
+    state, changed = dict(sim.sample_chain(seed).initial_state), set()
+    for task in sequence:
+        state.update({key: value for key, value in sim.TASKS[task].condition.items() if key not in changed})
+        changed |= sim.TASKS[task].effect.keys()
     return state
 
 
@@ -45,15 +47,6 @@ EXPERT_SEQUENCES += [(task, inverse) for a, b in (("move_slider_left", "move_sli
                      ("turn_on_lightbulb", "turn_off_lightbulb")) for task, inverse in ((a, b), (b, a))]
 EXPERT_SEQUENCES += [seq for c in sim.BLOCK_COLOURS for seq in ((f"push_{c}_block_left", f"push_{c}_block_right",
                      f"lift_{c}_block_table"), (f"push_{c}_block_right", f"push_{c}_block_left"), (f"lift_{c}_block_table",))]
-
-
-def _state_for_sequence(sequence, seed):
-    """A chain's initial state, changed so that each task's precondition holds when its turn comes."""
-    state, changed = dict(sim.sample_chain(seed).initial_state), set()
-    for task in sequence:
-        state.update({key: value for key, value in sim.TASKS[task].condition.items() if key not in changed})
-        changed |= sim.TASKS[task].effect.keys()
-    return state
 
 
 @pytest.fixture(scope="module")
@@ -1163,7 +1156,7 @@ def test_a_gripper_stuck_on_its_plan_gets_a_new_plan_from_where_it_is():
     assert all(np.allclose(start, agent.gripper_point(obs)) for start, _ in calls)  # each from where the gripper is
     follower = PlanFollower(line)  # a gripper moving along the plan, a point every 2 steps, is not stuck
     for i in range(2 * PlanFollower.STUCK_STEPS):
-        follower.step(evaluate.dtm.interpolate_path(line, np.array([min(i / 2, 15.0)]))[0], 0.0)  # closed
+        follower.step(dtm.interpolate_path(line, np.array([min(i / 2, 15.0)]))[0], 0.0)  # closed
         assert not follower.stuck()
 
 
@@ -1218,7 +1211,7 @@ def test_the_policy_is_fed_at_test_time_what_it_was_trained_on():
     # The last one starts as a chain's next subtask does: it puts the lifted block down and rises over the same pixels.
     for k, (before, task) in enumerate(((None, "lift_red_block_table"), (None, "push_blue_block_left"), (None, "turn_on_led"),
                                          ("lift_red_block_table", "push_blue_block_left"))):
-        obs, _ = env.reset(seed=k, options={"initial_state": _state_for(task, k)})
+        obs, _ = env.reset(seed=k, options={"initial_state": _state_for_sequence((task,), k)})
         if before:
             obs = sim.run_subtask(env, sim.Expert(env), before, "", obs, follow_through=sim.FOLLOW_THROUGH)[2]
         record = {"rgb_static": [], "rgb_gripper": [], "state": [], "ee_xyz": []}
