@@ -1126,9 +1126,9 @@ def test_a_gripper_that_can_go_no_lower_is_let_past_the_plans_lowest_point():
 
 
 def test_a_gripper_stuck_on_its_plan_gets_a_new_plan_from_where_it_is():
-    """PolicyAgent(replan_stuck=True) plans again when the gripper has gone under STUCK_POINTS along its plan in
-    STUCK_STEPS steps (a policy hovering short of a button): a hand-made planner and a policy that holds still; without
-    it, one plan per subtask. A gripper that follows its plan is never stuck."""
+    """PolicyAgent plans again when the gripper has gone under STUCK_POINTS along its plan in STUCK_STEPS steps (a
+    policy hovering short of a button), with new noise: a hand-made planner and a policy that holds still. A gripper
+    that follows its plan is never stuck."""
     import evaluate
     from evaluate import PlanFollower
 
@@ -1143,16 +1143,12 @@ def test_a_gripper_stuck_on_its_plan_gets_a_new_plan_from_where_it_is():
     line = np.stack([np.linspace(-0.5, 0.5, 16), np.zeros(16), np.zeros(16)], -1)  # (N, 3): along u
     obs = {"rgb_static": np.zeros((64, 64, 3), np.uint8), "rgb_gripper": np.zeros((32, 32, 3), np.uint8),
            "state": np.array([0.4, 0.0, 0.1, 0, 0, 0, 0.08], np.float32)}
-    seeds = {}
-    for replan_stuck in (False, True):
-        calls = []
-        agent = evaluate.PolicyAgent(Still(), camera, lambda rgb, text, start, seed: calls.append((start, seed)) or line,
-                                     replan_stuck=replan_stuck)
-        agent.reset("open_drawer", "open the drawer")
-        for _ in range(2 * PlanFollower.STUCK_STEPS + 1):
-            agent.act(obs)
-        seeds[replan_stuck] = [seed for _, seed in calls]
-    assert seeds == {False: [1], True: [1, 100_000 + PlanFollower.STUCK_STEPS, 100_000 + 2 * PlanFollower.STUCK_STEPS]}
+    calls = []
+    agent = evaluate.PolicyAgent(Still(), camera, lambda rgb, text, start, seed: calls.append((start, seed)) or line)
+    agent.reset("open_drawer", "open the drawer")
+    for _ in range(2 * PlanFollower.STUCK_STEPS + 1):
+        agent.act(obs)
+    assert [seed for _, seed in calls] == [1, 100_000 + PlanFollower.STUCK_STEPS, 100_000 + 2 * PlanFollower.STUCK_STEPS]
     assert all(np.allclose(start, agent.gripper_point(obs)) for start, _ in calls)  # each from where the gripper is
     follower = PlanFollower(line)  # a gripper moving along the plan, a point every 2 steps, is not stuck
     for i in range(2 * PlanFollower.STUCK_STEPS):
@@ -1544,6 +1540,43 @@ def test_the_expert_path_from_a_replayed_state_is_the_path_from_that_state():
     env.close()
     replay.close()
     assert ok and steps == own_steps and np.array_equal(plan, label)
+
+
+def test_a_stuck_gripper_given_the_expert_path_gets_the_path_from_where_it_is():
+    """tools/diagnose.ExpertPathAgent as PolicyAgent's planner: a policy that moves the arm away, then holds still,
+    is stuck on its plan; the new plan is the expert's path from where the arm now is: it starts at the gripper's
+    own point, and it is not the first plan."""
+    diagnose, evaluate = _tool("diagnose"), __import__("evaluate")
+    seed = sim.EVAL_SEED_OFFSET + 2
+
+    class Away:  # a runner that moves the arm up and sideways for 10 steps, then holds still, gripper open
+        class config:
+            n_points = 16
+
+        def reset(self, instruction):
+            self.t = 0
+
+        def act(self, *args, traj=None):
+            self.t += 1
+            return np.array([0.5, 0.5, 0.5, 0, 0, 0, 1.0]) if self.t <= 10 else np.r_[np.zeros(6), 1.0]
+
+    env = sim.TabletopEnv("A")
+    agent = diagnose.ExpertPathAgent(Away(), env)
+    agent.start_chain(seed)
+    chain = sim.sample_chain(seed)
+    obs, _ = env.reset(seed=seed, options={"initial_state": chain.initial_state})
+    agent.reset(chain.tasks[0], sim.TASKS[chain.tasks[0]].instructions[0])
+    plans = []
+    for _ in range(10 + evaluate.PlanFollower.STUCK_STEPS + 2):
+        gripper = agent.agent.gripper_point(obs)
+        obs = env.step(agent.act(obs))[0]
+        if not plans or agent.agent.follower.plan is not plans[-1]:
+            plans.append(agent.agent.follower.plan)
+            starts = gripper
+    env.close()
+    agent.replay.close()
+    assert len(plans) == 2 and not np.allclose(plans[0], plans[1])
+    np.testing.assert_allclose(plans[1][0], starts, atol=1e-5)  # the replay stood where the chain's arm stood
 
 
 def test_whole_chains_with_the_expert_path_write_evaluate_pys_numbers(tiny_runs, monkeypatch):

@@ -1,7 +1,7 @@
 """Where does the closed loop fail: the DTM's plans or the policy; on the way, or where the task is done?
 
-Plays chains' first subtasks (what SR@1 measures) with evaluate.py's agent, its plan made by the DTM or (--trajectory
-oracle) the expert's path from the same reset: what perfect plans reach. Each step's xyz action is compared with the
+Plays chains' first subtasks (what SR@1 measures) with evaluate.py's agent, its plans made by the DTM or (--trajectory
+oracle) the expert's path from where the arm is: what perfect plans reach. Each step's xyz action is compared with the
 expert's; per category: done, reached but not done (within REACH_M of where the expert acts), never reached.
 
     python tools/diagnose.py --trajectory oracle --whole --chains 100   # whole chains, the expert's path in each
@@ -40,26 +40,33 @@ def expert_plan(env, chain, seed, task, instruction, n_points, actions=()):
 
 
 class ExpertPathAgent:
-    """--whole: evaluate.PolicyAgent given the expert's path from where the chain is (a second env replays it)."""
+    """evaluate.PolicyAgent given, as each plan, the expert's path from where the chain is: a second env replays the
+    chain's actions so far, so a stuck replan gets the expert's path from where the gripper is stuck."""
 
     def __init__(self, runner, env):
         self.replay = sim.TabletopEnv(env.scene, env.image_size, env.gripper_size)
         self.n_points = runner.config.n_points
-        self.agent = evaluate.PolicyAgent(runner, env.camera, lambda *_: self.plan)
+        self.agent = evaluate.PolicyAgent(runner, env.camera, self.expert_path)
+
+    def start_chain(self, seed):
+        self.chain, self.seed, self.actions = sim.sample_chain(seed), seed, []
 
     def play(self, env, n_chains, offset):  # evaluate.evaluate_chains, each chain's seed told before it starts
         chains, t0 = [], time.time()
         for seed in range(offset, offset + n_chains):
-            self.chain, self.seed, self.actions = sim.sample_chain(seed), seed, []
+            self.start_chain(seed)
             chains.append(evaluate.play_chain(env, self, seed))
             print(f"chain {len(chains)}/{n_chains}: {chains[-1]['n_done']}/5 done", flush=True)
         return evaluate.summarise(chains, seconds=time.time() - t0, scene=env.scene, step_budget=sim.STEP_BUDGET)
 
+    def expert_path(self, rgb, instruction, start, seed):  # the planner: the chain's actions so far take the replay
+        return expert_plan(self.replay, self.chain, self.seed, self.task, instruction, self.n_points, self.actions)[0]
+
     def reset(self, task, instruction):
-        self.plan = expert_plan(self.replay, self.chain, self.seed, task, instruction, self.n_points, self.actions)[0]
+        self.task = task
         self.agent.reset(task, instruction)
 
-    def act(self, obs):  # the chain's actions so far take the replay to where the chain is
+    def act(self, obs):
         self.actions.append(self.agent.act(obs))
         return self.actions[-1]
 
@@ -86,14 +93,16 @@ def first_subtasks(env, own_agent, trajectory, n_chains, offset):
     """The chains' first subtasks, a line each, then per category: done, reached but not done, never reached.
     Returns [(task, done)]."""
     runner, attempts, phases = own_agent.runner, [], {}
+    oracle_agent = ExpertPathAgent(runner, env) if trajectory == "oracle" else None
     for i in range(n_chains):
         chain = sim.sample_chain(offset + i)
         task = chain.tasks[0]
         instruction = sim.instruction_for(task, np.random.default_rng(offset + i))  # as sim.run_chain draws it
-        oracle, expert_steps, path = expert_plan(env, chain, offset + i, task, instruction, runner.config.n_points)
-        # the same agent evaluate.py runs, the DTP's plan made by the DTM or by the expert's own path
-        agent = ComparedAgent(own_agent if trajectory == "dtm" else
-                              evaluate.PolicyAgent(runner, env.camera, lambda *_, plan=oracle: plan), env)
+        _, expert_steps, path = expert_plan(env, chain, offset + i, task, instruction, runner.config.n_points)
+        if trajectory == "oracle":
+            oracle_agent.start_chain(offset + i)
+        # the same agent evaluate.py runs, the DTP's plans made by the DTM or by the expert's own path
+        agent = ComparedAgent(own_agent if trajectory == "dtm" else oracle_agent, env)
         obs, _ = env.reset(seed=offset + i, options={"initial_state": chain.initial_state})
         ok, steps, _ = sim.run_subtask(env, agent, task, instruction, obs)
         attempts.append((task, ok))
