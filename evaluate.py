@@ -319,7 +319,7 @@ def main(argv=None):
     parser.add_argument("--policy", choices=["dtp", "baseline", "expert"], default="dtp")
     parser.add_argument("--scene", choices=sim.SCENES, default="A", help="evaluation scene (default A)")
     parser.add_argument("--replan", type=int, default=0, help="DTP: also a new DTM plan every K steps (default 0: "
-                        "one per subtask, from its first frame); the policy gets the rest of the latest plan")
+                        "one from the subtask's first frame, again when stuck); the policy gets the rest of the latest")
     parser.add_argument("--validation", action="store_true", help="the validation chains (seeds 800,000 + i), on which "
                         "settings are chosen, instead of the evaluation chains")
     parser.add_argument("--runs", default=RUNS, help="folder with the checkpoints; results are written there too")

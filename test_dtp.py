@@ -1566,17 +1566,18 @@ def test_a_stuck_gripper_given_the_expert_path_gets_the_path_from_where_it_is():
     chain = sim.sample_chain(seed)
     obs, _ = env.reset(seed=seed, options={"initial_state": chain.initial_state})
     agent.reset(chain.tasks[0], sim.TASKS[chain.tasks[0]].instructions[0])
-    plans = []
-    for _ in range(10 + evaluate.PlanFollower.STUCK_STEPS + 2):
+    plans, starts = [], []  # each new plan, and the gripper's point when it was made
+    for _ in range(10 + 2 * evaluate.PlanFollower.STUCK_STEPS):
         gripper = agent.agent.gripper_point(obs)
         obs = env.step(agent.act(obs))[0]
         if not plans or agent.agent.follower.plan is not plans[-1]:
             plans.append(agent.agent.follower.plan)
-            starts = gripper
+            starts.append(gripper)
     env.close()
     agent.replay.close()
-    assert len(plans) == 2 and not np.allclose(plans[0], plans[1])
-    np.testing.assert_allclose(plans[1][0], starts, atol=1e-5)  # the replay stood where the chain's arm stood
+    assert len(plans) >= 2 and not any(np.allclose(plans[0], plan) for plan in plans[1:])
+    for plan, start in zip(plans[1:], starts[1:]):  # the replay stood where the chain's arm stood
+        np.testing.assert_allclose(plan[0], start, atol=1e-5)
 
 
 def test_whole_chains_with_the_expert_path_write_evaluate_pys_numbers(tiny_runs, monkeypatch):
