@@ -50,14 +50,13 @@ PICTURED_PLANS = 16  # first subtasks' plans kept for eval_<policy>_trajectories
 class PolicyAgent:
     """The learned policy as the protocol's agent (`reset(task, instruction)`, `act(obs)`): it sees the instruction, never
     the task. With a planner (the DTP) it plans p_{0:T} from the subtask's first observation (Sec. III-C: "initial visual
-    observations"), again from where the gripper is when it has not moved along its plan for a while
-    (PlanFollower.stuck), and every `replan` steps if > 0; each plan's PlanFollower feeds the policy p_{t:T} at every
-    step. planner(rgb, instruction, start = the gripper's p_t, seed = subtasks so far, and a stuck replan's
-    step) -> plan (N, 3): `dtm_planner`, or the expert's path in tools/diagnose.py, followed alike. Without a planner
-    (the baseline) it only runs the policy."""
+    observations"), and again from where the gripper is when it has not moved along its plan for a while
+    (PlanFollower.stuck); each plan's PlanFollower feeds the policy p_{t:T} at every step. planner(rgb, instruction,
+    start = the gripper's p_t, seed = subtasks so far, and a stuck replan's step) -> plan (N, 3): `dtm_planner`, or the
+    expert's path in tools/diagnose.py, followed alike. Without a planner (the baseline) it only runs the policy."""
 
-    def __init__(self, runner, camera, planner=None, *, replan=0):
-        self.runner, self.camera, self.planner, self.replan = runner, camera, planner, replan
+    def __init__(self, runner, camera, planner=None):
+        self.runner, self.camera, self.planner = runner, camera, planner
         self.generated = []  # (rgb, instruction, plan) of the first subtasks, for the overlay picture
         self.n_subtasks = 0
 
@@ -75,7 +74,7 @@ class PolicyAgent:
         if self.planner is not None:
             p_t = self.gripper_point(obs)  # (3,)
             stuck = self.t > 0 and self.follower.stuck()
-            if self.t == 0 or (self.replan > 0 and self.t % self.replan == 0) or stuck:
+            if self.t == 0 or stuck:
                 seed = self.n_subtasks * 100_000 + self.t if stuck else self.n_subtasks  # a stuck replan: new noise
                 self.follower = PlanFollower(self.planner(obs["rgb_static"], self.instruction, p_t, seed))
                 if self.t == 0 and len(self.generated) < PICTURED_PLANS:
@@ -293,7 +292,7 @@ def plot_generated(generated, path):
 
 
 # 5. command line ---------------------------------------------------------------------------------
-def make_agent(policy, *, scene, runs_dir, device, replan):
+def make_agent(policy, *, scene, runs_dir, device):
     """policy: "dtp", "baseline" or "expert", its checkpoints read from runs_dir. Returns (env, agent)."""
     if policy == "expert":
         env = sim.TabletopEnv(scene=scene)
@@ -310,7 +309,7 @@ def make_agent(policy, *, scene, runs_dir, device, replan):
             raise SystemExit(f"error: {runs_dir}/dtm.pt was trained at {dtm_config.image_size} px but the policy at "
                              f"{config.image_size} px; retrain one of them with the same image size")
         planner = dtm_planner(dtm_model, dtm_vocab, dtm_config.ddim_steps)
-    return env, PolicyAgent(PolicyRunner(model, vocab, device=device), env.camera, planner, replan=replan)
+    return env, PolicyAgent(PolicyRunner(model, vocab, device=device), env.camera, planner)
 
 
 def main(argv=None):
@@ -318,8 +317,6 @@ def main(argv=None):
     parser.add_argument("--chains", type=int, default=20, help="number of evaluation chains (default 20)")
     parser.add_argument("--policy", choices=["dtp", "baseline", "expert"], default="dtp")
     parser.add_argument("--scene", choices=sim.SCENES, default="A", help="evaluation scene (default A)")
-    parser.add_argument("--replan", type=int, default=0, help="DTP: also a new DTM plan every K steps (default 0: "
-                        "one from the subtask's first frame, again when stuck); the policy gets the rest of the latest")
     parser.add_argument("--validation", action="store_true", help="the validation chains (seeds 800,000 + i), on which "
                         "settings are chosen, instead of the evaluation chains")
     parser.add_argument("--runs", default=RUNS, help="folder with the checkpoints; results are written there too")
@@ -327,17 +324,16 @@ def main(argv=None):
     parser.add_argument("--gif", default=None, help="save a rollout GIF here: the chain that went furthest")
     parser.add_argument("--device", default="auto", help="auto (cuda, mps, cpu), or force one")
     args = parser.parse_args(argv)
-    if args.chains < 1 or args.replan < 0:
-        parser.error(f"--chains must be >= 1 and --replan >= 0 (got {args.chains} and {args.replan})")
+    if args.chains < 1:
+        parser.error(f"--chains must be >= 1, got {args.chains}")
     torch.set_num_threads(1)  # batch 1: a second thread's hand-off costs more than its share of the work
     try:
-        env, agent = make_agent(args.policy, scene=args.scene, runs_dir=args.runs, device=dtm.pick_device(args.device),
-                                replan=args.replan)
+        env, agent = make_agent(args.policy, scene=args.scene, runs_dir=args.runs, device=dtm.pick_device(args.device))
     except sim.FileError as err:  # a missing, stale or corrupt checkpoint: one line that says what to do
         raise SystemExit(f"error: {err}") from None
     offset = sim.VALIDATION_SEED_OFFSET if args.validation else sim.EVAL_SEED_OFFSET
     results = evaluate_chains(env, agent, n_chains=args.chains, gif_path=args.gif, offset=offset)
-    results.update(policy=args.policy, replan=args.replan, seed_offset=offset)
+    results.update(policy=args.policy, seed_offset=offset)
     print_results(results, name=args.policy)
     written = [write_json(results, args.json or os.path.join(args.runs, f"eval_{args.policy}.json")),
                plot_success(args.runs)]

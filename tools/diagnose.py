@@ -187,7 +187,7 @@ def main(argv=None):
         if args.grounding:
             return grounding(args.scene)
         env, own_agent = evaluate.make_agent(args.policy, scene=args.scene, runs_dir=evaluate.RUNS,
-                                             device=dtm.pick_device(args.device), replan=0)
+                                             device=dtm.pick_device(args.device))
     except sim.FileError as err:
         raise SystemExit(f"error: {err}") from None
     offset = sim.VALIDATION_SEED_OFFSET if args.validation else sim.EVAL_SEED_OFFSET
