@@ -1,22 +1,20 @@
 """Stage 1 of the Diffusion Trajectory-guided Policy: the Diffusion Trajectory Model (paper Section III-C).
-It owns the projection labels, the one attention and transformer block (policy.py's too), the encoders, the DDPM, the
-DTM, `DTMConfig` and presets, the checkpoint reader and loader (`read_checkpoint`, `load_dtm`) and `pick_device`.
 
     python train.py --stage dtm          # collect demos if needed, train, evaluate -> runs/dtm.pt, runs/dtm_samples.png
 
 In:  the static-camera image o_t, the instruction l.   Out: p_{t:T}, N future end-effector points (normalised).
-  1. labels (III-C-1): end-effector world xyz --(intrinsics, extrinsics)--> pixels (u, v), height h --> p_{t:T}
-  2. encoders: image -> P patch tokens, instruction -> a token per word
+  1. labels p_{t:T} (III-C-1): end-effector xyz --(intrinsics, extrinsics)--> pixels (u, v), height h (not in the paper)
+  2. the one attention and transformer block (policy.py's too); encoders: image -> P patches, instruction -> words
   3. DDPM (III-C-2, Eq. (4)-(6)): noise schedule, forward noising, reverse step, K-step and DDIM samplers
-  4. the denoiser eps_theta(o_t, l, p^k, k) (or x_theta, predicting p^0): a causal transformer decoder over the N points
+  4. the denoiser eps_theta(o_t, l, p^k, k) (or x_theta: p^0): a causal transformer decoder over the N points
   5. not in the paper: the EndPredictor (WordGrounding's keypoint of the thing named, moved to where the path ends)
-Also not in the paper: each point's height h (section 1).
+  6. `DTMConfig` and presets, the checkpoint reader and loader (`read_checkpoint`, `load_dtm`), `pick_device`
 
 Token layout of the denoiser (Diffusion Policy's TransformerForDiffusion, "causal diffusion decoding"):
 
     memory (keys/values):  [step k] [word_1 ... word_L] [end] [img_1 ... img_P]  (1 + L + 1 + P; padding masked)
     queries (decoder):     [p^k_1] [p^k_2] ... [p^k_N]                (causal: point i sees points <= i)
-    output:                eps_1 ... eps_N  or  p^0_1 ... p^0_N       (the noise in each point, or the clean point, (N, 3))
+    output:                eps_1 ... eps_N  or  p^0_1 ... p^0_N       (each point's noise or clean point, (N, 3))
 
 Shape letters: B batch, T frames, S segments, N trajectory points, P image patch tokens, L instruction
 tokens, D model width, K diffusion steps, H x W image size (H = W = image_size).
@@ -50,13 +48,12 @@ def normalise_pixels(uv, image_size):
 
 
 def denormalise_pixels(n, image_size):
-    """The inverse of normalise_pixels: points (..., 2 or 3) -> pixels (u, v) (..., 2), height dropped; numpy or torch."""
+    """Inverse of normalise_pixels: points (..., 2 or 3) -> pixels (u, v) (..., 2), height dropped; numpy or torch."""
     return (n[..., :2] + 1.0) * (image_size / 2.0)
 
 
-# Not in the paper: a point of p_{t:T} is (u_n, v_n, h_n), the pixel and the grasp point's height h_n = 2 z / HEIGHT_RANGE
-# - 1 (RT-Trajectory draws height into its 2-D paths). At 64 px a drawer handle's 4 cm descent moves the pixel ~1 px:
-# without h the DTM's plans smoothed it away, and the policy, following them, stopped above the handle.
+# Not in the paper: a point is (u_n, v_n, h_n), pixel and grasp height (RT-Trajectory draws heights into 2-D paths). At
+# 64 px a handle's 4 cm descent moves the pixel ~1 px: without h the DTM's plans lost it and the policy stopped above.
 POINT_DIM = 3  # numbers per trajectory point: u_n, v_n, h_n
 HEIGHT_RANGE = 0.25  # m: heights 0 .. HEIGHT_RANGE above the table map to h_n = -1 .. 1
 
@@ -74,8 +71,8 @@ def height_m(h):
 
 
 def make_labels(ee_xyz, seg_start, seg_end, intrinsics, extrinsics, image_size, n_points):
-    """The labels p_{t:T} for every frame t: ee_xyz (T, 3) world xyz, seg_start, seg_end (S,) frame ranges [start, end) ->
-    ntraj (T, N, 3) float32 (plan_points): frames t..end-1 resampled to N points evenly in time; NaN outside them."""
+    """The labels p_{t:T} for every frame t: ee_xyz (T, 3) world xyz, seg_start, seg_end (S,) frame ranges [start, end)
+    -> ntraj (T, N, 3) float32 (plan_points): frames t..end-1 resampled to N points evenly in time; NaN outside them."""
     points = plan_points(ee_xyz, intrinsics, extrinsics, image_size)             # (T, 3)
     ntraj = np.full((len(ee_xyz), n_points, POINT_DIM), np.nan, np.float32)      # (T, N, 3)
     for start, end in zip(seg_start, seg_end):
@@ -87,15 +84,13 @@ def make_labels(ee_xyz, seg_start, seg_end, intrinsics, extrinsics, image_size, 
 
 
 def interpolate_path(path, index):
-    """Points of a polyline at fractional indices: path (P, C), index (M,) in [0, P - 1] -> (M, C), linear
-    between neighbouring points. Resamples the labels here and a DTM plan in evaluate.PlanFollower."""
+    """Polyline path (P, C) at fractional indices (M,) in [0, P - 1] -> (M, C), linear; resamples labels and plans."""
     return np.stack([np.interp(index, np.arange(len(path)), path[:, c]) for c in range(path.shape[1])], -1)
 
 
 # 2. attention and the transformer block; the instruction vocabulary, a text encoder and an image encoder ----
 class Attention(nn.Module):
-    """Multi-head attention of queries x (B, X, D) over a context (B, C, D), x itself by default. The one attention
-    of the project: the text encoder, the denoiser and the policy use it."""
+    """The project's one multi-head attention: queries x (B, X, D) over a context (B, C, D), x itself by default."""
 
     def __init__(self, dim, heads):
         super().__init__()
@@ -171,10 +166,8 @@ class TextEncoder(nn.Module):
 
     def __init__(self, *, vocab_size, dim, max_len, heads):
         super().__init__()
-        self.word = nn.Embedding(vocab_size, dim)
-        self.pos = nn.Parameter(0.02 * torch.randn(1, max_len, dim))
-        self.layer = Block(dim, heads)
-        self.norm = nn.LayerNorm(dim)
+        self.word, self.pos = nn.Embedding(vocab_size, dim), nn.Parameter(0.02 * torch.randn(1, max_len, dim))
+        self.layer, self.norm = Block(dim, heads), nn.LayerNorm(dim)
 
     def forward(self, tokens):
         """tokens (B, L) long, 0 = padding -> (B, D): the mean of the word tokens of `words`."""
@@ -194,13 +187,12 @@ class TextEncoder(nn.Module):
 
 
 class ImageEncoder(nn.Module):
-    """RGB (B, 3, H, W) in [0, 1] -> patch tokens (B, P, D) on an H/8 x W/8 grid: a 4 x 4 patchify convolution (a ViT's),
-    an overlapping 3 x 3 stride-2 one (12 px per token), a position per cell. Not deeper: it is most of a DTM step on a CPU."""
+    """RGB (B, 3, H, W) in [0, 1] -> patch tokens (B, P, D) on an H/8 x W/8 grid: a ViT's 4 x 4 patchify conv, an
+    overlapping 3 x 3 stride-2 one (12 px per token), a position per cell. Not deeper: it is most of a CPU DTM step."""
 
     def __init__(self, *, image_size, dim):
         super().__init__()
-        if image_size % 8:
-            raise ValueError(f"image_size must be a multiple of 8, got {image_size}")
+        require(image_size % 8 == 0, f"image_size must be a multiple of 8, got {image_size}")
         self.convs = nn.Sequential(nn.Conv2d(3, 32, 4, stride=4), nn.ReLU(),      # (B, 32, H/4, W/4)
                                    nn.Conv2d(32, dim, 3, stride=2, padding=1))   # (B, D, H/8, W/8)
         self.n_patches = (image_size // 8) ** 2                                  # P
@@ -214,31 +206,25 @@ class ImageEncoder(nn.Module):
 
 
 # 3. the DDPM, by hand (Section III-C-2, Eq. (4)-(6); Ho et al. 2020; Diffusion Policy's settings) -----------
-# Index convention (diffusers'): k = 0 .. K-1, where k = 0 is the first, smallest noising step, so
-# the paper's step k is index k - 1 here and "x^{k-1}" for index 0 is the clean sample x^0.
+# Index convention (diffusers'): k = 0 .. K-1 is the paper's step k + 1, so "x^{k-1}" at index 0 is the clean x^0.
 class NoiseScheduler:
     """DDPM noise schedule with K steps: forward noising, the reverse step of Eq. (4)-(5), DDIM. Names of diffusers'
     DDPMScheduler, Diffusion Policy's squaredcos_cap_v2 betas and fixed_small variance; float32 (K,) CPU tensors."""
 
     def __init__(self, K):
         self.K = int(K)
-        # squaredcos_cap_v2 (Nichol & Dhariwal 2021): alpha_bar(s) = cos^2((s + 0.008) / 1.008 * pi / 2),
-        # beta_k = 1 - alpha_bar((k + 1) / K) / alpha_bar(k / K), capped at 0.999 so the last step is not pure noise.
+        # squaredcos_cap_v2 (Nichol & Dhariwal 2021), each beta capped at 0.999 so the last step is not pure noise
         s = np.arange(self.K + 1, dtype=np.float64) / self.K                       # (K+1,)
         alpha_bar = np.cos((s + 0.008) / 1.008 * np.pi / 2) ** 2                     # (K+1,)
         betas = np.minimum(1.0 - alpha_bar[1:] / alpha_bar[:-1], 0.999)              # (K,)
         alphas = 1.0 - betas                                                         # (K,)
         alphas_cumprod = np.cumprod(alphas)                                          # (K,) alpha-bar_k
         alphas_cumprod_prev = np.append(1.0, alphas_cumprod[:-1])                    # (K,) alpha-bar_{k-1}
-        self.betas = torch.tensor(betas, dtype=torch.float32)                      # (K,)
-        self.alphas_cumprod = torch.tensor(alphas_cumprod, dtype=torch.float32)    # (K,)
-        # Eq. (4): x^{k-1} = alpha (x^k - gamma eps) + sigma z, the DDPM posterior mean written with eps:
-        #   alpha_k = 1 / sqrt(1 - beta_k),  gamma_k = beta_k / sqrt(1 - alpha-bar_k),
-        #   sigma_k^2 = beta_k (1 - alpha-bar_{k-1}) / (1 - alpha-bar_k)   (posterior variance, "fixed_small")
-        self.alpha = torch.tensor(1.0 / np.sqrt(alphas), dtype=torch.float32)                        # (K,)
-        self.gamma = torch.tensor(betas / np.sqrt(1.0 - alphas_cumprod), dtype=torch.float32)        # (K,)
-        self.sigma = torch.tensor(np.sqrt(betas * (1.0 - alphas_cumprod_prev) / (1.0 - alphas_cumprod)),
-                                  dtype=torch.float32)                                                # (K,)
+        # Eq. (4): x^{k-1} = alpha (x^k - gamma eps) + sigma z, the DDPM posterior mean written with eps
+        alpha, gamma = 1.0 / np.sqrt(alphas), betas / np.sqrt(1.0 - alphas_cumprod)                 # (K,) each
+        sigma = np.sqrt(betas * (1.0 - alphas_cumprod_prev) / (1.0 - alphas_cumprod))  # (K,) posterior std, fixed_small
+        self.betas, self.alphas_cumprod, self.alpha, self.gamma, self.sigma = (                     # (K,) float32 each
+            torch.tensor(v, dtype=torch.float32) for v in (betas, alphas_cumprod, alpha, gamma, sigma))
 
     @staticmethod
     def _per_sample(values, k, like):
@@ -263,21 +249,17 @@ class NoiseScheduler:
         return self.eps_from_x0((x_k - (1.0 - abar).sqrt() * eps) / abar.sqrt(), k, x_k)
 
     def eps_from_x0(self, x0_hat, k, x_k):
-        """The eps of Eq. (4) that x^0_hat, clipped to [-1, 1], implies at step k (forward noising solved for eps):
-        eps = (x^k - sqrt(abar_k) x^0_hat) / sqrt(1 - abar_k)."""
+        """Eq. (4)'s eps implied by x^0_hat clipped to [-1, 1]: (x^k - sqrt(abar_k) x^0_hat) / sqrt(1 - abar_k)."""
         abar = self._per_sample(self.alphas_cumprod, k, x_k)
         return (x_k - abar.sqrt() * x0_hat.clamp(-1.0, 1.0)) / (1.0 - abar).sqrt()
 
     def ddim_timesteps(self, steps):
-        """The `steps` indices a DDIM sampler visits, from K-1 down ("trailing" spacing, Lin et al. 2024:
-        starting at the last index means the sampler starts from the same pure noise the model was trained on)."""
-        if not 1 <= steps <= self.K:
-            raise ValueError(f"DDIM steps must be in 1..{self.K}, got {steps}")
+        """DDIM's `steps` indices ("trailing", Lin et al. 2024): from K-1, the pure-noise step of training, down."""
+        require(1 <= steps <= self.K, f"DDIM steps must be in 1..{self.K}, got {steps}")
         return [int(round(self.K - i * self.K / steps)) - 1 for i in range(steps)]
 
     def ddim_step(self, eps, k, k_prev, x_k):
-        """Deterministic DDIM step (Song et al. 2021, eta = 0) from index k to index k_prev (< k; -1 = clean):
-        x^0_hat = (x^k - sqrt(1 - abar_k) eps) / sqrt(abar_k);  x^{k_prev} = sqrt(abar_prev) x^0_hat + sqrt(1 - abar_prev) eps."""
+        """Deterministic DDIM step (Song et al. 2021, eta = 0) from index k to k_prev (< k; -1 = clean), via x^0_hat."""
         abar = self.alphas_cumprod[k].item()
         abar_prev = self.alphas_cumprod[k_prev].item() if k_prev >= 0 else 1.0
         x0_hat = (x_k - math.sqrt(1.0 - abar) * eps) / math.sqrt(abar)
@@ -286,8 +268,7 @@ class NoiseScheduler:
 
 # 4. the denoiser eps_theta(o_t, l, p^k, k) and the full model -----------------------------------------------
 def sinusoidal_table(K, dim):
-    """Step embeddings (K, D): sinusoidal features of the diffusion index k, used directly as the step token as in
-    Diffusion Policy's TransformerForDiffusion (no MLP: every layer per denoising call adds batch-1 latency)."""
+    """Step tokens (K, D): sinusoidal features of k, as in TransformerForDiffusion (no MLP: it adds batch-1 latency)."""
     freqs = torch.exp(-math.log(10000.0) * torch.arange(dim // 2) / (dim // 2 - 1))  # (D/2,)
     angles = torch.arange(K).float()[:, None] * freqs[None]                         # (K, D/2)
     return torch.cat([angles.sin(), angles.cos()], -1)                              # (K, D)
@@ -300,8 +281,7 @@ class DecoderBlock(nn.Module):
         super().__init__()
         self.norm1, self.norm2, self.norm3 = nn.LayerNorm(dim), nn.LayerNorm(dim), nn.LayerNorm(dim)
         self.self_attn, self.cross_attn = Attention(dim, heads), Attention(dim, heads)
-        # SiLU rather than GELU: the same role, and cheaper on a CPU
-        self.mlp = nn.Sequential(nn.Linear(dim, 4 * dim), nn.SiLU(), nn.Linear(4 * dim, dim))
+        self.mlp = nn.Sequential(nn.Linear(dim, 4 * dim), nn.SiLU(), nn.Linear(4 * dim, dim))  # SiLU: cheaper than GELU
 
     def forward(self, x, memory, memory_mask):
         """x (B, N, D), memory (B, M, D), memory_mask (B, M) bool, False at padding."""
@@ -311,25 +291,22 @@ class DecoderBlock(nn.Module):
 
 
 class TrajectoryDenoiser(nn.Module):
-    """eps_theta: a causal transformer decoder whose N queries are the noisy points p^k (Diffusion Policy's
-    TransformerForDiffusion); each attends to the points before it and the whole memory, so the path is decoded in
-    order from the current pixel on. Written out, not nn.TransformerDecoder: shows the mask, less per-call overhead."""
+    """eps_theta (Diffusion Policy's TransformerForDiffusion): a causal decoder whose N queries, the noisy points p^k,
+    see the points before them and all the memory. Not nn.TransformerDecoder: shows the mask, less per-call overhead."""
 
     def __init__(self, *, n_points, n_memory, K, dim, layers, heads):
         super().__init__()
-        self.point_in = nn.Linear(POINT_DIM, dim)
-        self.point_pos = nn.Parameter(torch.zeros(1, n_points, dim))
+        self.point_in, self.point_pos = nn.Linear(POINT_DIM, dim), nn.Parameter(torch.zeros(1, n_points, dim))
         self.memory_pos = nn.Parameter(torch.zeros(1, n_memory, dim))              # tells step, words, end, image apart
         self.register_buffer("step_table", sinusoidal_table(K, dim), persistent=False)  # (K, D)
         self.blocks = nn.ModuleList([DecoderBlock(dim, heads) for _ in range(layers)])
-        self.norm = nn.LayerNorm(dim)
-        self.head = nn.Linear(dim, POINT_DIM)
+        self.norm, self.head = nn.LayerNorm(dim), nn.Linear(dim, POINT_DIM)
         for p in (self.point_pos, self.memory_pos):
             nn.init.normal_(p, std=0.02)
 
     def forward(self, nx_k, k, cond, cond_mask):
-        """nx_k (B, N, 3) noisy normalised points; k (B,) long; cond (B, L + 1 + P, D) = [word tokens, end, img tokens]
-        and cond_mask (B, L + 1 + P) bool, False at padding words. Returns eps (B, N, 3), or p^0 (prediction "sample")."""
+        """nx_k (B, N, 3) noisy normalised points; k (B,) long; cond (B, L + 1 + P, D) = [word tokens, end, img
+        tokens], cond_mask (B, L + 1 + P) bool, False at padding -> eps (B, N, 3), or p^0 (prediction "sample")."""
         memory = torch.cat([self.step_table[k][:, None], cond], 1) + self.memory_pos  # (B, 1 + L + 1 + P, D)
         mask = torch.cat([torch.ones_like(cond_mask[:, :1]), cond_mask], 1)         # (B, 1 + L + 1 + P): the step is real
         x = self.point_in(nx_k) + self.point_pos                                    # (B, N, D)
@@ -342,9 +319,8 @@ PREDICTIONS = ("epsilon", "sample")  # what the denoiser may output (DiffusionTr
 
 
 class DiffusionTrajectoryModel(nn.Module):
-    """M_d(l, o_t) -> p_{t:T} (Eq. (3)): encoders + denoiser + the DDPM schedule. prediction: the denoiser outputs
-    "epsilon" (the noise, Eq. (6), Diffusion Policy's default) or "sample" (the clean p^0, as Diffuser); the
-    samplers turn either into the eps of Eq. (4), so the reverse process is the same."""
+    """M_d(l, o_t) -> p_{t:T} (Eq. (3)): encoders + denoiser + DDPM schedule. The denoiser outputs "epsilon" (Eq. (6),
+    Diffusion Policy's default) or "sample" (p^0, as Diffuser); the samplers turn either into Eq. (4)'s eps."""
 
     def __init__(self, *, image_size, vocab_size, max_len, n_points, dim, layers, heads, K, prediction):
         super().__init__()
@@ -359,9 +335,9 @@ class DiffusionTrajectoryModel(nn.Module):
         self.scheduler = NoiseScheduler(K)
 
     def condition(self, rgb, tokens, end=None, colour_rgb=None):
-        """rgb (B, 3, H, W) in [0, 1], tokens (B, L), end (B, 3) or None -> cond (B, L + 1 + P, D) = [words, end, img], its
-        mask (B, L + 1 + P) (False at padding), the predicted end (B, 3) and heat map (B, H, W). The end token carries
-        `end` if given (training), else the prediction. A token per word: pooled, "lift the red/blue block" came out alike."""
+        """rgb (B, 3, H, W) in [0, 1], tokens (B, L), end (B, 3) or None -> cond (B, L + 1 + P, D) = [words, end, img],
+        its mask (B, L + 1 + P) (False at padding), predicted end (B, 3), heat map (B, H, W). The end token: `end` if
+        given (training), else the prediction. A token per word: pooled, "lift the red/blue block" came out alike."""
         words, keep = self.text_encoder.words(tokens)                              # (B, L, D), (B, L)
         img = self.image_encoder(rgb)                                               # (B, P, D)
         predicted, heat = self.end(rgb, tokens, words, keep, colour_rgb)            # (B, 3), (B, H, W)
@@ -384,8 +360,7 @@ class DiffusionTrajectoryModel(nn.Module):
         return eps_term + self.end.loss(predicted, heat, ntraj[:, -1], named)      # not in the paper
 
     def predict_eps(self, nx_k, k, cond, cond_mask):
-        """eps_theta(o_t, l, p^k, k) for one reverse step at the int index k, clipped (NoiseScheduler.clip_eps).
-        With prediction "sample" the network's output is x^0_hat, turned into the eps of Eq. (4)."""
+        """eps_theta(o_t, l, p^k, k) at int index k as Eq. (4)'s eps, its x^0_hat clipped (eps_from_x0, clip_eps)."""
         out = self.denoiser(nx_k, torch.full((len(nx_k),), k, device=nx_k.device), cond, cond_mask)
         if self.prediction == "sample":
             return self.scheduler.eps_from_x0(out, k, nx_k)
@@ -393,22 +368,19 @@ class DiffusionTrajectoryModel(nn.Module):
 
     @torch.no_grad()
     def sample(self, rgb, tokens, method="ddim", steps=None, generator=None, start=None):
-        """Generate p_{t:T}: rgb (B, 3, H, W) in [0, 1], tokens (B, L) -> (B, N, 3). method "ddpm": the K steps of Eq. (5);
-        "ddim": `steps` DDIM steps. start (B, 3) or None: p_t, inpainted as Diffuser does: after each reverse step the first
-        point := p_t noised to the new level, so the causal denoiser starts from the true p_t."""
+        """Generate p_{t:T}: rgb (B, 3, H, W) in [0, 1], tokens (B, L) -> (B, N, 3). method "ddpm": the K steps of
+        Eq. (5); "ddim": `steps` DDIM steps. start (B, 3) or None: p_t, inpainted as Diffuser does: after each reverse
+        step the first point := p_t noised to the new level, so the causal denoiser starts from the true p_t."""
         B, sched = len(rgb), self.scheduler
         if start is not None and tuple(start.shape) != (B, POINT_DIM):
             raise ValueError(f"start must be (B, {POINT_DIM}) = ({B}, {POINT_DIM}) normalised points, got {tuple(start.shape)}")
-        if method == "ddpm":
-            if steps not in (None, sched.K):
-                raise ValueError(f"DDPM sampling runs all K={sched.K} steps; got steps={steps} (use method='ddim')")
-            timesteps = list(reversed(range(sched.K)))
-        elif method == "ddim":
-            if steps is None:
-                raise ValueError("DDIM sampling needs its number of steps (DTMConfig.ddim_steps)")
-            timesteps = sched.ddim_timesteps(steps)
-        else:
+        if method not in ("ddpm", "ddim"):
             raise ValueError(f"unknown sampling method {method!r}; use 'ddim' or 'ddpm'")
+        if method == "ddpm" and steps not in (None, sched.K):
+            raise ValueError(f"DDPM sampling runs all K={sched.K} steps; got steps={steps} (use method='ddim')")
+        if method == "ddim" and steps is None:
+            raise ValueError("DDIM sampling needs its number of steps (DTMConfig.ddim_steps)")
+        timesteps = list(reversed(range(sched.K))) if method == "ddpm" else sched.ddim_timesteps(steps)
         cond, cond_mask, _, _ = self.condition(rgb, tokens)                         # (B, L + 1 + P, D), (B, L + 1 + P)
 
         def inpaint(nx, k):  # the first point := p_t at noise level k (-1: clean)
@@ -441,8 +413,7 @@ HEAT_CHUNK = 8  # frames WordGrounding's per-pixel features are computed for at 
 class EndPredictor(nn.Module):
     """Where the path ends, p_T (B, 3), from the image and the words; the denoiser reads it as one memory token. Why:
     trained from scratch, a denoiser over word and patch tokens memorised the layouts and never matched "red" to the
-    red block (CLIP and MAE bring that from pre-training). `grounding` (WordGrounding) finds the keypoint g of the thing
-    the instruction names, `offset` moves it to where the path ends and adds the height, `token` embeds that end."""
+    red block (CLIP and MAE bring that from pre-training). `grounding` finds the keypoint g of the thing named."""
 
     def __init__(self, *, word_embedding, image_size, dim):
         super().__init__()
@@ -464,15 +435,13 @@ class EndPredictor(nn.Module):
 
 
 class WordGrounding(nn.Module):
-    """Where the instruction points in the image: a keypoint g (B, 2) in label units.
+    """Where the instruction points in the image: a keypoint g (B, 2) in label units. e_i are the text encoder's raw
+    word embeddings, not its contextual tokens: "red" is one filter in every sentence.
       1. every real word scores how much it names the thing to find: pi = softmax_i(score(e_i)) (B, L);
-      2. the filter f = sum_i pi_i W e_i (B, C) is dotted with every pixel's features phi(o) at full resolution:
-         phi = relu(a 1 x 1 conv of the pixel's RGB, so that W e_i can be a colour detector, + a small conv net at
-         half resolution with a 27 px view, upsampled, so that it can tell the drawer from the sliding door, both
-         wood and grey: the colour alone cannot);
-      3. spatial soft-argmax (Levine et al. 2016): a = softmax over the H x W pixels of exp(s) f . phi,
-         g = sum a (u_n, v_n) over the pixel centres (u_n, v_n), normalised as the labels.
-    e_i are the text encoder's raw word embeddings, not its contextual tokens: "red" is one filter in every sentence."""
+      2. the filter f = sum_i pi_i W e_i (B, C) is dotted with every pixel's features phi(o) at full resolution: phi =
+         relu(a 1 x 1 conv of the pixel's RGB, so that W e_i can be a colour detector, + a small conv net at half
+         resolution, 27 px view, upsampled, to tell the drawer from the sliding door, both wood and grey);
+      3. spatial soft-argmax (Levine et al. 2016): a = softmax_{H x W}(exp(s) f . phi), g = sum a (u_n, v_n)."""
 
     def __init__(self, *, word_embedding, image_size, channels=16):
         super().__init__()
@@ -483,16 +452,15 @@ class WordGrounding(nn.Module):
                                      nn.Conv2d(channels, channels, 3, padding=1), nn.ReLU(),
                                      nn.Conv2d(channels, channels, 3, padding=2, dilation=2))
         self.out = nn.Conv2d(channels, channels, 1)                              # phi = out(hidden)
-        self.score = nn.Linear(dim, 1)
-        self.filter = nn.Linear(dim, channels)
+        self.score, self.filter = nn.Linear(dim, 1), nn.Linear(dim, channels)   # score(e_i), W e_i
         self.log_scale = nn.Parameter(torch.tensor(2.0))                        # sharpness of the heat map
         centres = torch.from_numpy(normalise_pixels(np.arange(image_size) + 0.5, image_size)).float()  # (W,)
         v, u = torch.meshgrid(centres, centres, indexing="ij")                  # (H, W) each
         self.register_buffer("grid", torch.stack([u.flatten(), v.flatten()], -1), persistent=False)  # (H*W, 2)
 
     def forward(self, rgb, tokens, colour_rgb=None):
-        """rgb (B, 3, H, W) in [0, 1], tokens (B, L), 0 = padding -> g (B, 2), heat map (B, H, W). colour_rgb (training):
-        what the colour branch reads, the frame before train.augment repaints the table; the context branch reads rgb."""
+        """rgb (B, 3, H, W) in [0, 1], tokens (B, L), 0 = padding -> g (B, 2), heat map (B, H, W). colour_rgb
+        (training): the colour branch's input, the frame before train.augment repaints the table; context reads rgb."""
         e = self.word(tokens)                                                    # (B, L, D)
         score = self.score(e).squeeze(-1).masked_fill(tokens == 0, float("-inf"))  # (B, L)
         f = (score.softmax(-1).unsqueeze(-1) * self.filter(e)).sum(1)           # (B, C)
@@ -512,14 +480,12 @@ class WordGrounding(nn.Module):
 
 
 def grounding_loss(heat, named):
-    """As Transporter Networks train a pick heat map: -log of heat's mass (B, H, W) on the named pixels
-    (B, H, W) bool (`train.recolour_blocks`' block, `train.fixture_masks`' disc), averaged over frames that name some.
-    Trained on the end alone, a colour's filter often settled between two blocks, and fixtures' keypoints learned layouts."""
+    """As Transporter Networks train a pick heat map: -log of heat's mass (B, H, W) on the named pixels (B, H, W) bool
+    (`train.recolour_blocks`' block, `train.fixture_masks`' disc), averaged over frames that name some. Trained on the
+    end alone, a colour's filter often settled between two blocks, and fixtures' keypoints learned layouts."""
     shows = named.flatten(1).any(1)                                              # (B,) something is named
     mass = (heat * named).flatten(1).sum(1)                                      # (B,)
     return -(mass[shows] + 1e-6).log().sum() / shows.sum().clamp(min=1)
-
-
 
 
 # 6. config, presets, checkpoint -----------------------------------------------------------------------------
@@ -570,12 +536,12 @@ class DTMConfig:
 
 
 def require(ok, message):
-    """A config's check (DTMConfig's, PolicyConfig's): a ValueError with `message` unless ok."""
+    """A check of the configs (DTMConfig's, PolicyConfig's) and models: a ValueError with `message` unless ok."""
     if not ok:
         raise ValueError(message)
 
 
-# Named presets override fields of the defaults (nanoGPT's config files); "tiny", the defaults, is the only one measured.
+# Named presets override fields of the defaults (nanoGPT's config files); "tiny", the defaults, is the one measured.
 DTM_PRESETS = {"tiny": {}}
 CHECKPOINT_FORMAT = "dtp-dtm-8"  # bump when the model or the checkpoint layout changes
 

@@ -1,16 +1,12 @@
-"""CALVIN-style long-horizon evaluation of the DTP, its GR-1 baseline and the scripted expert (Section IV-A; Mees et
-al. 2022): the metric, the agent that turns the DTM's plan into the policy's p_{t:T}, the table, JSON and pictures.
+"""CALVIN-style long-horizon evaluation (Section IV-A; Mees et al. 2022) of the DTP, its GR-1 baseline and the expert.
 
     python evaluate.py --chains 20                      # the DTP: runs/dtm.pt + runs/policy.pt
     python evaluate.py --chains 20 --policy baseline    # GR-1 without trajectories: runs/policy_baseline.pt
     python evaluate.py --chains 20 --policy expert      # the scripted expert, the upper bound
 
-The protocol is CALVIN's `evaluate_policy` (sim.run_chain): one reset per chain of 5 subtasks, none between them, a
-step budget per subtask, the oracle checked every step, the chain stopped at the first failure. SR@i is the fraction
-of chains with at least i subtasks done, Avg. Len. the mean number done (`count_success`).
-
-Writes runs/eval_<policy>.json, runs/eval_success.png (SR@1..5 of every policy so far), runs/eval_<policy>_trajectories.png
-(the DTM's plans on their frames) and, with --gif, a rollout GIF; tools/table2.py builds Table II from such results.
+CALVIN's `evaluate_policy` (sim.run_chain): 5 subtasks a chain, one reset, a step budget each, the oracle checked every
+step, a failure ends the chain. SR@i: the fraction of chains with >= i done; Avg. Len.: the mean number done. Writes
+runs/eval_<policy>.json (for tools/table2.py), eval_success.png, eval_<policy>_trajectories.png and --gif's GIF.
 """
 import argparse
 import collections
@@ -32,11 +28,12 @@ from policy import PolicyRunner, load_policy  # noqa: E402
 
 RUNS = "runs"
 GIF_EVERY, GIF_SIDE = 2, 256  # --gif: every 2nd control step (10 fps); each camera drawn 256 px wide
+PICTURED_PLANS = 16  # first subtasks' plans kept for eval_<policy>_trajectories.png: 4 rows of 4 stay legible
 
 
 # 1. the metric --------------------------------------------------------------------------------
 def count_success(results):
-    """CALVIN's metric: subtasks done in a row per chain (0..5) -> [SR@1, ..., SR@5], SR@i the fraction with >= i done."""
+    """CALVIN's metric: subtasks done in a row per chain (0..5) -> [SR@1, ..., SR@5], SR@i the fraction >= i done."""
     results = np.asarray(results)
     if results.size == 0:
         raise ValueError("count_success needs at least one chain result")
@@ -44,21 +41,14 @@ def count_success(results):
 
 
 # 2. the agents -----------------------------------------------------------------------------------
-PICTURED_PLANS = 16  # first subtasks' plans kept for eval_<policy>_trajectories.png: 4 rows of 4 stay legible
-
-
 class PolicyAgent:
-    """The learned policy as the protocol's agent (`reset(task, instruction)`, `act(obs)`): it sees the instruction, never
-    the task. With a planner (the DTP) it plans p_{0:T} from the subtask's first observation (Sec. III-C: "initial visual
-    observations"), and again from where the gripper is when it has not moved along its plan for a while
-    (PlanFollower.stuck); each plan's PlanFollower feeds the policy p_{t:T} at every step. planner(rgb, instruction,
-    start = the gripper's p_t, seed = subtasks so far, and a stuck replan's step) -> plan (N, 3): `dtm_planner`, or the
-    expert's path in tools/diagnose.py, followed alike. Without a planner (the baseline) it only runs the policy."""
+    """The learned policy as the protocol's agent (`reset(task, instruction)`, `act(obs)`); it sees the instruction, not
+    the task. planner(rgb, instruction, start=p_t, seed) -> plan (N, 3) (none: the baseline) runs at a subtask's first
+    observation (Sec. III-C) and when PlanFollower.stuck; the plan's PlanFollower feeds the policy p_{t:T} each step."""
 
     def __init__(self, runner, camera, planner=None):
-        self.runner, self.camera, self.planner = runner, camera, planner
+        self.runner, self.camera, self.planner, self.n_subtasks = runner, camera, planner, 0
         self.generated = []  # (rgb, instruction, plan) of the first subtasks, for the overlay picture
-        self.n_subtasks = 0
 
     def reset(self, task, instruction):
         self.runner.reset(instruction)
@@ -67,8 +57,7 @@ class PolicyAgent:
 
     def gripper_point(self, obs):
         """p_t: the grasp point obs["state"][:3] as a label's point (dtm.plan_points): its pixel and height (3,)."""
-        camera = self.camera
-        return dtm.plan_points(obs["state"][:3], camera.intrinsics, camera.extrinsics, obs["rgb_static"].shape[0])
+        return dtm.plan_points(obs["state"][:3], self.camera.intrinsics, self.camera.extrinsics, len(obs["rgb_static"]))
 
     def act(self, obs):
         if self.planner is not None:
@@ -85,18 +74,12 @@ class PolicyAgent:
 
 
 class PlanFollower:
-    """p_{t:T} at every step from one earlier plan (N, 3), evenly spaced in time as make_labels': the rest of it from
-    where the gripper is. That place (`progress`, a fractional index) is the point nearest p_t among [progress, progress
-    + WINDOW]: only forward, so a path back over itself (a button: down, then up) is not cut short. It stops at the
-    plan's lowest point, where the task acts, until the act is done: a lift's fingers closed on the block (opening
-    between EMPTY_M and OPEN_M), or the gripper down at that height (`deepest` within REACHED_M) or stalled (STALL_STEPS
-    steps without going STALL_M lower, as under a plan just below a slider's handle). So a gripper still open above the
-    block, or not yet down on the button, is never fed the way back up."""
+    """p_{t:T} at every step from one plan (N, 3), evenly spaced in time as make_labels': its rest from the gripper's
+    place (`progress`), nearest p_t up to WINDOW ahead: only forward, so a path back over itself (a button) is not cut
+    short. It waits at the lowest point, where the task acts, until the gripper holds a block, got down or stalled."""
 
-    WINDOW = 2.0  # plan points the gripper may advance along a plan in one step (the expert: about 0.27, 0.17-0.6)
-    CANDIDATES_PER_POINT = 8  # places tried per plan point in the window: 1/8 point, finer than the expert's least step
-    OPEN_M = 0.07  # a gripper whose opening (obs["state"][6], 0..0.08 m) is wider than this has not closed on anything
-    EMPTY_M = 0.01  # ... and one narrower than this holds nothing; in between it holds a block (about 0.05)
+    WINDOW, CANDIDATES_PER_POINT = 2.0, 8  # plan points a gripper may advance a step (expert: 0.17-0.6), tried per 1/8
+    OPEN_M, EMPTY_M = 0.07, 0.01  # obs["state"][6] (0..0.08 m) over 0.07: open; under 0.01: empty; between: on a block
     REACHED_M = 0.002  # this near the plan's lowest height, a gripper has been down (the LED toggles 9 mm down of 14)
     STALL_M, STALL_STEPS = 0.001, 10  # at the lowest point, a gripper that has not gone 1 mm lower in 10 steps is down
     AT_LOWEST = 0.25  # this few points before the lowest counts as there: a gripper over a too-deep dip stops short
@@ -104,14 +87,12 @@ class PlanFollower:
 
     def __init__(self, plan):
         self.plan = plan  # (N, 3), as the planner made it
-        self.progress = 0.0  # the gripper's place: the fractional plan index reached so far
-        self.deepest = np.inf  # the lowest h the gripper has been since the plan was made
+        self.progress, self.deepest = 0.0, np.inf  # the gripper's place (a fractional plan index); its lowest h so far
         self.mark, self.still = np.inf, 0  # the h it last went STALL_M lower at; steps at the lowest point since
         self.places = collections.deque(maxlen=self.STUCK_STEPS)  # its progress after the last steps, for `stuck`
 
     def step(self, p_t, opening):
-        """p_t (3,) (PolicyAgent.gripper_point), opening obs["state"][6] (m) -> p_{t:T} (N, 3) float32: the plan from the
-        gripper's place on, resampled to N points, the first p_t, as a label starts at the current point."""
+        """p_t (3,), opening obs["state"][6] (m) -> p_{t:T} (N, 3) float32: the rest, N points from p_t as a label."""
         plan = np.asarray(self.plan, dtype=np.float64)  # (N, 3)
         n, lowest = len(plan), int(np.argmin(plan[:, 2]))
         self.deepest = min(self.deepest, p_t[2])
@@ -133,14 +114,12 @@ class PlanFollower:
         return rest.astype(np.float32)
 
     def stuck(self):
-        """Has the gripper gone under STUCK_POINTS along the plan in its last STUCK_STEPS steps (hovering short of
-        a button, or at the plan's end with the task not done)?"""
+        """Under STUCK_POINTS on along the plan in STUCK_STEPS steps (short of a button, or at its end, task undone)?"""
         return len(self.places) == self.STUCK_STEPS and self.places[-1] - self.places[0] < self.STUCK_POINTS
 
 
 def dtm_planner(model, vocab, steps):
-    """The DTM as PolicyAgent's planner: one DDIM sample p_{t:T} for one frame, (H, W, 3) uint8 -> (N, 3)
-    normalised points, with the known first point `start` (3,) inpainted and the initial noise from `seed`."""
+    """The DTM as PolicyAgent's planner: one DDIM sample, frame (H, W, 3) uint8 -> p_{t:T} (N, 3), `start` inpainted."""
     device = next(model.parameters()).device
 
     def plan(rgb, instruction, start, seed):
@@ -149,14 +128,12 @@ def dtm_planner(model, vocab, steps):
         p_t = torch.as_tensor(np.asarray(start, dtype=np.float32), device=device).reshape(1, dtm.POINT_DIM)  # (1, 3)
         generator = torch.Generator(device=device).manual_seed(seed)
         return model.sample(x, tokens, method="ddim", steps=steps, generator=generator, start=p_t)[0].cpu().numpy()
-
     return plan
 
 
 # 3. the protocol (the loop itself is sim.run_chain, which the demonstrations use too) -------------
 def evaluate_chains(env, agent, *, n_chains, gif_path=None, offset=sim.EVAL_SEED_OFFSET):
-    """`agent` on the chains of seeds offset + 0..n_chains-1 (EVAL_SEED_OFFSET's: not the demonstrations'), a line per
-    chain; with gif_path the chain that went furthest (the first, on ties) as a GIF (`Film`). -> summarise's dict."""
+    """`agent` on chains of seeds offset + 0..n_chains-1, a line each, the furthest to gif_path -> summarise's dict."""
     if n_chains < 1:
         raise ValueError(f"--chains must be >= 1, got {n_chains}")
     chains, best, t0 = [], (-1, []), time.time()
@@ -183,8 +160,7 @@ def play_chain(env, agent, seed):
 
 
 class Film:
-    """--gif: wraps an agent for one chain and keeps, for every step, what film_frame draws: both cameras, the p_{t:T}
-    the policy is fed (none for the baseline and the expert) and the subtask's instruction."""
+    """--gif: an agent's wrapper that keeps each step's film_frame inputs: both cameras, the p_{t:T} fed, a caption."""
 
     def __init__(self, agent):
         self.agent, self.frames, self.n = agent, [], 0
@@ -201,7 +177,7 @@ class Film:
 
 
 def film_frame(static, gripper, ntraj, caption):
-    """One GIF frame (PIL): the static view with p_{t:T} in yellow (its end red) beside the gripper view, the caption under."""
+    """One GIF frame (PIL): the static view with p_{t:T} in yellow (end red) beside the gripper view, caption under."""
     scale = GIF_SIDE / static.shape[0]
     frame = Image.new("RGB", (2 * GIF_SIDE, GIF_SIDE + 18))
     frame.paste(Image.fromarray(static).resize((GIF_SIDE, GIF_SIDE), Image.NEAREST), (0, 0))
@@ -226,8 +202,7 @@ def success_table(attempts):
 
 
 def summarise(chains, **extra):
-    """chains: {"n_done", "tasks", "success"} each; extra: fields to record beside them. Returns the results dict:
-    success per task and per category of the attempted subtasks, and per category of the first ones (what SR@1 counts)."""
+    """chains: {"n_done", "tasks", "success"}; extra: more fields -> results: success per task and category (SR@1's)."""
     n_done = [c["n_done"] for c in chains]
     per_task, per_category = success_table((task, ok) for c in chains for task, ok in zip(c["tasks"], c["success"]))
     first_per_category = success_table((c["tasks"][0], c["success"][0]) for c in chains)[1]
@@ -238,7 +213,6 @@ def summarise(chains, **extra):
 
 # 4. reporting ------------------------------------------------------------------------------------
 def print_results(results, name="policy"):
-    """Print evaluate_chains' results: the paper's table (SR@1..5, Avg. Len.), then success per category and task."""
     print(f"\n{results['n_chains']} chains, scene {results['scene']}, {results['seconds']:.0f} s")
     print(f"{'':<12} | {'1':>5} {'2':>5} {'3':>5} {'4':>5} {'5':>5} | Avg. Len.\n{'-' * 13}+{'-' * 31}+{'-' * 10}")
     print(f"{name:<12} | {' '.join(f'{x:5.3f}' for x in results['success_rates'])} | {results['avg_len']:.2f}")
@@ -248,7 +222,6 @@ def print_results(results, name="policy"):
 
 
 def write_json(results, path):
-    """Write the numbers to path atomically. Returns path."""
     return sim.atomic_write(path, lambda tmp: pathlib.Path(tmp).write_text(json.dumps(results, indent=1)))
 
 
@@ -256,11 +229,11 @@ def save_figure(fig, path):
     fig.tight_layout()
     sim.atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110))
     plt.close(fig)
+    return path
 
 
 def plot_success(runs_dir=RUNS):
-    """SR@1..5 of every eval_{expert,dtp,baseline}.json in runs_dir, in one plot, runs_dir/eval_success.png; returns its path."""
-    path = os.path.join(runs_dir, "eval_success.png")
+    """SR@1..5 of every eval_{expert,dtp,baseline}.json in runs_dir in one plot, runs_dir/eval_success.png -> path."""
     fig, ax = plt.subplots(figsize=(5, 3.5))
     for name in ("expert", "dtp", "baseline"):
         if os.path.exists(file := os.path.join(runs_dir, f"eval_{name}.json")):
@@ -271,8 +244,7 @@ def plot_success(runs_dir=RUNS):
     ax.grid(alpha=0.3)
     if ax.lines:  # none when this run's numbers went to another --json
         ax.legend(fontsize=8)
-    save_figure(fig, path)
-    return path
+    return save_figure(fig, os.path.join(runs_dir, "eval_success.png"))
 
 
 def plot_generated(generated, path):
@@ -287,8 +259,7 @@ def plot_generated(generated, path):
         ax.plot(uv[:, 0], uv[:, 1], "-", color="yellow", lw=1.5)
         ax.scatter(uv[:, 0], uv[:, 1], c=np.linspace(0, 1, len(uv)), cmap="RdYlGn_r", s=9, zorder=3)
         ax.set_title(instruction, fontsize=7)
-    save_figure(fig, path)
-    return path
+    return save_figure(fig, path)
 
 
 # 5. command line ---------------------------------------------------------------------------------

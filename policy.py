@@ -1,32 +1,23 @@
-r"""Stage 2 (paper Section III-D): the Diffusion Trajectory-guided Policy, a GR-1-style causal transformer. It owns the
-policy network, its loss (Eq. 7), PolicyConfig and presets, the checkpoint loader and the closed-loop PolicyRunner.
+r"""Stage 2 (paper Section III-D): the Diffusion Trajectory-guided Policy, a GR-1-style causal transformer, with its
+loss (Eq. 7), PolicyConfig and presets, the checkpoint loader and the closed-loop PolicyRunner. In: instruction l, the
+subtask's last h frames o of both cameras and states s (as GR-1), and p_{t:T}: N points (u, v, h) in [-1, 1] from the
+gripper on, the recorded path's rest in training (dtm.make_labels), the DTM's plan at test time.
 
-    pi(l, o_{t-h:t}, s_{t-h:t}, p_{t:T}) -> a_t                                        (Eq. 1)
-
-In: an instruction l, the subtask's last h frames o of both cameras (as GR-1) and robot states s, and p_{t:T} (N points
-(u, v, h) in [-1, 1]) from the gripper on: the rest of the recorded path in training (dtm.make_labels), of the DTM's
-plan at test time. Out: a_t and the predictions of L_traj and L_video. use_traj=False: the GR-1 baseline.
+    pi(l, o_{t-h:t}, s_{t-h:t}, p_{t:T}) -> a_t  (+ the predictions of L_traj and L_video)             (Eq. 1)
 
     python train.py --stage policy            # train the DTP -> runs/policy.pt  (--no-traj: the baseline)
 
-Token layout of one timestep (GR-1's), S tokens; h timesteps are flattened in order:
+Token layout of one timestep (GR-1's), S tokens: inputs | queries; * only when use_traj (the DTP); h timesteps are
+flattened in order. Our reading of "[TRAJ] before [ACT]" (Sec. III-D), given GR-1's rule that no token attends to a
+query: [ACT] reads the trajectory via the [traj] latents, and L_traj on [TRAJ] trains the resampler making them.
+    [lang] [state] [static x M] [hand x M] [traj x R]* | [TRAJ x R]* [ACT] [OBS x Q]
 
-    inputs                                               | queries (nothing attends to them)
-    [lang] [state] [static x M] [hand x M] [traj x R]    | [TRAJ x R] [ACT] [OBS x Q]
-                                           ^^^^^^^^^^      ^^^^^^^^^^ only when use_traj (the DTP): the baseline
-                                                                      has neither; both see both cameras
-
-Attention mask over the flattened sequence (row = query position, column = key position; '#' may attend):
-
-                  step t-1           step t
-                  inputs  queries    inputs  queries
-    t-1 inputs    ####    ....       ....    ....       causal across timesteps; inside a timestep the
-    t-1 queries   ####    \...       ....    ....       input tokens see each other (GR-1), and every
-    t   inputs    ####    ....       ####    ....       query token sees the inputs of its own and all
-    t   queries   ####    ....       ####    \...       earlier timesteps, plus itself ('\'), nothing else.
-
-Our reading of "[TRAJ] before [ACT]" (Sec. III-D) given GR-1's rule that no token attends to a query: [TRAJ] sits
-before [ACT]; [ACT] reads the trajectory via the [traj] latents, and L_traj on [TRAJ] trains the resampler making them.
+Attention mask over the flattened sequence ('#': the row's query position may attend to the column's key position):
+    row \ column   t-1 inputs  t-1 queries  t inputs  t queries
+    t-1 inputs     ####        ....         ....      ....        causal across timesteps; inside a timestep the
+    t-1 queries    ####        \...         ....      ....        input tokens see each other (GR-1), and every
+    t   inputs     ####        ....         ####      ....        query token sees the inputs of its own and all
+    t   queries    ####        ....         ####      \...        earlier timesteps, plus itself ('\'), nothing else.
 
 Shape letters: B batch, H history steps (the paper's h), S tokens per step, P patch tokens, M image latents, N points,
 R trajectory latents, Q [OBS] queries, L instruction tokens, D width, I image side, G gripper image side, V video side.
@@ -105,16 +96,12 @@ class PolicyConfig:
 
 
 PRESETS = {"tiny": {}}  # as dtm.DTM_PRESETS
-# The baseline's own recipe, where it differs from the DTP's (chosen on validation chains): 4x the steps, both cameras
-# randomly shifted and the static camera's encoder trained with it. It must find the target from pixels and words,
-# which converges slower than following a plan: at the DTP's steps its validation error was still falling.
-BASELINE_STEPS = 4
-BASELINE_RECIPE = dict(shift_px=4, train_image_encoder=True)
+BASELINE_STEPS = 4  # x the DTP's steps for the baseline: from pixels and words it converges slower than from a plan
+BASELINE_RECIPE = dict(shift_px=4, train_image_encoder=True)  # the baseline's own recipe, chosen on validation chains
 
 
 def state_features(state):
-    """Robot state (..., 7) = xyz, Euler xyz, gripper -> (..., 10) features: the Euler angles as sin and cos,
-    because a gripper pointing down has roll near +-pi, which would jump between the ends of a normalisation."""
+    """(..., 7) xyz, Euler xyz, gripper -> (..., 10), angles as sin and cos: a downward gripper's roll wraps at +-pi."""
     euler = state[..., 3:6]
     return torch.cat([state[..., :3], torch.sin(euler), torch.cos(euler), state[..., 6:]], -1)  # (..., 10)
 
@@ -138,8 +125,7 @@ class PerceiverResampler(nn.Module):
 
 
 class TrajectoryResampler(nn.Module):
-    """The diffusion trajectory resampler (Sec. III-D): N point tokens of p_{t:T} -> R latents. The paper does not
-    say how points are embedded; each also sees its offset from the first (the gripper's point): where to move next."""
+    """The diffusion trajectory resampler (Sec. III-D). Not in the paper: each point also sees its offset from p_t."""
 
     def __init__(self, *, dim, n_points, n_latents, n_heads):
         super().__init__()
@@ -148,7 +134,7 @@ class TrajectoryResampler(nn.Module):
         self.resampler = PerceiverResampler(dim=dim, n_latents=n_latents, n_heads=n_heads)
 
     def forward(self, ntraj):
-        """ntraj (B, N, 3) normalised points -> (B, R, D)."""
+        """ntraj (B, N, 3) normalised points p_{t:T} -> (B, R, D) latents."""
         points = torch.cat([ntraj, 4.0 * (ntraj - ntraj[:, :1])], -1)  # (B, N, 6); x4: displacements are small
         return self.resampler(self.point(points) + self.pos)  # (B, R, D)
 
@@ -166,8 +152,7 @@ class StateEncoder(nn.Module):
         """states (T, 7): the training frames; stored in the checkpoint with the weights."""
         features = state_features(torch.as_tensor(states, dtype=torch.float32))  # (T, 10)
         self.mean.copy_(features.mean(0))
-        # The gripper points down, so the angles' sin and cos hardly vary: their raw std would magnify jitter.
-        self.std.copy_(features.std(0).clamp(min=STD_FLOOR))
+        self.std.copy_(features.std(0).clamp(min=STD_FLOOR))  # angles' sin, cos hardly vary: raw std magnifies jitter
 
     def forward(self, state):
         nstate = (state_features(state) - self.mean) / self.std  # (..., 10)
@@ -185,8 +170,7 @@ class DTPPolicy(nn.Module):
         # No MAE/CLIP weights can be downloaded: the frozen vision encoder is the DTM's, text trains from scratch.
         self.image_encoder = ImageEncoder(image_size=c.image_size, dim=c.image_dim).requires_grad_(c.train_image_encoder)
         self.image_proj = nn.Linear(c.image_dim, D)
-        # The gripper camera has no stage-1 encoder: its own trains with the policy. Both cameras' tokens go through
-        # one perceiver resampler, as GR-1's do, each camera with its own encoder and slots.
+        # No stage-1 encoder for the gripper camera: its own trains here; one perceiver resampler for both (GR-1).
         self.hand_encoder = ImageEncoder(image_size=c.gripper_size, dim=D)
         self.image_resampler = PerceiverResampler(dim=D, n_latents=c.n_img_latents, n_heads=c.n_heads)
         self.text_encoder = TextEncoder(vocab_size=c.vocab_size, dim=D, max_len=c.max_len, heads=c.n_heads)
@@ -225,9 +209,8 @@ class DTPPolicy(nn.Module):
         return self.image_encoder(rgb.flatten(0, -4)).view(*rgb.shape[:-3], -1, self.config.image_dim)
 
     def embed_steps(self, patches, hand, state, lang, ntraj=None):
-        """The S tokens of each timestep before time/slot embeddings (PolicyRunner caches them) (B, H, S, D): patches (B,
-        H, P, image_dim) = encode_images(static rgb); hand (B, H, 3, G, G) in [0, 1]; state (B, H, 7) raw; lang (B, D) =
-        text_encoder(tokens); ntraj (B, H, N, 3) p_{t:T} of each timestep (the baseline ignores it)."""
+        """patches (B, H, P, image_dim) of encode_images; hand (B, H, 3, G, G) in [0, 1]; state (B, H, 7); lang (B, D);
+        ntraj (B, H, N, 3) p_{t:T} or None -> (B, H, S, D), before the step/slot embeddings (PolicyRunner caches it)."""
         (B, H), D = patches.shape[:2], self.config.dim
         img = self.image_resampler(self.image_proj(patches.flatten(0, 1))).view(B, H, -1, D)  # (B, H, M, D)
         hand = self.image_resampler(self.hand_encoder(hand.flatten(0, 1))).view(B, H, -1, D)  # (B, H, M, D)
@@ -236,20 +219,17 @@ class DTPPolicy(nn.Module):
         act = self.act_query.expand(B, H, 1, D)  # (B, H, 1, D)
         obs = self.obs_queries.expand(B, H, -1, D)  # (B, H, Q, D)
         # ==== the DTP / baseline switch: the only place trajectory tokens and [TRAJ] queries are added ====
+        traj = []  # the baseline: neither
         if self.config.use_traj:
             if ntraj is None:
                 raise ValueError("the DTP (use_traj=True) needs the trajectory ntraj (B, H, N, 3)")
-            traj = self.traj_resampler(ntraj.flatten(0, 1)).view(B, H, -1, D)  # (B, H, R, D)
-            traj_q = self.traj_queries.expand(B, H, -1, D)  # (B, H, R, D)
-            steps = [lang, state, img, hand, traj, traj_q, act, obs]
-        else:
-            steps = [lang, state, img, hand, act, obs]
-        return torch.cat(steps, 2)  # (B, H, S, D)
+            traj = [self.traj_resampler(ntraj.flatten(0, 1)).view(B, H, -1, D),  # (B, H, R, D) [traj] latents
+                    self.traj_queries.expand(B, H, -1, D)]  # (B, H, R, D) [TRAJ] queries
+        return torch.cat([lang, state, img, hand, *traj, act, obs], 2)  # (B, H, S, D)
 
     def transformer(self, x, valid=None):
-        """x (B, H', S, D) from embed_steps, H' <= history (given the last H' step embeddings, so a short history equals
-        a padded one); valid (B, H') bool, False = padding. Returns the final hidden states (B, H', S, D)."""
-        B, H, S, D = x.shape
+        """x (B, H', S, D) from embed_steps, H' <= history; valid (B, H') bool, False = pad -> hidden (B, H', S, D)."""
+        B, H, S, D = x.shape  # H' steps get the last H' rows of step_pos, so a short history equals a padded one
         x = (x + self.step_pos[self.config.history - H:, None] + self.slot_pos).reshape(B, H * S, D)  # (B, H'*S, D)
         allowed = self.mask[: H * S, : H * S]  # (H'*S, H'*S)
         if valid is not None:  # padded timesteps are never attended to (each padded token sees only itself)
@@ -297,8 +277,7 @@ def policy_loss(out, action, video, ntraj, valid, config):
     if config.use_traj:
         terms["traj"] = (F.mse_loss(out["ntraj"], ntraj, reduction="none").mean((-2, -1)) * w).sum() / n
         loss = loss + config.w_traj * terms["traj"]
-    terms["loss"] = loss
-    return terms
+    return {**terms, "loss": loss}
 
 
 # ---- checkpoints ----
@@ -324,12 +303,11 @@ def load_policy(path, device="cpu"):
 
 # ---- inference ----
 class PolicyRunner:
-    """Closed-loop use: reset(instruction) at each subtask start (GR-1 clears the history there), then act(rgb, hand,
-    state, traj) once per control step; a step costs two image encodings and one transformer pass (tokens cached)."""
+    """Closed loop: reset(instruction) per subtask (GR-1 clears the history), act(rgb, hand, state, traj) per step."""
 
     def __init__(self, policy, vocab, device="cpu"):
         self.policy, self.vocab, self.device, self.config = policy.eval(), vocab, torch.device(device), policy.config
-        self.steps = deque(maxlen=self.config.history)  # embed_steps of this subtask's last `history` steps
+        self.steps = deque(maxlen=self.config.history)  # cached embed_steps: a step encodes only its own images
 
     @torch.inference_mode()  # no autograd bookkeeping: faster than no_grad at batch 1
     def reset(self, instruction):

@@ -1,15 +1,12 @@
-"""sim.py: the paper's benchmark tabletop in miniature (Section IV-A, CALVIN), the bottom layer (it imports no project
-file): the PyBullet Franka scene and its two cameras, the tasks and their oracle, instruction chains, the scripted
-expert, the one subtask loop (`run_subtask`, `run_chain`), demonstrations, the one atomic file writer (`atomic_write`).
+"""sim.py: the paper's benchmark in miniature (Section IV-A, CALVIN), the bottom layer (it imports no project file): the
+PyBullet Franka scene, tasks, oracle, chains, the scripted expert, the one subtask loop, demonstrations, atomic_write.
 
     python train.py --stage dtm --scenes=A,B,C --data=data/demos_abc.npz   # collects the expert's demonstrations
     python evaluate.py --policy expert --chains 20   # the expert's CALVIN table
+    python sim.py [docs/scenes.png]                  # scenes A, B, C, D side by side from the static camera
 
 World frame: the robot base at the origin on the table top (z = 0), x away from the robot, y to its left. The static
 camera faces the robot, so "left" and "right" in task names are as its image shows them (as CALVIN's): left is -y.
-
-Tasks, in CALVIN's categories (one per category in a chain): drawer (open, close), slider (move left, right), led
-(turn on, off: the button), lightbulb (turn on, off: the switch), push (a block left, right), lift (a block).
 """
 import collections
 import concurrent.futures
@@ -44,7 +41,6 @@ DEMO_KEYS = ("format_version", "image_size", "gripper_size", "task_names", "rgb_
              "ee_xyz", "seg_start", "seg_end", "seg_task", "seg_instruction", "seg_scene", "seg_chain", "intrinsics", "extrinsics")
 STEP_BUDGET = 160                   # control steps per subtask in evaluation: ~2x the expert's longest
 FOLLOW_THROUGH = 5                  # steps a demonstration goes on past the oracle's success, as the expert's motion does
-
 # Geometry (m): the blocks. The fixtures' shapes, joints and travels are the table FIXTURES (section 3).
 BLOCK_HALF = 0.025                  # 5 cm cubes: fit the 8 cm gripper opening at any yaw
 BLOCK_ROWS_X = (0.37, 0.47, 0.57)   # blocks stand in three rows so a push along y never hits another block
@@ -53,9 +49,7 @@ BLOCK_YAW_RAD = math.radians(15)    # small yaw range: the gripper grasps withou
 BUTTON_TRIGGER = 0.009              # the LED toggles when the button goes deeper than this
 # Oracle thresholds (m), CALVIN-like (CALVIN: 0.12 m on its drawer, 0.15 m on its slider, a lift of 0.05 m).
 DRAWER_SUCCESS, SLIDER_SUCCESS, PUSH_SUCCESS, LIFT_SUCCESS = 0.08, 0.15, 0.06, 0.05
-
-# Scene variants differ as CALVIN's do: table colour and where the fixtures stand (xy of each base).
-SCENE_LAYOUTS = {
+SCENE_LAYOUTS = {  # scenes differ as CALVIN's do: the table's colour, where the fixtures stand (each base's xy)
     "A": dict(table=(0.78, 0.64, 0.47, 1), drawer=(0.54, -0.40), slider=(0.80, 0.00), button=(0.38, 0.37), switch=(0.60, 0.37)),
     "B": dict(table=(0.55, 0.42, 0.30, 1), drawer=(0.54, 0.40), slider=(0.80, 0.00), button=(0.38, -0.37), switch=(0.60, -0.37)),
     "C": dict(table=(0.70, 0.70, 0.72, 1), drawer=(0.50, -0.40), slider=(0.80, 0.06), button=(0.60, 0.37), switch=(0.38, 0.37)),
@@ -83,8 +77,7 @@ def atomic_write(path, write):
 
 
 # 2. tasks and chains (CALVIN's symbolic conditions and effects) ------------------------------------------
-# A task: its name, category, >= 3 phrasings (lower-case words and spaces only), the symbolic state required to ask for
-# it (CALVIN's "condition") and the symbolic state after it (CALVIN's "effect").
+# A task: name, category (led: the button, lightbulb: the switch), >= 3 phrasings (a-z and spaces), condition, effect.
 Task = collections.namedtuple("Task", ["name", "category", "instructions", "condition", "effect"])
 
 
@@ -105,16 +98,14 @@ def _make_tasks():
         Task("turn_on_lightbulb", "lightbulb", ("turn on the light bulb", "push the switch to light the bulb", "switch the yellow lamp on"),
              {"lightbulb": 0}, {"lightbulb": 1}),
         Task("turn_off_lightbulb", "lightbulb", ("turn off the light bulb", "pull the switch to turn the bulb off", "switch the yellow lamp off"),
-             {"lightbulb": 1}, {"lightbulb": 0}),
-    ]
+             {"lightbulb": 1}, {"lightbulb": 0})]
     for c in BLOCK_COLOURS:
         for side in ("left", "right"):
             tasks.append(Task(f"push_{c}_block_{side}", "push",
                               (f"push the {c} block to the {side}", f"slide the {c} block {side}", f"nudge the {c} block towards the {side}"),
                               {f"{c}_block": "table"}, {}))
-        tasks.append(Task(f"lift_{c}_block_table", "lift",
-                          (f"lift the {c} block", f"pick up the {c} block", f"grasp the {c} block and lift it"),
-                          {f"{c}_block": "table"}, {f"{c}_block": "lifted"}))
+        tasks.append(Task(f"lift_{c}_block_table", "lift", (f"lift the {c} block", f"pick up the {c} block",
+                          f"grasp the {c} block and lift it"), {f"{c}_block": "table"}, {f"{c}_block": "lifted"}))
     return {t.name: t for t in tasks}
 
 
@@ -126,9 +117,7 @@ Chain = collections.namedtuple("Chain", ["initial_state", "tasks"])  # a symboli
 
 def apply_effect(sym, task):
     """The state after `task`, lifted blocks back on the table: the expert puts them down (CALVIN has a place task)."""
-    new = {k: ("table" if v == "lifted" else v) for k, v in sym.items()}
-    new.update(TASKS[task].effect)
-    return new
+    return {k: ("table" if v == "lifted" else v) for k, v in sym.items()} | TASKS[task].effect
 
 
 def sample_chain(seed):
@@ -151,8 +140,7 @@ def sample_chain(seed):
 
 def instruction_for(task, rng):
     """A random phrasing of `task`; rng is a numpy Generator."""
-    phrasings = TASKS[task].instructions
-    return phrasings[int(rng.integers(len(phrasings)))]
+    return TASKS[task].instructions[int(rng.integers(len(TASKS[task].instructions)))]
 
 
 def task_success(name, start, now):
@@ -225,13 +213,11 @@ def build_fixtures(client, layout):
             linkVisualShapeIndices=[lvis], linkPositions=[f.origin], linkOrientations=[[0, 0, 0, 1]],
             linkInertialFramePositions=[[0, 0, 0]], linkInertialFrameOrientations=[[0, 0, 0, 1]], linkParentIndices=[0],
             linkJointTypes=[p.JOINT_PRISMATIC], linkJointAxis=[f.axis], physicsClientId=client)
-    # Joint limits once every body is built: set between the builds, they change PyBullet's results.
-    for name, f in FIXTURES.items():
+    for name, f in FIXTURES.items():  # limits once all are built: set between builds, they change PyBullet's results
         p.changeDynamics(ids[name], 0, jointLowerLimit=0.0, jointUpperLimit=f.travel, physicsClientId=client)
         mode = p.POSITION_CONTROL if name == "button" else p.VELOCITY_CONTROL  # the button's motor is its spring
         p.setJointMotorControl2(ids[name], 0, mode, targetPosition=0, targetVelocity=0, force=f.motor, physicsClientId=client)
-    # The LED and the bulb are visual-only bodies (nothing can bump into them) beside their controls.
-    (bx, by), (sx, sy) = layout["button"], layout["switch"]
+    (bx, by), (sx, sy) = layout["button"], layout["switch"]  # LED and bulb: visual only, nothing bumps into them
     bulb_x, bulb_y = sx + 0.02, sy + np.sign(sy) * 0.07  # on a post beside the switch, on the table's outer side
     for name, xyz, radius in (("led", (bx + 0.07, by, 0.02), 0.018), ("bulb", (bulb_x, bulb_y, 0.12), 0.03)):
         vis = p.createVisualShape(p.GEOM_SPHERE, radius=radius, physicsClientId=client)
@@ -243,9 +229,8 @@ def build_fixtures(client, layout):
 
 @dataclasses.dataclass
 class Camera:
-    """A pinhole camera. The static one (the defaults): intrinsics K (3x3) and extrinsics (4x4 world -> camera, OpenCV
-    axes: x right, y down, z forward) give pixel (u, v) = (column, row), the point drawn in rgb[int(v), int(u)]. The
-    gripper camera (GRIPPER_CAMERA) has eye, target and up in the frame of render's `pose`; its extrinsics mean nothing."""
+    """A pinhole camera (by default the static one): intrinsics (3x3), extrinsics (4x4 world -> camera, OpenCV axes: x
+    right, y down, z ahead); point (u, v) is drawn in rgb[int(v), int(u)]. GRIPPER_CAMERA rides on render's `pose`."""
     image_size: int
     eye: tuple = (1.00, 0.0, 1.20)
     target: tuple = (0.50, 0.0, 0.0)
@@ -259,8 +244,7 @@ class Camera:
         gl_view = np.array(self.view).reshape(4, 4).T                     # PyBullet's matrices are column-major
         self.extrinsics = np.diag([1.0, -1.0, -1.0, 1.0]) @ gl_view       # OpenGL camera (y up, -z ahead) -> OpenCV
         f = self.image_size / (2 * math.tan(math.radians(self.fov_deg) / 2))  # the fov is vertical
-        # TinyRenderer puts pixel centres at (column, row + 1) of the ideal pinhole centred on the image (measured
-        # on a sphere's mask); a half-pixel shift of the centre makes pixel (row, col) cover [col, col+1) x [row, row+1).
+        # TinyRenderer centres pixels at (col, row + 1) of the centred pinhole (measured): shift c by half a pixel.
         self.intrinsics = np.array([[f, 0, self.image_size / 2 + 0.5], [0, f, self.image_size / 2 - 0.5], [0, 0, 1.0]])
 
     def render(self, client, background, segmentation=False, pose=None):
@@ -282,19 +266,16 @@ class Camera:
 ARM_JOINTS, FINGER_JOINTS = list(range(7)), [9, 10]  # the Panda URDF's joint indices
 GRASP_LINK = 11                                     # panda_grasptarget: between the finger pads
 Q_DOWN = p.getQuaternionFromEuler([math.pi, 0, 0])  # gripper pointing down, fingers closing along y
-HOME_XYZ = (0.30, 0.0, 0.18)
-HOME_Q = [0.0, -0.2, 0.0, -2.3, 0.0, 2.1, math.pi / 4]
-# The hand camera (CALVIN's rgb_gripper, GR-1's), in the grasp point's frame (z along the fingers, y the way they close):
-# 8 cm beside the fingers, 6 cm behind the grasp point, looking 3 cm past it: fingertips at the bottom, the grasp in the centre.
+HOME_XYZ, HOME_Q = (0.30, 0.0, 0.18), [0.0, -0.2, 0.0, -2.3, 0.0, 2.1, math.pi / 4]  # grasp point (m), arm joints (rad)
+# The hand camera (CALVIN's rgb_gripper), grasp point's frame (z along the fingers, y across): tips low, grasp centred.
 GRIPPER_CAMERA = dict(eye=(0.08, 0.0, -0.06), target=(0.0, 0.0, 0.03), up=(1.0, 0.0, 0.0), fov_deg=70.0, near=0.01)
 
 
 class TabletopEnv:
-    """Gymnasium-style env (without depending on Gymnasium). obs, with CALVIN's names: "rgb_static" (H, W, 3) uint8, the
-    static camera (image_size px); "rgb_gripper" (G, G, 3) uint8, the hand's (gripper_size px); "state" (7,) float32:
-    grasp-point xyz (m), its Euler xyz (rad) from pointing straight down (at rest 0, away from the +-pi wrap), gripper
-    opening (m, 0..0.08). action (7,): [0:3] relative xyz (x 0.02 m), [3:6] relative Euler (x 0.05 rad), both clipped
-    to [-1, 1]; [6] gripper, > 0 opens, <= 0 closes (CALVIN's sign). reward 0, never terminated: the oracle judges."""
+    """Gymnasium-style env. obs (CALVIN's names): "rgb_static" (H, W, 3) uint8, the static camera (H = W = image_size);
+    "rgb_gripper" (G, G, 3) uint8, the hand's (G = gripper_size); "state" (7,) float32: grasp-point xyz (m), Euler xyz
+    (rad) from pointing down (0 at rest, off the +-pi wrap), opening (m, 0..0.08). action (7,), clipped to [-1, 1]:
+    relative xyz (x 0.02 m), Euler (x 0.05 rad), gripper > 0 opens (CALVIN's sign). reward 0: the oracle judges."""
 
     def __init__(self, scene="A", image_size=64, gripper_size=32):
         if scene not in SCENES:
@@ -302,10 +283,9 @@ class TabletopEnv:
         self.scene, self.image_size, self.gripper_size, self.layout = scene, image_size, gripper_size, SCENE_LAYOUTS[scene]
         self.client = p.connect(p.DIRECT)
         self.camera, self.gripper_camera = Camera(image_size), Camera(gripper_size, **GRIPPER_CAMERA)
-        # A Panda URDF drawn with its collision meshes: ~100k triangles fewer for TinyRenderer. Written once.
         root = os.path.join(pybullet_data.getDataPath(), "franka_panda")
         self.urdf = os.path.join(tempfile.gettempdir(), f"dtp_panda_low_poly_{zlib.crc32(root.encode()):08x}.urdf")
-        if not os.path.exists(self.urdf):
+        if not os.path.exists(self.urdf):  # written once: collision meshes as visuals, ~100k triangles fewer to draw
             text = pathlib.Path(root, "panda.urdf").read_text().replace("meshes/visual/", "meshes/collision/")
             text = text.replace("package://", f"{root}/")
             atomic_write(self.urdf, lambda tmp: pathlib.Path(tmp).write_text(text))
@@ -322,20 +302,18 @@ class TabletopEnv:
         p.resetSimulation(physicsClientId=c)
         p.setGravity(0, 0, -9.81, physicsClientId=c)
         p.setTimeStep(1.0 / PHYSICS_HZ, physicsClientId=c)
-        # The table is invisible (else its collision box is drawn) and render() paints its colour into the empty pixels:
-        # TinyRenderer pays per pixel. Low friction (x 1.0 of a block = 0.4): a pushed cube slides rather than tips over.
+        # The table is invisible (else its collision box is drawn; TinyRenderer pays per pixel): render() paints it.
         col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.8, 1.0, 0.02], physicsClientId=c)
         self.table = p.createMultiBody(0, col, -1, [0.4, 0, -0.02], physicsClientId=c)
         p.changeVisualShape(self.table, -1, rgbaColor=[0, 0, 0, 0], physicsClientId=c)
-        p.changeDynamics(self.table, -1, lateralFriction=0.4, physicsClientId=c)
+        p.changeDynamics(self.table, -1, lateralFriction=0.4, physicsClientId=c)  # low: a pushed cube slides, not tips
         self.robot = p.loadURDF(self.urdf, useFixedBase=True, physicsClientId=c)
         for j, q in zip(ARM_JOINTS + FINGER_JOINTS, HOME_Q + [FINGER_OPEN_M] * 2):
             p.resetJointState(self.robot, j, q, physicsClientId=c)
         for link in range(-1, 12):  # a white arm, a dark hand and fingers
             p.changeVisualShape(self.robot, link, rgbaColor=DARK if link in (8, 9, 10) else WHITE, physicsClientId=c)
-        # A gear constraint couples the fingers (PyBullet's panda grasp example): symmetric, firm grasps.
         gear = p.createConstraint(self.robot, 9, self.robot, 10, p.JOINT_GEAR, [1, 0, 0], [0, 0, 0], [0, 0, 0],
-                                  physicsClientId=c)
+                                  physicsClientId=c)  # fingers geared (PyBullet's panda demo): symmetric, firm grasps
         p.changeConstraint(gear, gearRatio=-1, erp=0.1, maxForce=50, physicsClientId=c)
         for j in FINGER_JOINTS:  # friction multiplies across a contact: 1.5 x 1.0 holds a cube
             p.changeDynamics(self.robot, j, lateralFriction=1.5, frictionAnchor=True, physicsClientId=c)
@@ -544,9 +522,8 @@ class Expert:
 
 # 6. the subtask loop, demonstrations --------------------------------------------------------------------
 def run_subtask(env, agent, task, instruction, obs, *, step_budget=STEP_BUDGET, record=None, follow_through=0):
-    """Play one subtask: `agent` (reset(task, instruction), act(obs) -> action) acts until the oracle says success or the
-    budget runs out, then `follow_through` steps more. record: None, or a dict of lists to which each step appends its
-    frame's obs keys, "action", "ee_xyz" (grasp point world xyz). -> (success, steps to success or budget, last obs)."""
+    """`agent` (reset(task, instruction), act(obs) -> action) plays a subtask to the oracle's success or budget, then
+    `follow_through` steps more; each adds obs keys, "action", "ee_xyz" to `record`'s lists -> (success, steps, obs)"""
     start, done = env.scene_state(), 0  # done: the step after which the oracle said success; 0 before
     agent.reset(task, instruction)
     for step in range(1, step_budget + follow_through + 1):
@@ -648,3 +625,21 @@ def load_demonstrations(path):
     if {len(data[k]) for k in ("rgb_gripper", "state", "action", "ee_xyz")} != {T} or (len(data["seg_end"]) and data["seg_end"][-1] != T):
         raise FileError(f"{path} is inconsistent (frames and segments disagree); {again}")
     return data
+
+
+if __name__ == "__main__":  # the four scenes from the static camera, one initial state (the policy's views: --gif)
+    import sys
+
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, len(SCENES), figsize=(3 * len(SCENES), 3.2))
+    for ax, scene in zip(axes, SCENES):
+        env = TabletopEnv(scene, 200)  # 200 px: larger than the policy's camera, to show the scene
+        env.reset(seed=0)
+        ax.imshow(env.render())
+        ax.set_title(f"scene {scene}")
+        ax.axis("off")
+        env.close()
+    fig.tight_layout()
+    print(atomic_write(sys.argv[1] if len(sys.argv) > 1 else "docs/scenes.png", lambda tmp: fig.savefig(tmp, dpi=100)))

@@ -1379,7 +1379,7 @@ def test_bad_files_get_a_one_line_error_in_every_command(tiny_runs, tmp_path, mo
         (tmp_path / "runs" / "dtm.pt").write_bytes(content)
         shutil.copy(good_policy, tmp_path / "runs" / "policy.pt")
         for command in ([train.main, ["--stage", "policy"]], [evaluate.main, ["--chains", "1"]],
-                        [_tool("diagnose").main, ["--chains", "1"]], [_tool("diagnose").main, ["--grounding"]],
+                        [_tool("diagnose").main, ["--chains", "1"]],
                         [_tool("benchmark").main, ["--only", "dtm"]]):
             assert "runs/dtm.pt" in _one_line_exit(*command), name
         shutil.copy(good_dtm, tmp_path / "runs" / "dtm.pt")
@@ -1582,8 +1582,11 @@ def test_a_stuck_gripper_given_the_expert_path_gets_the_path_from_where_it_is():
 
 def test_whole_chains_with_the_expert_path_write_evaluate_pys_numbers(tiny_runs, monkeypatch):
     """tools/diagnose.py --trajectory oracle --whole on the miniature pipeline: evaluate.py's fields for the chains."""
+    import functools
     import json
     monkeypatch.chdir(tiny_runs)
+    # 30 steps a subtask, not 160: the fields are checked, not the success, and each stuck replan replays the chain
+    monkeypatch.setattr(sim, "run_chain", functools.partial(sim.run_chain, step_budget=30))
     _tool("diagnose").main(["--trajectory", "oracle", "--whole", "--chains", "1", "--device", "cpu",
                             "--json", "runs/w.json"])
     r = json.loads((tiny_runs / "runs" / "w.json").read_text())

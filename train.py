@@ -1,15 +1,12 @@
-"""Training for both stages of the Diffusion Trajectory-guided Policy (Section III): the two loops, the DTM's colour
-augmentation, the policy's windows and the command line, which maps onto dtm.DTMConfig and policy.PolicyConfig: tiny
-CPU defaults (`--preset tiny`), `--key=value` overriding any field (unknown keys are rejected).
+"""Training of both stages of DTP (Sec. III), tiny CPU defaults; `--key=value` sets a DTMConfig or PolicyConfig field.
 
     python train.py --stage dtm                  # stage 1 (Sec. III-C): the Diffusion Trajectory Model -> runs/dtm.pt
     python train.py --stage policy               # stage 2 (Sec. III-D): the DTP policy                -> runs/policy.pt
     python train.py --stage policy --no-traj     # the GR-1 baseline (no trajectory tokens)          -> runs/policy_baseline.pt
 
-Stage 1 collects the demonstrations through sim.py when data/demos_<preset>.npz does not exist yet; stage 2 trains
-on those of runs/dtm.pt. Shape letters: B batch, T frames, S segments, F held-out frames, N trajectory points,
-L instruction tokens, C block colours, I image side; stage 2 as in policy.py (H history steps, P patches, V video side).
-"""
+Stage 1 collects data/demos_<preset>.npz through sim.py when it does not exist yet; stage 2 trains on runs/dtm.pt's
+data. Shape letters: B batch, T frames, S segments, X samples, F held-out frames, N trajectory points, L instruction
+tokens, C block colours, I image side; stage 2 as in policy.py (H history steps, P patches, V video side)."""
 import argparse
 import copy
 import dataclasses
@@ -28,6 +25,10 @@ import sim  # noqa: E402
 from policy import BASELINE_RECIPE, BASELINE_STEPS, PRESETS, DTPPolicy, PolicyConfig, make_checkpoint, policy_loss  # noqa: E402
 
 RESUME_FORMAT = "dtp-resume-1"  # runs/<stage>_resume.pt: a run's whole training state, for --resume
+DTM_SHIFT_PX = 4  # each training frame moved by up to this many pixels, its labels alike (DrQ, GR-1): an unseen layout
+# Where the grounding looks, per fixture category: (sim.SCENE_LAYOUTS part that never moves, its top's height in m);
+# the cabinets, the button's top, the switch's knob at mid-travel.
+FIXTURE_ANCHORS = {"drawer": ("drawer", 0.10), "slider": ("slider", 0.11), "led": ("button", 0.05), "lightbulb": ("switch", 0.045)}
 
 
 # ---- shared helpers ----
@@ -46,16 +47,14 @@ def check_finite(step, terms):
 
 
 def save_training_state(path, config, step, parts, generator):
-    """What a run needs to carry on exactly (nanoGPT's init_from='resume'): config, step, the state of each of `parts`,
-    the batch generator's and torch's random state (the DTM's noise); atomic, so an interruption leaves the last one."""
+    """A run's whole state, to carry on exactly (nanoGPT's resume): config, step, each of `parts`, both RNGs' states."""
     save_checkpoint({"format": RESUME_FORMAT, "config": dataclasses.asdict(config), "step": step,
                      "states": {name: part.state_dict() for name, part in parts.items()},
                      "generator": generator.get_state(), "torch_rng": torch.get_rng_state()}, path)
 
 
 def load_training_state(path, config, parts, generator, command):
-    """Restore what save_training_state wrote into `parts` and `generator`; returns the step it had done. A state
-    written with another config is refused (FileError): resuming it would train a different run."""
+    """Restore what save_training_state wrote -> the step it had done; one of another config is refused (FileError)."""
     ckpt = dtm.read_checkpoint(path, RESUME_FORMAT, command)
     now = dataclasses.asdict(config)
     changed = [f"{key} {ckpt['config'].get(key)!r} -> {now[key]!r}" for key in now if ckpt["config"].get(key) != now[key]]
@@ -117,11 +116,10 @@ def load_or_collect_demos(path, *, n_chains, scenes, image_size, gripper_size, s
 
 
 def dtm_errors(model, rgb, tokens, ntraj, *, method, steps, seed, chunk=256, inpaint=False):
-    """`trajectory_errors` of the DTM's samples: rgb (F, 3, I, I), tokens (F, L), ntraj (F, N, 3) -> ((ADE, FDE, height
-    cm), samples (F, N, 3)). inpaint: give the sampler the true p_t (the robot state's)."""
+    """rgb (F, 3, I, I), tokens (F, L) -> (`trajectory_errors` of DTM samples vs ntraj (F, N, 3), samples (F, N, 3))."""
     generator = torch.Generator(device=rgb.device).manual_seed(seed)
     samples = torch.cat([model.sample(rgb[i:i + chunk], tokens[i:i + chunk], method=method, steps=steps,
-                                      generator=generator, start=ntraj[i:i + chunk, 0] if inpaint else None)
+                                      generator=generator, start=ntraj[i:i + chunk, 0] if inpaint else None)  # true p_t
                          for i in range(0, len(rgb), chunk)])  # (F, N, 3)
     return trajectory_errors(samples, ntraj, model.image_size), samples
 
@@ -135,9 +133,7 @@ def trajectory_errors(ntraj, ntraj_true, image_size):
 
 
 def save_trajectory_grid(path, rgb, titles, ntraj, samples, suptitle, heat=None, ends=None):
-    """Trajectories on their frames (the paper's Fig. 6): true p_{t:T} white dashed (dot: now), generated in colours.
-    rgb (F, I, I, 3) uint8; ntraj (F, N, 3), samples (F, S, N, 3), S >= 0, drawn by pixel; heat (F, I, I) the grounding
-    heat map, shaded; ends (F, 3) its end point, a red x."""
+    """Fig. 6: rgb (F, I, I, 3) uint8, true ntraj (F, N, 3) dashed, samples (F, S, N, 3) in colours, heat, ends."""
     size, rows = rgb.shape[1], math.ceil(len(rgb) / 4)
     fig, axes = plt.subplots(rows, 4, figsize=(2.6 * 4, 2.9 * rows), squeeze=False)
     for ax in axes.flat:
@@ -162,8 +158,7 @@ def save_trajectory_grid(path, rgb, titles, ntraj, samples, suptitle, heat=None,
 
 
 def dtm_table(model, rgb, tokens, ntraj, task_mean, *, ddim_steps, seed):
-    """Print and return {name: {"ade_px", "fde_px", "height_cm"}} of DDPM-K and DDIM samples on held-out frames, and of
-    two baselines: task_mean (F, N, 3), each frame's task's mean training path, and a line from p_t to its end."""
+    """Print and return {name: {"ade_px", "fde_px", "height_cm"}} of DDPM-K, DDIM and two baselines, held-out frames."""
     rows = []
     for method, steps, inpaint in (("ddpm", None, False), ("ddim", ddim_steps, False), ("ddim", ddim_steps, True)):
         t0 = time.time()
@@ -181,9 +176,7 @@ def dtm_table(model, rgb, tokens, ntraj, task_mean, *, ddim_steps, seed):
 
 
 def block_index(rgb, colours):
-    """Which block each pixel shows: rgb (B, 3, I, I), colours (C, 3) sim.BLOCK_COLOURS' -> (B, I, I) uint8, i + 1 on colour
-    i's block, else 0. TinyRenderer shades a flat face by one factor s per pixel: x / c is the same s in all channels (to
-    uint8 rounding); no uint8 colour passes for two blocks (a test tries all 2^24). Computed once per frame."""
+    """rgb (B, 3, I, I), colours (C, 3) -> (B, I, I) uint8: i + 1 where x / c is one s (TinyRenderer draws x = s c)."""
     index = torch.zeros_like(rgb[:, 0], dtype=torch.uint8)                      # (B, I, I)
     for i in range(len(colours)):
         c = colours[i].view(1, 3, 1, 1)                                          # (1, 3, 1, 1)
@@ -195,10 +188,8 @@ def block_index(rgb, colours):
 
 
 def recolour_blocks(rgb, index, tokens, perm, colours, colour_tokens):
-    """Repaint each frame's blocks in a permutation of their colours and rename the colour word alike, so only the word
-    tells which block is meant (else the DTM learned the layouts' block positions). rgb (B, 3, I, I), index (B, I, I) its
-    `block_index`, tokens (B, L), perm (B, C): colour i -> perm[b, i], colours (C, 3), colour_tokens (C,) their words'
-    ids -> (rgb, tokens, named (B, I, I) bool: the named block's pixels). A pixel shaded s c becomes s c'."""
+    """Block colours and colour words permuted alike: the word, not the layout, tells the block. rgb (B, 3, I, I), index
+    (B, I, I), tokens (B, L), perm (B, C), colours (C, 3), colour_tokens (C,) -> (rgb, tokens, named)."""
     out, new_tokens = rgb.clone(), tokens.clone()
     named = torch.zeros_like(rgb[:, 0], dtype=torch.bool)                       # (B, I, I)
     for i in range(len(colours)):
@@ -212,22 +203,14 @@ def recolour_blocks(rgb, index, tokens, perm, colours, colour_tokens):
 
 
 def repaint_table(rgb, table, paint):
-    """The table repainted per frame (not in the paper), so the planner cannot tell the scene's layout by its colour
-    (trained on A, B, C it sent D's drawer plans to A's drawer). sim.py draws the table exactly as the background colour.
-    rgb (B, 3, I, I), table (B, 3) each frame's sim.SCENE_LAYOUTS rgb, paint (B, 3) the new colours -> the new rgb."""
+    """The table repainted (not in the paper: its colour told the layout): rgb (B, 3, I, I), table, paint (B, 3)."""
     table = (table * 255).round().view(-1, 3, 1, 1)                       # (B, 3, 1, 1) the drawn uint8 value
     is_table = ((rgb * 255).round() == table).all(1, keepdim=True)        # (B, 1, I, I)
     return torch.where(is_table, paint.view(-1, 3, 1, 1).expand_as(rgb), rgb)
 
 
-# Where the grounding looks for each fixture category, a part that never moves: (its sim.SCENE_LAYOUTS key, its top's
-# height in m): the cabinets, the button's top, the switch's knob at mid-travel.
-FIXTURE_ANCHORS = {"drawer": ("drawer", 0.10), "slider": ("slider", 0.11), "led": ("button", 0.05), "lightbulb": ("switch", 0.045)}
-
-
 def fixture_masks(seg_scene, seg_task, task_names, intrinsics, extrinsics, image_size, radius=2.0):
-    """What a fixture task names, for `dtm.grounding_loss`: per segment (S, I, I) bool, the pixels within `radius` px of
-    its FIXTURE_ANCHORS point projected (about 13 pixels at 64 px), none for a block task. seg_task indexes task_names."""
+    """Per segment (S, I, I) bool, for `dtm.grounding_loss`: pixels within `radius` px of its FIXTURE_ANCHORS point."""
     centres = np.arange(image_size) + 0.5
     v, u = np.meshgrid(centres, centres, indexing="ij")                    # (I, I) each: pixel centres
     masks = np.zeros((len(seg_scene), image_size, image_size), bool)
@@ -239,9 +222,7 @@ def fixture_masks(seg_scene, seg_task, task_names, intrinsics, extrinsics, image
 
 
 def augment(rgb, index, tokens, table, fixture, colours, colour_tokens, generator):
-    """`recolour_blocks`, then `repaint_table` (paints uniform in [0.2, 0.9]^3), draws from `generator`; fixture (B, I, I)
-    the segments' `fixture_masks` -> (rgb, tokens, named: the named block's or fixture's pixels, own: the recoloured
-    frame before the repaint, which WordGrounding's colour branch reads)."""
+    """`recolour_blocks`, `repaint_table`; fixture (B, I, I) -> (rgb, tokens, named | fixture, own: unrepainted)."""
     perm = torch.rand((len(rgb), len(colours)), generator=generator).argsort(1).to(rgb.device)  # (B, C)
     rgb, tokens, named = recolour_blocks(rgb, index, tokens, perm, colours, colour_tokens)  # only the word tells which block
     paint = (0.2 + 0.7 * torch.rand((len(rgb), 3), generator=generator)).to(rgb.device)  # (B, 3)
@@ -249,10 +230,8 @@ def augment(rgb, index, tokens, table, fixture, colours, colour_tokens, generato
 
 
 def handover_samples(demos, image_size, n_points):
-    """The next subtask asked at the moment the previous one succeeds, which is where a chain hands it over at test time:
-    a demonstration only starts it sim.FOLLOW_THROUGH steps later. Each follow-through frame f of a segment that the next
-    segment of its chain continues -> frame (H,), seg (H,) the next segment, ntraj (H, N, 3) the recorded path from f to
-    that segment's end (as make_labels resamples it)."""
+    """The next subtask asked as the previous one succeeds, as at test time (demonstrations start it sim.FOLLOW_THROUGH
+    steps later): follow-through frames f -> frame (H,), seg (H,) the next segment, ntraj (H, N, 3) the path from f."""
     start, end, chain = demos["seg_start"], demos["seg_end"], demos["seg_chain"]
     pairs = np.array([(f, s) for s in range(1, len(start)) if chain[s] == chain[s - 1] and start[s] == end[s - 1]
                       for f in range(end[s - 1] - sim.FOLLOW_THROUGH, end[s - 1])], np.int64).reshape(-1, 2)  # (H, 2)
@@ -263,20 +242,15 @@ def handover_samples(demos, image_size, n_points):
 
 
 def prepare_dtm_data(demos, config, device):
-    """Stage 1's data, once, on `device`. A sample is a frame (sample_frame) with a segment's instruction (sample_seg) and
-    its label: every frame with its own segment, then the `handover_samples`. Returns ntraj (X, N, 3) numpy labels,
-    sample_seg (X,), the split of the samples (train, val: held-out chains' own frames only; val_chains), vocab, and the
-    tensors `dtm_batch` reads: rgb (T, 3, I, I) uint8, blocks (T, I, I) (`block_index`), per sample frame, seg (X,) and
-    ntraj, per segment tokens (S, L), table (S, 3), fixture (S, I, I); colours (C, 3) and colour_tokens (C,) for `augment`."""
+    """Stage 1's data on `device`: samples (X) are each frame with its own segment, then the `handover_samples`."""
     seg_start, seg_end = demos["seg_start"], demos["seg_end"]
     frame_seg = np.repeat(np.arange(len(seg_start)), seg_end - seg_start)  # (T,) segment of each frame
     chains = np.unique(demos["seg_chain"])
     if len(chains) < 2:
         raise SystemExit(f"error: the demonstrations hold {len(chains)} chain(s); need >= 2 to hold some out (raise --n_chains)")
     val_chains = chains[-max(1, round(config.val_fraction * len(chains))):]  # the last chains: never trained on
-    is_val = np.isin(demos["seg_chain"][frame_seg], val_chains)  # (T,)
-    # every word of the demonstrations' instructions and of every phrasing sim.py can ask
-    vocab = dtm.Vocabulary.build([str(s) for s in demos["seg_instruction"]] +
+    is_val = np.isin(demos["seg_chain"][frame_seg], val_chains)  # (T,): val holds these frames, no handovers
+    vocab = dtm.Vocabulary.build([str(s) for s in demos["seg_instruction"]] +  # + every phrasing sim.py can ask
                                  [text for task in sim.TASKS.values() for text in task.instructions])
     colours = torch.tensor([rgba[:3] for rgba in sim.BLOCK_COLOURS.values()])  # (C, 3)
     ntraj = dtm.make_labels(demos["ee_xyz"], seg_start, seg_end, demos["intrinsics"], demos["extrinsics"],
@@ -312,12 +286,8 @@ def dtm_batch(data, idx, generator=None):
     return rgb, tokens, ntraj, named, own
 
 
-DTM_SHIFT_PX = 4  # each training frame moved by up to this many pixels, its labels alike (DrQ, GR-1): an unseen layout
-
-
 def move_frames(x, du, dv):
-    """x (B, C, S, S) moved by (du[b], dv[b]) px each, edges repeated: out[b, :, v, u] = x[b, :, v - dv[b], u - du[b]],
-    the source row and column clamped into the frame."""
+    """x (B, C, S, S) moved by (du[b], dv[b]) px: out[b, :, v, u] = x[b, :, v - dv[b], u - du[b]], edges repeated."""
     B, C, S, _ = x.shape
     v, u = ((torch.arange(S, device=x.device) - d.to(x.device)[:, None]).clamp(0, S - 1) for d in (dv, du))  # (B, S)
     source = (v[:, :, None] * S + u[:, None, :]).view(B, 1, S * S).expand(B, C, S * S)  # (B, C, S*S) source pixels
@@ -325,8 +295,7 @@ def move_frames(x, du, dv):
 
 
 def shift_with_labels(rgb, ntraj, named, own, pad, generator):
-    """Each frame (and its `own`, `named`) moved by one random (du, dv) in [-pad, pad] px (`move_frames`); the labels'
-    pixels moved alike: u_n += 2 du / I, v_n += 2 dv / I. Heights stay."""
+    """Frame, `own`, `named` moved by one random (du, dv) in [-pad, pad] px each; the labels alike: u_n += 2 du / I."""
     B, I = len(rgb), rgb.shape[-1]
     du, dv = torch.randint(-pad, pad + 1, (2, B), generator=generator)  # (B,) each
     ntraj = ntraj.clone()
@@ -379,11 +348,10 @@ def dtm_model_kwargs(config, vocab):
 
 
 def build_dtm(config, vocab, device):
-    """The DTM, its weights' moving average, AdamW and the warm-up + cosine schedule -> (model, ema, optimiser, schedule)."""
+    """The DTM, its weights' moving average, fused AdamW (one kernel for all tensors), the warm-up + cosine schedule."""
     model = dtm.DiffusionTrajectoryModel(**dtm_model_kwargs(config, vocab)).to(device)
     print(f"DTM: {sum(p.numel() for p in model.parameters()) / 1e6:.3f} M parameters")
     ema_model = copy.deepcopy(model).eval().requires_grad_(False)
-    # fused: one kernel for all parameters instead of a dozen small ops per tensor
     optimiser = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay, fused=True)
     schedule = torch.optim.lr_scheduler.LambdaLR(optimiser, lambda step: min(1.0, (step + 1) / (config.warmup + 1)) *
                                                  0.5 * (1.0 + math.cos(math.pi * step / config.steps)))
@@ -463,9 +431,7 @@ def train_dtm(preset, overrides, device, resume=False):
 
 # ---- stage 2: policy ----
 def prepare_policy_data(demos, policy, vocab, device):
-    """The demonstrations as torch tensors, once: patches (T, P, image_dim) float16, the frozen image encoder's tokens;
-    hand (T, 3, G, G) uint8, the gripper camera's frames; state, action (T, 7); ntraj (T, N, 3) the labels p_{t:T};
-    video (T, 3, V, V) uint8, the frames area-averaged; tokens (T, L) of the instructions; start, end, chain (T,)."""
+    """The demos as tensors, once (shapes below); hand (T, 3, G, G) uint8, state, action (T, 7), tokens (T, L)."""
     config = policy.config
     ntraj = dtm.make_labels(demos["ee_xyz"], demos["seg_start"], demos["seg_end"], demos["intrinsics"],
                             demos["extrinsics"], int(demos["image_size"]), n_points=config.n_points)  # (T, N, 3)
@@ -483,17 +449,14 @@ def prepare_policy_data(demos, policy, vocab, device):
 
 
 def sample_windows(data, frames, config, generator):
-    """B windows of H frames that end at random frames of `frames` (LongTensor of allowed window ends). The history
-    never crosses a subtask segment: steps before the segment start are padding (valid False, filled with the first
-    frame), as GR-1 pads. Each step's trajectory input is its label p_{t:T}, the rest of the recorded path (Sec. III-D),
-    also the L_traj target. Returns patches (B, H, P, image_dim), hand (B, H, 3, G, G), state, action (B, H, 7),
-    tokens (B, L), ntraj (B, H, N, 3), valid (B, H) and video (B, H, 3, V, V), the frame video_ahead later."""
+    """B windows of H frames ending at random `frames`, padded at segment starts (GR-1): patches (B, H, P, image_dim),
+    hand (B, H, 3, G, G), state, action (B, H, 7), tokens (B, L), ntraj (B, H, N, 3), valid, video (B, H, 3, V, V)."""
     B, H = config.batch_size, config.history
     t = frames[torch.randint(len(frames), (B,), generator=generator)]  # (B,) last frame of each window
     start, end = data["start"][t, None], data["end"][t, None]  # (B, 1)
     idx = t[:, None] - H + 1 + torch.arange(H)  # (B, H) frame of each step
     valid, idx = idx >= start, torch.maximum(idx, start)  # (B, H) each: steps before the segment repeat its first frame
-    ntraj = data["ntraj"][idx]  # (B, H, N, 3) p_{t:T} of each step
+    ntraj = data["ntraj"][idx]  # (B, H, N, 3) each step's p_{t:T}: trajectory input and L_traj target (Sec. III-D)
     future = torch.minimum(idx + config.video_ahead, end - 1)  # (B, H) the frame L_video predicts
     batch = {"patches": data["patches"][idx].float(), "hand": data["hand"][idx].float() / 255, "state": data["state"][idx],
              "tokens": data["tokens"][t], "valid": valid, "action": data["action"][idx], "ntraj": ntraj,
@@ -511,8 +474,7 @@ def random_shift(x, pad, generator):
 
 
 def fresh_patches(policy, batch, generator=None):
-    """The baseline's recipe on a batch of `sample_windows`: both cameras shifted (with a generator: training) and the
-    static frames encoded by the encoder as trained so far, not the frozen encoder's patches. Returns the batch."""
+    """The baseline's recipe on a `sample_windows` batch: cameras shifted (given a generator), frames encoded anew."""
     c = policy.config
     if c.shift_px and generator is not None:
         batch["rgb"] = random_shift(batch["rgb"], c.shift_px, generator)
@@ -525,8 +487,7 @@ def fresh_patches(policy, batch, generator=None):
 
 @torch.no_grad()
 def validate_policy(policy, data, frames, config, device, n_batches=8):
-    """Action error on held-out chains at the last step of each window (the action that is executed), on the
-    same windows at every call. Returns (mean |arm error| in action units, gripper accuracy)."""
+    """Error of held-out windows' last (executed) action, same windows each call -> (|arm error|, gripper accuracy)."""
     policy.eval()
     generator, arm_err, gripper_ok = torch.Generator().manual_seed(1234), [], []
     for _ in range(n_batches):
@@ -554,8 +515,7 @@ def policy_step(policy, optimizer, scheduler, batch, step):
 
 
 def policy_config(preset, overrides, use_traj):
-    """Stage 2's config before the data sets its fixed fields: the preset; for the baseline its own recipe
-    (policy.BASELINE_STEPS times the steps, policy.BASELINE_RECIPE); then the --key=value overrides."""
+    """The preset (for the baseline BASELINE_STEPS x steps, BASELINE_RECIPE), then overrides; the data sets `fixed`."""
     if preset not in PRESETS:
         raise SystemExit(f"error: unknown policy preset {preset!r}; choose from {', '.join(PRESETS)}")
     config = PolicyConfig(**PRESETS[preset])
@@ -586,7 +546,7 @@ def train_policy(preset, overrides, device, use_traj, resume=False):
     train_frames, val_frames = torch.nonzero(~is_val)[:, 0], torch.nonzero(is_val)[:, 0]
     print(f"policy data: {data_path}: {len(train_frames)} training frames, {len(val_frames)} validation frames "
           f"({len(chains) - n_val} + {n_val} chains), prepared in {time.time() - t0:.1f} s")
-    # 2. model: state normalisation from the training frames; only the unfrozen weights are optimised
+    # 2. model: state stats from the training frames; AdamW on the unfrozen weights, warm-up, cosine to 10 % (nanoGPT)
     policy.state_encoder.set_stats(data["state"][train_frames].to(device))
     policy.train()
     trainable = [p for p in policy.parameters() if p.requires_grad]
@@ -595,7 +555,6 @@ def train_policy(preset, overrides, device, use_traj, resume=False):
           f"trained parameters (+ {n_frozen / 1e6:.2f} M frozen in the image encoder), device {device}")
     generator = torch.Generator().manual_seed(config.seed)  # batches: their own stream, identical for both
     optimizer = torch.optim.AdamW(trainable, lr=config.lr, weight_decay=config.weight_decay, fused=True)  # as train_dtm's
-    # linear warm-up, then cosine decay to 10 % of the peak (nanoGPT)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: min(1.0, (step + 1) / max(1, config.warmup)) *
                                                   (0.1 + 0.45 * (1 + math.cos(math.pi * min(1.0, step / config.steps)))))
     # 3. train: L_DTP = w_traj L_traj + w_action L_action + w_video L_video (Eq. 7); the training state every save_every steps

@@ -1,15 +1,12 @@
-"""The paper's Table II in miniature (Section IV-C, rows without pre-training). One command per row runs its data and
-DTM, then for policy seeds 0, 1, 2 the DTP and the GR-1 baseline, their 100-chain evaluations and the DTP given the
-expert's path (tools/diagnose.py's oracle), beside the expert's; one JSON file per policy and seed in docs/results/.
-Jobs run side by side (--jobs) in rows/tiny/<row>/; one whose output exists is skipped, so the same command carries on
-after an interruption (training with --resume). --table prints the table from the result files, --figure draws it.
+"""The paper's Table II in miniature (Section IV-C, rows without pre-training). One command per row trains its DTM and,
+for policy seeds 0, 1, 2, the DTP and the GR-1 baseline, then evaluates them, the DTP given the expert's path and the
+expert on 100 chains into docs/results/. Jobs run side by side (--jobs) in rows/tiny/<row>/; finished ones are skipped.
 
     python tools/table2.py --row A-A                    # 120 chains of scene A -> 100 chains of A
     python tools/table2.py --table docs/results/tiny_*.json docs/results/expert_*.json --figure docs/table2.png
 """
 import argparse
 import collections
-import dataclasses
 import json
 import os
 import pathlib
@@ -27,26 +24,17 @@ sys.path.insert(0, ROOT)
 import dtm  # noqa: E402
 import evaluate  # noqa: E402  (it sets matplotlib's Agg backend)
 
-# a row: the scenes its demonstrations are played in (dtm.DTMConfig.scenes), its fraction of the preset's
-# demonstration chains (dtm.DTMConfig.n_chains), the scene it is evaluated in, the paper's name for the setting
-Row = collections.namedtuple("Row", "scenes fraction eval_scene paper")
+# a row: its demonstrations' scenes (DTMConfig.scenes), its fraction of the preset's chains, its evaluation scene
+Row = collections.namedtuple("Row", "scenes fraction eval_scene paper")  # paper: the paper's name for the setting
 ROWS = {"A-A": Row(("A",), 1.0, "A", "D -> D"),
         "ABC-D": Row(("A", "B", "C"), 1.0, "D", "ABC -> D"),
         "10pct": Row(("A",), 0.1, "A", "10 % ABCD -> D")}
 SEEDS, PRESET, CHAINS = (0, 1, 2), "tiny", 100  # policy seeds per row; both stages' preset; evaluation chains
 
-
-@dataclasses.dataclass
-class Job:
-    name: str  # also its log file's name
-    cmd: list  # argv, run in cwd
-    cwd: str
-    output: str  # the file the job makes: it is skipped when this exists
-    needs: tuple = ()  # names of jobs that must end first (an evaluation's: the training it evaluates)
-    threads: int = 1
-    seed: int = None  # a policy seed: cwd is work/seed<s>/, linked to the row's data and DTM
-    result: str = ""  # the policy its numbers go to docs/results/ under ("": none)
-    resume: str = ""  # a training job's resume checkpoint: when it exists, the job carries on from it
+# a job: its name (also its log's), argv run in cwd, its output (skipped when this exists), the jobs it needs first, its
+# threads, its policy seed (cwd: work/seed<s>/), the policy it writes results for ("": none), its resume checkpoint
+Job = collections.namedtuple("Job", "name cmd cwd output needs threads seed result resume",
+                             defaults=((), 1, None, "", ""))
 
 
 def n_chains(row, preset):
@@ -56,12 +44,11 @@ def n_chains(row, preset):
 
 def plan_jobs(row, preset, seeds, chains, work, threads):
     """The row's jobs in order of need, in its folder `work`; each seed's in work/seed<s>/."""
-    spec = ROWS[row]
     script = lambda name, *args: [sys.executable, os.path.join(ROOT, name), *args]  # noqa: E731
     runs = lambda cwd, name: os.path.join(cwd, "runs", name)  # noqa: E731
-    on_chains = ["--chains", str(chains), "--scene", spec.eval_scene]  # the row's evaluation chains
+    on_chains = ["--chains", str(chains), "--scene", ROWS[row].eval_scene]  # the row's evaluation chains
     dtm_cmd = script("train.py", "--stage", "dtm", "--preset", preset, f"--n_chains={n_chains(row, preset)}",
-                     f"--scenes={','.join(spec.scenes)}")
+                     f"--scenes={','.join(ROWS[row].scenes)}")
     expert_cmd = script("evaluate.py", "--policy", "expert", *on_chains, "--json", "runs/eval_expert.json")
     jobs = [Job("dtm", dtm_cmd, work, runs(work, "dtm.pt"), threads=threads, resume=runs(work, "dtm_resume.pt")),
             Job("expert", expert_cmd, work, runs(work, "eval_expert.json"), ("dtm",), result="expert")]
@@ -97,18 +84,16 @@ def result_path(job, row, preset, results_dir):
 def write_result(job, row, preset, seconds, results_dir, meta):
     """The job's evaluation JSON -> result_path's small file: the numbers the table reads, not the per-chain lists."""
     r, spec = json.loads(pathlib.Path(job.output).read_text()), ROWS[row]
-    out = {"row": "expert"} if job.result == "expert" else {
-        "row": row, "preset": preset, "seed": job.seed, "train_data": f"{n_chains(row, preset)} chains, "
-        f"{''.join(spec.scenes)}", "paper_setting": spec.paper}
+    out = {"row": "expert"} if job.result == "expert" else {"row": row, "preset": preset, "seed": job.seed,
+           "train_data": f"{n_chains(row, preset)} chains, {''.join(spec.scenes)}", "paper_setting": spec.paper}
     out |= {"policy": job.result, "eval_scene": spec.eval_scene, "seconds": seconds, **meta,
             **{k: r.get(k) for k in ("n_chains", "success_rates", "avg_len", "per_category", "first_per_category")}}
     return evaluate.write_json(out, result_path(job, row, preset, results_dir))
 
 
 def run(jobs, workers, on_done, log_dir):
-    """Run jobs, needs first, `workers` at once, each in its folder with its threads and its output in
-    log_dir/<name>.log, skipping those whose output exists; on_done(job, seconds) after each. Stops at the first
-    failure, naming its log."""
+    """Run jobs, needs first, `workers` at once, each in its cwd with its threads, logging to log_dir/<name>.log and
+    skipping those whose output exists; on_done(job, seconds) after each. Stops at the first failure, naming its log."""
     os.makedirs(log_dir, exist_ok=True)
     done = {j.name for j in jobs if os.path.exists(j.output)}
     left, running = [j for j in jobs if j.name not in done], {}
@@ -143,8 +128,7 @@ def run(jobs, workers, on_done, log_dir):
             on_done(j, time.time() - t0)
 
 
-# the table: the result files -> the README's Table II and docs/table2.png ----------------------------------
-# The paper's Table II rows without pre-training (CALVIN, 1000 chains each), quoted beside ours for scale only.
+# the table: the result files -> the README's Table II and docs/table2.png; the paper's rows (CALVIN, 1000 chains) ---
 PAPER_ROWS = [("GR-1 baseline (the paper's)", "ABC -> D", [0.815, 0.651, 0.498, 0.392, 0.297], 2.65),
               ("DTP (the paper's)", "ABC -> D", [0.869, 0.751, 0.636, 0.549, 0.465], 3.27),
               ("GR-1 baseline (the paper's)", "10 % ABCD -> D", [0.698, 0.415, 0.223, 0.133, 0.052], 1.52),
@@ -156,8 +140,7 @@ POLICY_NAMES = {"baseline": "GR-1 baseline (no pre-training)", "dtp": "DTP (no p
 
 
 def load_results(paths):
-    """write_result's files -> {(row, policy, eval_scene): [result, one per seed]}, in ROW_ORDER; one that is not
-    stops with a one-line error."""
+    """write_result's files -> {(row, policy, eval_scene): [one result per seed]} in ROW_ORDER; exits on a bad file."""
     groups = {}
     for path in paths:
         try:
@@ -172,8 +155,7 @@ def load_results(paths):
             raise SystemExit(f"error: {path} is not a result file of tools/table2.py ({err}); remove it or run its "
                              "row again") from None
         groups.setdefault((r["row"], r["policy"], r["eval_scene"]), []).append(r)
-    order = lambda kv: (ROW_ORDER.index(kv[0][0]), list(POLICY_NAMES).index(kv[0][1]))  # noqa: E731
-    return dict(sorted(groups.items(), key=order))
+    return dict(sorted(groups.items(), key=lambda kv: (ROW_ORDER.index(kv[0][0]), list(POLICY_NAMES).index(kv[0][1]))))
 
 
 def spread(values, digits):  # the table's cells: the mean, and (min-max) where the values differ
@@ -183,8 +165,7 @@ def spread(values, digits):  # the table's cells: the mean, and (min-max) where 
 
 def results_table(groups):
     """The README's markdown table: SR@1..5 and Avg. Len., mean and min-max over seeds, the paper's rows for scale."""
-    lines = ["| method | data | seeds | 1 | 2 | 3 | 4 | 5 | Avg. Len. |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = ["| method | data | seeds | 1 | 2 | 3 | 4 | 5 | Avg. Len. |", "| --- " * 9 + "|"]
     for (row, policy, scene), rs in groups.items():
         rates = np.array([r["success_rates"] for r in rs])  # (seeds, 5), or (seeds, 1): first subtasks only
         cells = [spread(rates[:, i], 3) if i < rates.shape[1] else "-" for i in range(5)]
@@ -202,8 +183,7 @@ def results_details(groups):
     lines = []
     for (row, policy, scene), rs in groups.items():
         if policy == "dtp" and (row, "baseline", scene) in groups:
-            base = np.mean([r["avg_len"] for r in groups[row, "baseline", scene]])
-            dtp = np.mean([r["avg_len"] for r in rs])
+            base, dtp = (np.mean([r["avg_len"] for r in g]) for g in (groups[row, "baseline", scene], rs))
             lines.append(f"{row}: DTP Avg. Len. {dtp:.2f} / baseline {base:.2f} = "
                          + (f"{dtp / base:.2f}x" if base > 0 else "baseline completes nothing"))
     categories = sorted({c for rs in groups.values() for r in rs for c in r["per_category"]})
@@ -249,8 +229,7 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     command = parser.add_mutually_exclusive_group(required=True)
     command.add_argument("--row", choices=list(ROWS), help="run this row's jobs")
-    command.add_argument("--table", nargs="+", metavar="JSON", help="instead of a row: print the results table of "
-                         "its result files (docs/results/*.json)")
+    command.add_argument("--table", nargs="+", metavar="JSON", help="print the table of these docs/results/*.json")
     parser.add_argument("--figure", help="with --table: also draw SR@1..5 per row here (docs/table2.png)")
     parser.add_argument("--jobs", type=int, default=2, help="jobs side by side, one thread each (default 2)")
     args = parser.parse_args(argv)
