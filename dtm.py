@@ -213,7 +213,7 @@ class NoiseScheduler:
 
     def __init__(self, K):
         self.K = int(K)
-        # squaredcos_cap_v2 (Nichol & Dhariwal 2021), each beta capped at 0.999 so the last step is not pure noise
+        # squaredcos_cap_v2 (Nichol & Dhariwal 2021), each beta capped at 0.999: beta = 1 would make alpha infinite
         s = np.arange(self.K + 1, dtype=np.float64) / self.K                       # (K+1,)
         alpha_bar = np.cos((s + 0.008) / 1.008 * np.pi / 2) ** 2                     # (K+1,)
         betas = np.minimum(1.0 - alpha_bar[1:] / alpha_bar[:-1], 0.999)              # (K,)
@@ -348,8 +348,9 @@ class DiffusionTrajectoryModel(nn.Module):
     def loss(self, rgb, tokens, ntraj, named=None, colour_rgb=None):
         """rgb (B, 3, H, W), tokens (B, L), ntraj (B, N, 3) labels, named (B, H, W) bool or None (`grounding_loss`),
         colour_rgb as `condition` -> a scalar. Eq. (6) ("epsilon"): L_DTM = MSE(eps_k, eps_theta(o_t, l, p^k, k)), p^k
-        the label noised to a random step k. "sample" regresses MSE(p^0, x_theta(...)), Eq. (6) weighted by the SNR:
-        lower held-out error, as eps-MSE weights least the noisiest steps, where image and words decide the path."""
+        the label noised to a random step k. "sample" regresses MSE(p^0, x_theta(...)), Eq. (6) weighted by 1/SNR_k =
+        (1 - abar_k) / abar_k: lower held-out error, as eps-MSE weights least the noisiest steps, where image and words
+        decide the path."""
         k = torch.randint(0, self.scheduler.K, (len(ntraj),), device=ntraj.device)  # (B,)
         eps = torch.randn_like(ntraj)                                               # (B, N, 3)
         nx_k = self.scheduler.add_noise(ntraj, eps, k)                              # (B, N, 3)
@@ -418,7 +419,7 @@ class EndPredictor(nn.Module):
     def __init__(self, *, word_embedding, image_size, dim):
         super().__init__()
         self.grounding = WordGrounding(word_embedding=word_embedding, image_size=image_size)
-        self.offset = nn.Linear(dim, POINT_DIM)                                    # g -> where the path ends, its height
+        self.offset = nn.Linear(dim, POINT_DIM)                                    # mean word -> the end's offset from g, its height
         self.token = nn.Linear(POINT_DIM, dim)                                     # that end -> its memory token
 
     def forward(self, rgb, tokens, words, keep, colour_rgb=None):

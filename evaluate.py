@@ -74,9 +74,9 @@ class PolicyAgent:
 
 
 class PlanFollower:
-    """p_{t:T} at every step from one plan (N, 3), evenly spaced in time as make_labels': its rest from the gripper's
-    place (`progress`), nearest p_t up to WINDOW ahead: only forward, so a path back over itself (a button) is not cut
-    short. It waits at the lowest point, where the task acts, until the gripper holds a block, got down or stalled."""
+    """p_{t:T} each step from one plan (N, 3), timed as make_labels': its rest from the gripper's place (`progress`), the
+    nearest to p_t up to WINDOW ahead, only forward (a path back over itself, a button's, is not cut short). It passes
+    the lowest point, where the task acts, only with fingers closed and the gripper down, stalled or on a block."""
 
     WINDOW, CANDIDATES_PER_POINT = 2.0, 8  # plan points a gripper may advance a step (expert: 0.17-0.6), tried per 1/8
     OPEN_M, EMPTY_M = 0.07, 0.01  # obs["state"][6] (0..0.08 m) over 0.07: open; under 0.01: empty; between: on a block
@@ -114,7 +114,7 @@ class PlanFollower:
         return rest.astype(np.float32)
 
     def stuck(self):
-        """Under STUCK_POINTS on along the plan in STUCK_STEPS steps (short of a button, or at its end, task undone)?"""
+        """Has the gripper gone under STUCK_POINTS along the plan in STUCK_STEPS steps (short of a button, at its end)?"""
         return len(self.places) == self.STUCK_STEPS and self.places[-1] - self.places[0] < self.STUCK_POINTS
 
 

@@ -101,7 +101,7 @@ BASELINE_RECIPE = dict(shift_px=4, train_image_encoder=True)  # the baseline's o
 
 
 def state_features(state):
-    """(..., 7) xyz, Euler xyz, gripper -> (..., 10), angles as sin and cos: a downward gripper's roll wraps at +-pi."""
+    """(..., 7) xyz, Euler xyz, gripper -> (..., 10), angles as sin and cos: continuous at +-pi."""
     euler = state[..., 3:6]
     return torch.cat([state[..., :3], torch.sin(euler), torch.cos(euler), state[..., 6:]], -1)  # (..., 10)
 
@@ -167,7 +167,7 @@ class DTPPolicy(nn.Module):
         super().__init__()
         self.config = c = config
         D = c.dim
-        # No MAE/CLIP weights can be downloaded: the frozen vision encoder is the DTM's, text trains from scratch.
+        # No MAE/CLIP weights can be downloaded: the vision encoder is the DTM's (the baseline trains it), text is new.
         self.image_encoder = ImageEncoder(image_size=c.image_size, dim=c.image_dim).requires_grad_(c.train_image_encoder)
         self.image_proj = nn.Linear(c.image_dim, D)
         # No stage-1 encoder for the gripper camera: its own trains here; one perceiver resampler for both (GR-1).
@@ -205,7 +205,7 @@ class DTPPolicy(nn.Module):
 
     @torch.no_grad()
     def encode_images(self, rgb):
-        """The frozen vision encoder: rgb (..., 3, I, I) float in [0, 1] -> patch tokens (..., P, image_dim)."""
+        """The vision encoder (frozen for the DTP): rgb (..., 3, I, I) float in [0, 1] -> patch tokens (..., P, image_dim)."""
         return self.image_encoder(rgb.flatten(0, -4)).view(*rgb.shape[:-3], -1, self.config.image_dim)
 
     def embed_steps(self, patches, hand, state, lang, ntraj=None):

@@ -523,7 +523,8 @@ class Expert:
 # 6. the subtask loop, demonstrations --------------------------------------------------------------------
 def run_subtask(env, agent, task, instruction, obs, *, step_budget=STEP_BUDGET, record=None, follow_through=0):
     """`agent` (reset(task, instruction), act(obs) -> action) plays a subtask to the oracle's success or budget, then
-    `follow_through` steps more; each adds obs keys, "action", "ee_xyz" to `record`'s lists -> (success, steps, obs)"""
+    `follow_through` steps more; each step appends to each list of `record` its key's value from obs, "action" or
+    "ee_xyz" -> (success, steps, obs)"""
     start, done = env.scene_state(), 0  # done: the step after which the oracle said success; 0 before
     agent.reset(task, instruction)
     for step in range(1, step_budget + follow_through + 1):

@@ -928,7 +928,7 @@ def test_policy_errors_are_clear(tmp_path):
 
 def test_state_normalisation_keeps_a_small_wobble_small():
     from policy import STD_FLOOR, StateEncoder, state_features
-    # Hand-made data: the gripper always points straight down (roll pi), xyz and the gripper vary.
+    # Hand-made data: the angles constant (a roll of pi), xyz and the gripper vary.
     rng = np.random.default_rng(0)
     states = np.zeros((200, 7), np.float32)
     states[:, :3] = rng.uniform([0.3, -0.2, 0.05], [0.6, 0.2, 0.3], (200, 3))  # stds 9, 11, 7 cm: above the floor

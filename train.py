@@ -25,7 +25,7 @@ import sim  # noqa: E402
 from policy import BASELINE_RECIPE, BASELINE_STEPS, PRESETS, DTPPolicy, PolicyConfig, make_checkpoint, policy_loss  # noqa: E402
 
 RESUME_FORMAT = "dtp-resume-1"  # runs/<stage>_resume.pt: a run's whole training state, for --resume
-DTM_SHIFT_PX = 4  # each training frame moved by up to this many pixels, its labels alike (DrQ, GR-1): an unseen layout
+DTM_SHIFT_PX = 4  # each training frame moved by up to this many pixels, its labels alike (DrQ, GR-1), for unseen layouts
 # Where the grounding looks, per fixture category: (sim.SCENE_LAYOUTS part that never moves, its top's height in m);
 # the cabinets, the button's top, the switch's knob at mid-travel.
 FIXTURE_ANCHORS = {"drawer": ("drawer", 0.10), "slider": ("slider", 0.11), "led": ("button", 0.05), "lightbulb": ("switch", 0.045)}
@@ -222,7 +222,7 @@ def fixture_masks(seg_scene, seg_task, task_names, intrinsics, extrinsics, image
 
 
 def augment(rgb, index, tokens, table, fixture, colours, colour_tokens, generator):
-    """`recolour_blocks`, `repaint_table`; fixture (B, I, I) -> (rgb, tokens, named | fixture, own: unrepainted)."""
+    """`recolour_blocks`, `repaint_table`; fixture (B, I, I) -> (rgb, tokens, named | fixture, own: before the table's repaint)."""
     perm = torch.rand((len(rgb), len(colours)), generator=generator).argsort(1).to(rgb.device)  # (B, C)
     rgb, tokens, named = recolour_blocks(rgb, index, tokens, perm, colours, colour_tokens)  # only the word tells which block
     paint = (0.2 + 0.7 * torch.rand((len(rgb), 3), generator=generator)).to(rgb.device)  # (B, 3)

@@ -231,7 +231,8 @@ def main(argv=None):
     command.add_argument("--row", choices=list(ROWS), help="run this row's jobs")
     command.add_argument("--table", nargs="+", metavar="JSON", help="print the table of these docs/results/*.json")
     parser.add_argument("--figure", help="with --table: also draw SR@1..5 per row here (docs/table2.png)")
-    parser.add_argument("--jobs", type=int, default=2, help="jobs side by side, one thread each (default 2)")
+    parser.add_argument("--jobs", type=int, default=2,
+                        help="jobs side by side at one thread; the DTM, alone, at this many (default 2)")
     args = parser.parse_args(argv)
     if args.table:
         groups = load_results(args.table)
