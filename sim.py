@@ -524,7 +524,7 @@ class Expert:
 def run_subtask(env, agent, task, instruction, obs, *, step_budget=STEP_BUDGET, record=None, follow_through=0):
     """`agent` (reset(task, instruction), act(obs) -> action) plays a subtask to the oracle's success or budget, then
     `follow_through` steps more; each step appends to each list of `record` its key's value from obs, "action" or
-    "ee_xyz" -> (success, steps, obs)"""
+    "ee_xyz" -> (success, steps, obs)."""
     start, done = env.scene_state(), 0  # done: the step after which the oracle said success; 0 before
     agent.reset(task, instruction)
     for step in range(1, step_budget + follow_through + 1):
