@@ -36,11 +36,12 @@ WORKSPACE_HIGH = np.array([0.80, 0.45, 0.40])    # the fingertips, 9 mm below, s
 SCENES = ("A", "B", "C", "D")
 EVAL_SEED_OFFSET = 1_000_000        # evaluation chain i uses seed EVAL_SEED_OFFSET + i
 VALIDATION_SEED_OFFSET = 800_000    # validation chain i (the chains settings are chosen on) uses seed 800,000 + i
-FORMAT_VERSION = 4                  # of the demonstration file; bump when its keys or the expert change
+FORMAT_VERSION = 5                  # of the demonstration file; bump when its keys or the expert change
 DEMO_KEYS = ("format_version", "image_size", "gripper_size", "task_names", "rgb_static", "rgb_gripper", "state", "action",
              "ee_xyz", "seg_start", "seg_end", "seg_task", "seg_instruction", "seg_scene", "seg_chain", "intrinsics", "extrinsics")
 STEP_BUDGET = 160                   # control steps per subtask in evaluation: ~2x the expert's longest
 FOLLOW_THROUGH = 5                  # steps a demonstration goes on past the oracle's success, as the expert's motion does
+DEMO_TASKS = 6                      # subtasks a demonstration chain plays: an evaluation chain's 5, then the category left out
 # Geometry (m): the blocks. The fixtures' shapes, joints and travels are the table FIXTURES (section 3).
 BLOCK_HALF = 0.025                  # 5 cm cubes: fit the 8 cm gripper opening at any yaw
 BLOCK_ROWS_X = (0.37, 0.47, 0.57)   # blocks stand in three rows so a push along y never hits another block
@@ -120,16 +121,17 @@ def apply_effect(sym, task):
     return {k: ("table" if v == "lifted" else v) for k, v in sym.items()} | TASKS[task].effect
 
 
-def sample_chain(seed):
+def sample_chain(seed, n_tasks=5):
     """A random symbolic initial state, then 5 tasks of distinct categories whose preconditions hold in sequence
-    (CALVIN's get_sequences). The category is drawn first, so each is equally frequent (CALVIN's draw favours blocks)."""
+    (CALVIN's get_sequences). The category is drawn first, so each is equally frequent (CALVIN's draw favours blocks).
+    n_tasks=6 (demonstrations) appends the category left out; the first 5 are the same."""
     rng = np.random.default_rng(seed)
     sym = {"drawer": str(rng.choice(["open", "closed"])), "slider": str(rng.choice(["left", "right"])),
            "led": int(rng.integers(2)), "lightbulb": int(rng.integers(2)),
            **{f"{c}_block": "table" for c in BLOCK_COLOURS},
            "block_rows": tuple(str(c) for c in rng.permutation(list(BLOCK_COLOURS)))}  # front row to back
     initial, names, unused = dict(sym), [], list(CATEGORIES)
-    for _ in range(5):
+    for _ in range(n_tasks):
         category = unused.pop(int(rng.integers(len(unused))))
         valid = [n for n in TASK_NAMES if TASKS[n].category == category
                  and all(sym[k] == v for k, v in TASKS[n].condition.items())]
@@ -563,7 +565,8 @@ def play_chains(first, n_chains, scenes, image_size, gripper_size, seed, progres
     t0 = time.perf_counter()
     for j, i in enumerate(range(first, first + n_chains)):
         env, start = envs[scenes[i % len(scenes)]], len(frames["state"])
-        for sub in run_chain(env, sample_chain(seed + i), Expert(env), seed=seed + i, record=frames, follow_through=FOLLOW_THROUGH):
+        chain = sample_chain(seed + i, n_tasks=DEMO_TASKS)
+        for sub in run_chain(env, chain, Expert(env), seed=seed + i, record=frames, follow_through=FOLLOW_THROUGH):
             if not sub["success"]:  # drop the failed subtask's frames; the chain stopped there
                 for values in frames.values():
                     del values[start:]

@@ -90,12 +90,12 @@ def test_tasks_and_chains_follow_calvins_rules():
         assert len(task.instructions) >= 3
         assert all(text.replace(" ", "").isalpha() and text == text.lower() for text in task.instructions)
     for seed in list(range(100)) + [sim.EVAL_SEED_OFFSET + i for i in range(100)]:
-        chain = sim.sample_chain(seed)
-        assert len(chain.tasks) == 5
-        assert len({sim.TASKS[t].category for t in chain.tasks}) == 5, chain.tasks
-        state = chain.initial_state
-        for task in chain.tasks:
-            assert all(state[k] == v for k, v in sim.TASKS[task].condition.items()), (seed, chain.tasks, task, state)
+        chain, demo = sim.sample_chain(seed), sim.sample_chain(seed, n_tasks=sim.DEMO_TASKS)
+        assert len(chain.tasks) == 5 and demo.initial_state == chain.initial_state and demo.tasks[:5] == chain.tasks
+        assert len({sim.TASKS[t].category for t in demo.tasks}) == len(demo.tasks) == 6, demo.tasks  # + the one left out
+        state = demo.initial_state
+        for task in demo.tasks:
+            assert all(state[k] == v for k, v in sim.TASKS[task].condition.items()), (seed, demo.tasks, task, state)
             state = sim.apply_effect(state, task)
     assert sim.sample_chain(3).tasks == sim.sample_chain(3).tasks
     # reset builds the chain's symbolic initial state
@@ -236,7 +236,7 @@ def test_chains_played_in_two_processes_give_the_file_one_process_writes(tiny_ru
     two = str(tmp_path / "two.npz")
     sim.collect_demonstrations(two, n_chains=3, seed=0, progress=False, workers=2)
     a, b = sim.load_demonstrations(str(tiny_runs / "data" / "demos_tiny.npz")), sim.load_demonstrations(two)
-    assert sorted(a) == sorted(b) and len(set(b["seg_chain"])) == 3
+    assert sorted(a) == sorted(b) and len(set(b["seg_chain"])) == 3 and len(b["seg_chain"]) == 3 * sim.DEMO_TASKS
     for key in a:
         np.testing.assert_array_equal(a[key], b[key], err_msg=key)
 
