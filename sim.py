@@ -122,9 +122,8 @@ def apply_effect(sym, task):
 
 
 def sample_chain(seed, n_tasks=5):
-    """A random symbolic initial state, then 5 tasks of distinct categories whose preconditions hold in sequence
-    (CALVIN's get_sequences). The category is drawn first, so each is equally frequent (CALVIN's draw favours blocks).
-    n_tasks=6 (demonstrations) appends the category left out; the first 5 are the same."""
+    """A random symbolic initial state, then n_tasks tasks of distinct categories whose preconditions hold in sequence
+    (CALVIN's get_sequences, 5), each category drawn first: equally frequent (CALVIN's favour blocks); 6: + the one left out."""
     rng = np.random.default_rng(seed)
     sym = {"drawer": str(rng.choice(["open", "closed"])), "slider": str(rng.choice(["left", "right"])),
            "led": int(rng.integers(2)), "lightbulb": int(rng.integers(2)),
@@ -133,8 +132,7 @@ def sample_chain(seed, n_tasks=5):
     initial, names, unused = dict(sym), [], list(CATEGORIES)
     for _ in range(n_tasks):
         category = unused.pop(int(rng.integers(len(unused))))
-        valid = [n for n in TASK_NAMES if TASKS[n].category == category
-                 and all(sym[k] == v for k, v in TASKS[n].condition.items())]
+        valid = [n for n in TASK_NAMES if TASKS[n].category == category and all(sym[k] == v for k, v in TASKS[n].condition.items())]
         names.append(valid[int(rng.integers(len(valid)))])
         sym = apply_effect(sym, names[-1])
     return Chain(initial, names)
@@ -565,8 +563,7 @@ def play_chains(first, n_chains, scenes, image_size, gripper_size, seed, progres
     t0 = time.perf_counter()
     for j, i in enumerate(range(first, first + n_chains)):
         env, start = envs[scenes[i % len(scenes)]], len(frames["state"])
-        chain = sample_chain(seed + i, n_tasks=DEMO_TASKS)
-        for sub in run_chain(env, chain, Expert(env), seed=seed + i, record=frames, follow_through=FOLLOW_THROUGH):
+        for sub in run_chain(env, sample_chain(seed + i, DEMO_TASKS), Expert(env), seed=seed + i, record=frames, follow_through=FOLLOW_THROUGH):
             if not sub["success"]:  # drop the failed subtask's frames; the chain stopped there
                 for values in frames.values():
                     del values[start:]
