@@ -122,8 +122,8 @@ def apply_effect(sym, task):
 
 
 def sample_chain(seed, n_tasks=5):
-    """A random symbolic initial state, then n_tasks tasks of distinct categories whose preconditions hold in sequence
-    (CALVIN's get_sequences, 5), each category drawn first: equally frequent (CALVIN's favour blocks); 6: + the one left out."""
+    """A random symbolic initial state, then n_tasks (CALVIN: 5; demonstrations: all 6) tasks of distinct categories whose
+    preconditions hold in sequence (get_sequences); drawing the category first makes each as frequent (CALVIN's: blocks)."""
     rng = np.random.default_rng(seed)
     sym = {"drawer": str(rng.choice(["open", "closed"])), "slider": str(rng.choice(["left", "right"])),
            "led": int(rng.integers(2)), "lightbulb": int(rng.integers(2)),
