@@ -1755,3 +1755,21 @@ def test_shift_with_labels_moves_the_label_with_the_renderers_pixels():
         assert torch.equal(named, out[:, 0] > 0.5) and torch.equal(own, out)
         assert torch.equal(moved[..., 2], ntraj[..., 2])
     pybullet.disconnect(client)
+
+
+def test_plan_error_is_zero_for_the_expert_path_and_counts_every_subtask_start(tiny_runs, monkeypatch):
+    """tools/diagnose.py --plan-error's agent: planned by the expert's own path from the replayed state, every subtask
+    start measures 0 px; one row per subtask attempted, indexed by its place in the chain."""
+    import functools
+    evaluate = __import__("evaluate")
+    monkeypatch.chdir(tiny_runs)
+    monkeypatch.setattr(sim, "run_chain", functools.partial(sim.run_chain, step_budget=30))  # rows checked, not success
+    env, own = evaluate.make_agent("dtp", scene="A", runs_dir="runs", device=torch.device("cpu"))
+    agent = _tool("diagnose").PlanErrorAgent(own.runner, env, planner=None)
+    agent.dtm_planner = agent.expert_path                                   # a perfect planner
+    n_done = agent.play(env, 1, sim.EVAL_SEED_OFFSET)["chains"][0]["n_done"]
+    assert [r["k"] for r in agent.rows] == list(range(min(n_done + 1, 5)))
+    assert [r["task"] for r in agent.rows] == list(sim.sample_chain(sim.EVAL_SEED_OFFSET).tasks[:len(agent.rows)])
+    assert max(max(r["ade"], r["fde"]) for r in agent.rows) < 1e-6
+    with pytest.raises(SystemExit):                                         # the baseline has no plans to measure
+        _tool("diagnose").main(["--plan-error", "--policy", "baseline", "--chains", "1"])

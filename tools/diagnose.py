@@ -4,6 +4,7 @@ Plays chains' first subtasks (SR@1) with evaluate.py's agent, planned by the DTM
 plans reach) by the expert's path from where the arm is; per category: done, reached (REACH_M) not done, never reached.
 
     python tools/diagnose.py --trajectory oracle --whole --chains 100   # whole chains, the expert's path in each
+    python tools/diagnose.py --plan-error --chains 100   # the DTM's plans at first and later subtask starts
     python tools/diagnose.py --policy baseline --validation --chains 100   # where the GR-1 baseline fails
 """
 import argparse
@@ -68,6 +69,37 @@ class ExpertPathAgent:
         return self.actions[-1]
 
 
+class PlanErrorAgent(ExpertPathAgent):
+    """evaluate.py's DTP agent, its DTM's plans; at each subtask's first frame the plan's pixel error against the
+    expert's path from the state the chain reached (the replay) -> rows {"k": subtask index, "task", "ade", "fde"}."""
+
+    def __init__(self, runner, env, planner):
+        super().__init__(runner, env)
+        self.dtm_planner, self.agent.planner, self.rows = planner, self.plan, []
+
+    def plan(self, rgb, instruction, start, seed):
+        plan = self.dtm_planner(rgb, instruction, start, seed)
+        if self.agent.t == 0:  # the subtask's first plan; stuck replans are not a subtask start
+            uv, uv_true = (dtm.denormalise_pixels(torch.as_tensor(np.asarray(x, np.float64)), len(rgb))
+                           for x in (plan, self.expert_path(rgb, instruction, start, seed)))
+            d = (uv - uv_true).norm(dim=-1).numpy()  # (N,) px
+            self.rows.append({"k": self.chain.tasks.index(self.task), "task": self.task,
+                              "ade": float(d.mean()), "fde": float(d[-1])})
+        return plan
+
+
+def print_plan_errors(rows):
+    """First against later subtask starts: n, ADE and FDE (mean / median px), and later / first ADE."""
+    print("\nthe DTM's plans against the expert's path from the state reached:  n  ADE px mean / median  FDE px")
+    ade = {}
+    for name, keep in (("first subtasks", lambda k: k == 0), ("later subtasks", lambda k: k > 0)):
+        a, f = (np.array([r[key] for r in rows if keep(r["k"])]) for key in ("ade", "fde"))
+        ade[name] = a.mean() if len(a) else float("nan")
+        print(f"  {name:24s} {len(a):4d} {ade[name]:8.2f} / {np.median(a) if len(a) else float('nan'):.2f}  "
+              f"{f.mean() if len(f) else float('nan'):6.2f} / {np.median(f) if len(f) else float('nan'):.2f}")
+    print(f"  later / first ADE: {ade['later subtasks'] / ade['first subtasks']:.2f}x")
+
+
 def first_subtasks(env, own_agent, trajectory, n_chains, offset):
     """The chains' first subtasks, a line each, then a row per category -> [(task, done)]."""
     runner, attempts, phases = own_agent.runner, [], {}
@@ -106,12 +138,16 @@ def main(argv=None):
     parser.add_argument("--json", help="write the success rates (overall, per category, per task) here")
     parser.add_argument("--whole", action="store_true", help="with --trajectory oracle: whole chains, every subtask "
                         "given the expert's path from where the chain is (compare evaluate.py --chains N)")
+    parser.add_argument("--plan-error", action="store_true", help="evaluate.py's chains with the DTM's plans; each "
+                        "subtask's first plan against the expert's path from the state reached")
     parser.add_argument("--device", default="auto", help="auto (cuda, mps, cpu), or force one")
     args = parser.parse_args(argv)
     if args.whole and args.trajectory != "oracle":
         parser.error("--whole plays evaluate.py's chains with --trajectory oracle (the DTM's: evaluate.py --chains N)")
     if args.policy == "baseline" and (args.trajectory != "dtm" or args.whole):
         parser.error("the baseline reads no plan: --trajectory and --whole are for the DTP")
+    if args.plan_error and (args.policy != "dtp" or args.trajectory != "dtm" or args.whole):
+        parser.error("--plan-error measures the DTP's own DTM plans: drop --policy, --trajectory and --whole")
     if args.chains < 1:
         parser.error(f"--chains must be >= 1, got {args.chains}")
     torch.set_num_threads(1)
@@ -126,6 +162,14 @@ def main(argv=None):
         evaluate.print_results(results, "expert path")
         if args.json:
             evaluate.write_json({**results, "trajectory": "oracle", "seed_offset": offset}, args.json)
+        return results
+    if args.plan_error:  # evaluate.py's chains, its plans measured where each subtask starts
+        agent = PlanErrorAgent(own_agent.runner, env, own_agent.planner)
+        results = agent.play(env, args.chains, offset)
+        evaluate.print_results(results, "dtp")
+        print_plan_errors(agent.rows)
+        if args.json:
+            evaluate.write_json({**results, "seed_offset": offset, "plan_errors": agent.rows}, args.json)
         return results
     attempts = first_subtasks(env, own_agent, args.trajectory, args.chains, offset)
     (per_task, per_cat), rate = evaluate.success_table(attempts), float(np.mean([ok for _, ok in attempts]))
