@@ -503,7 +503,7 @@ class DTMConfig:
     heads: int = 4  # attention heads (dim must be divisible by it)
     K: int = 100  # DDPM diffusion steps (Diffusion Policy: 100)
     prediction: str = "sample"  # the denoiser's output: "sample" = x^0 (Diffuser's choice), "epsilon" = Eq. (6)
-    steps: int = 4000  # optimiser steps
+    steps: int = 6000  # optimiser steps: validation ADE still falls at 4000
     batch_size: int = 64  # frames per optimiser step
     lr: float = 2e-3  # peak AdamW learning rate (linear warm-up, then cosine decay to 0)
     warmup: int = 100  # linear warm-up steps
