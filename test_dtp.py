@@ -1531,7 +1531,7 @@ def test_the_expert_path_from_a_replayed_state_is_the_path_from_that_state():
     assert replay.scene_state() == env.scene_state()
     task = chain.tasks[1]
     instruction = sim.TASKS[task].instructions[0]
-    plan, steps, _ = diagnose.expert_plan(replay, chain, seed, task, instruction, 16, actions)
+    plan, done, steps, _ = diagnose.expert_plan(replay, chain, seed, task, instruction, 16, actions)
     record = {"ee_xyz": []}
     ok, own_steps, _ = sim.run_subtask(env, sim.Expert(env), task, instruction, obs, record=record,
                                        follow_through=sim.FOLLOW_THROUGH)
@@ -1539,7 +1539,7 @@ def test_the_expert_path_from_a_replayed_state_is_the_path_from_that_state():
     label = dtm.make_labels(path, [0], [len(path)], env.camera.intrinsics, env.camera.extrinsics, env.image_size, 16)[0]
     env.close()
     replay.close()
-    assert ok and steps == own_steps and np.array_equal(plan, label)
+    assert ok and done and steps == own_steps and np.array_equal(plan, label)
 
 
 def test_a_stuck_gripper_given_the_expert_path_gets_the_path_from_where_it_is():
@@ -1755,6 +1755,20 @@ def test_shift_with_labels_moves_the_label_with_the_renderers_pixels():
         assert torch.equal(named, out[:, 0] > 0.5) and torch.equal(own, out)
         assert torch.equal(moved[..., 2], ntraj[..., 2])
     pybullet.disconnect(client)
+
+
+def test_plan_errors_leave_out_the_starts_the_expert_fails_from(capsys):
+    """A hand-made table: first starts 1 and 3 px, later 2 and 4 px, and a later start whose expert path fails the
+    subtask (the arm never moved: no reference), left out of the means and named."""
+    rows = [{"k": 0, "task": "open_drawer", "ade": 1.0, "fde": 0.5, "expert_done": True},
+            {"k": 0, "task": "turn_on_led", "ade": 3.0, "fde": 1.5, "expert_done": True},
+            {"k": 1, "task": "move_slider_left", "ade": 2.0, "fde": 1.0, "expert_done": True},
+            {"k": 2, "task": "lift_red_block_table", "ade": 4.0, "fde": 3.0, "expert_done": True},
+            {"k": 3, "task": "close_drawer", "ade": 26.0, "fde": 45.0, "expert_done": False}]
+    ade = _tool("diagnose").print_plan_errors(rows)
+    assert ade == {"first subtasks": 2.0, "later subtasks": 3.0}
+    out = capsys.readouterr().out
+    assert "1.50x" in out and "left out: 1 starts" in out and "close_drawer at 3" in out
 
 
 def test_plan_error_is_zero_for_the_expert_path_and_counts_every_subtask_start(tiny_runs, monkeypatch):

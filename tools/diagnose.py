@@ -25,16 +25,16 @@ REACH_M = 0.02  # within 2 cm of where the expert acts: about one pixel of the s
 
 def expert_plan(env, chain, seed, task, instruction, n_points, actions=()):
     """The expert's grasp-point path (T, 3) world xyz, recorded as demonstrations are, from where `actions` lead (a
-    reset and the same actions replay a state bit for bit) -> (its label at its start (N, 3), steps, path)."""
+    reset and the same actions replay a state bit for bit) -> (its label at its start (N, 3), done, steps, path)."""
     obs = env.reset(seed=seed, options={"initial_state": chain.initial_state})[0]
     for action in actions:
         obs = env.step(action)[0]
     record = {"ee_xyz": []}
-    _, steps, _ = sim.run_subtask(env, sim.Expert(env), task, instruction, obs, record=record,
-                                  follow_through=sim.FOLLOW_THROUGH)
+    done, steps, _ = sim.run_subtask(env, sim.Expert(env), task, instruction, obs, record=record,
+                                     follow_through=sim.FOLLOW_THROUGH)
     path, camera = np.array(record["ee_xyz"]), env.camera  # (T, 3)
     plan = dtm.make_labels(path, [0], [len(path)], camera.intrinsics, camera.extrinsics, env.image_size, n_points)[0]
-    return plan, steps, path
+    return plan, done, steps, path
 
 
 class ExpertPathAgent:
@@ -71,7 +71,8 @@ class ExpertPathAgent:
 
 class PlanErrorAgent(ExpertPathAgent):
     """evaluate.py's DTP agent, its DTM's plans; at each subtask's first frame the plan's pixel error against the
-    expert's path from the state the chain reached (the replay) -> rows {"k": subtask index, "task", "ade", "fde"}."""
+    expert's path from the state the chain reached (the replay) -> rows {"k": subtask index, "task", "ade", "fde",
+    "expert_done": whether that path does the subtask; where it does not, it is no reference}."""
 
     def __init__(self, runner, env, planner):
         super().__init__(runner, env)
@@ -80,16 +81,21 @@ class PlanErrorAgent(ExpertPathAgent):
     def plan(self, rgb, instruction, start, seed):
         plan = self.dtm_planner(rgb, instruction, start, seed)
         if self.agent.t == 0:  # the subtask's first plan; stuck replans are not a subtask start
+            true, done, _, _ = expert_plan(self.replay, self.chain, self.seed, self.task, instruction, self.n_points,
+                                           self.actions)
             uv, uv_true = (dtm.denormalise_pixels(torch.as_tensor(np.asarray(x, np.float64)), len(rgb))
-                           for x in (plan, self.expert_path(rgb, instruction, start, seed)))
+                           for x in (plan, true))
             d = (uv - uv_true).norm(dim=-1).numpy()  # (N,) px
             self.rows.append({"k": self.chain.tasks.index(self.task), "task": self.task,
-                              "ade": float(d.mean()), "fde": float(d[-1])})
+                              "ade": float(d.mean()), "fde": float(d[-1]), "expert_done": bool(done)})
         return plan
 
 
 def print_plan_errors(rows):
-    """First against later subtask starts: n, ADE and FDE (mean / median px), and later / first ADE."""
+    """First against later subtask starts: n, ADE and FDE (mean / median px), and later / first ADE; only the starts
+    from which the expert's path does the subtask (a path that fails there is no reference)."""
+    dropped = [r for r in rows if not r["expert_done"]]
+    rows = [r for r in rows if r["expert_done"]]
     print("\nthe DTM's plans against the expert's path from the state reached:  n  ADE px mean / median  FDE px")
     ade = {}
     for name, keep in (("first subtasks", lambda k: k == 0), ("later subtasks", lambda k: k > 0)):
@@ -98,6 +104,9 @@ def print_plan_errors(rows):
         print(f"  {name:24s} {len(a):4d} {ade[name]:8.2f} / {np.median(a) if len(a) else float('nan'):.2f}  "
               f"{f.mean() if len(f) else float('nan'):6.2f} / {np.median(f) if len(f) else float('nan'):.2f}")
     print(f"  later / first ADE: {ade['later subtasks'] / ade['first subtasks']:.2f}x")
+    where = ", ".join(f"{r['task']} at {r['k']}" for r in dropped) or "none"
+    print(f"  left out: {len(dropped)} starts the expert's path fails from ({where})")
+    return ade
 
 
 def first_subtasks(env, own_agent, trajectory, n_chains, offset):
@@ -108,7 +117,7 @@ def first_subtasks(env, own_agent, trajectory, n_chains, offset):
         chain = sim.sample_chain(seed)
         task = chain.tasks[0]
         instruction = sim.instruction_for(task, np.random.default_rng(seed))  # as sim.run_chain draws it
-        _, expert_steps, path = expert_plan(env, chain, seed, task, instruction, runner.config.n_points)
+        _, _, expert_steps, path = expert_plan(env, chain, seed, task, instruction, runner.config.n_points)
         if trajectory == "oracle":
             agent.start_chain(seed)
         obs, _ = env.reset(seed=seed, options={"initial_state": chain.initial_state})
